@@ -1,0 +1,18 @@
+//! The simulated world. Only this crate knows the ground truth.
+//!
+//! - [`substrate`]: the cup grid with scatter, reflectance variation and defects;
+//! - [`render`]: optics and sensor, a frame renderer with exact ground truth;
+//! - [`scene`]: seeded scene families for tests, benchmarks and the accuracy report;
+//! - [`io`]: PNG plus JSON ground truth.
+
+pub mod erf_lut;
+pub mod io;
+pub mod render;
+pub mod rng;
+pub mod scene;
+pub mod substrate;
+
+pub use render::{CupTruth, FrameTruth, Lighting, Noise, Optics, Renderer, Scene, View};
+pub use rng::Rng;
+pub use scene::{render_preset, render_scene, scenario, Preset, RenderedFrame, ROI_HEIGHT, ROI_WIDTH};
+pub use substrate::{DefectKind, Geometry, Substrate, SubstrateConfig};

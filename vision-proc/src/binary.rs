@@ -1,0 +1,309 @@
+//! Bit-packed binary images, thresholding and 3 × 3 morphology.
+//!
+//! A row is `words_per_row` u64 words, bit i of word w is pixel x = 64·w + i. Erosion and
+//! dilation by the 3 × 3 square are three shifted ANDs (ORs) per row of words, so a
+//! 132 × 45 frame is a few hundred word operations.
+
+/// A binary image; pixels outside the frame count as background.
+#[derive(Debug, Clone)]
+pub struct BitImage {
+    pub width: usize,
+    pub height: usize,
+    pub words_per_row: usize,
+    pub bits: Vec<u64>,
+}
+
+impl BitImage {
+    pub fn with_capacity(width: usize, height: usize) -> Self {
+        let words_per_row = width.div_ceil(64).max(1);
+        Self {
+            width,
+            height,
+            words_per_row,
+            bits: vec![0; words_per_row * height],
+        }
+    }
+
+    /// Re-shapes for a frame of this size, reusing the buffer when it is large enough.
+    pub fn reshape(&mut self, width: usize, height: usize) {
+        self.width = width;
+        self.height = height;
+        self.words_per_row = width.div_ceil(64).max(1);
+        let n = self.words_per_row * height;
+        if self.bits.len() < n {
+            self.bits.resize(n, 0);
+        }
+    }
+
+    #[inline]
+    pub fn row(&self, y: usize) -> &[u64] {
+        &self.bits[y * self.words_per_row..(y + 1) * self.words_per_row]
+    }
+
+    #[inline]
+    pub fn get(&self, x: usize, y: usize) -> bool {
+        x < self.width && y < self.height && (self.bits[y * self.words_per_row + x / 64] >> (x % 64)) & 1 == 1
+    }
+
+    fn last_word_mask(&self) -> u64 {
+        match self.width % 64 {
+            0 => u64::MAX,
+            r => (1u64 << r) - 1,
+        }
+    }
+
+    pub fn count_ones(&self) -> usize {
+        self.bits[..self.words_per_row * self.height]
+            .iter()
+            .map(|w| w.count_ones() as usize)
+            .sum()
+    }
+}
+
+/// Sets bit = (pixel > t) for `above`, else bit = (pixel ≤ t).
+pub fn threshold(pixels: &[u8], width: usize, height: usize, t: u8, above: bool, out: &mut BitImage) {
+    out.reshape(width, height);
+    let wpr = out.words_per_row;
+    let m = out.last_word_mask();
+    for y in 0..height {
+        let row = &pixels[y * width..(y + 1) * width];
+        let dst = &mut out.bits[y * wpr..(y + 1) * wpr];
+        for (w, chunk) in row.chunks(64).enumerate() {
+            dst[w] = pack_above(chunk, t);
+        }
+        if !above {
+            for w in dst.iter_mut() {
+                *w = !*w;
+            }
+            dst[wpr - 1] &= m;
+        }
+    }
+}
+
+/// Bits of (p > t) for up to 64 pixels.
+#[inline]
+fn pack_above(chunk: &[u8], t: u8) -> u64 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if chunk.len() == 64 {
+            // SAFETY: SSE2 is part of the x86_64 baseline; the chunk has 64 bytes.
+            return unsafe { pack_above_sse2(chunk, t) };
+        }
+    }
+    let mut w = 0u64;
+    for (i, &p) in chunk.iter().enumerate() {
+        w |= ((p > t) as u64) << i;
+    }
+    w
+}
+
+#[cfg(target_arch = "x86_64")]
+#[inline]
+unsafe fn pack_above_sse2(chunk: &[u8], t: u8) -> u64 {
+    use std::arch::x86_64::*;
+    debug_assert_eq!(chunk.len(), 64);
+    // Unsigned p > t is signed (p ^ 0x80) > (t ^ 0x80).
+    // SAFETY: the caller guarantees 64 readable bytes; loads are unaligned.
+    unsafe {
+        let bias = _mm_set1_epi8(i8::MIN);
+        let tv = _mm_set1_epi8((t ^ 0x80) as i8);
+        let mut w = 0u64;
+        for k in 0..4 {
+            let v = _mm_loadu_si128(chunk.as_ptr().add(16 * k) as *const __m128i);
+            let gt = _mm_cmpgt_epi8(_mm_xor_si128(v, bias), tv);
+            w |= (_mm_movemask_epi8(gt) as u16 as u64) << (16 * k);
+        }
+        w
+    }
+}
+
+/// Horizontal 3-neighbourhood of a row of words: AND (erode) or OR (dilate) of the pixel
+/// and its left and right neighbours.
+#[inline]
+fn horizontal(row: &[u64], out: &mut [u64], erode: bool, last_mask: u64) {
+    let n = row.len();
+    for w in 0..n {
+        let cur = row[w];
+        let prev = if w > 0 { row[w - 1] } else { 0 };
+        let next = if w + 1 < n { row[w + 1] } else { 0 };
+        let left = (cur << 1) | (prev >> 63); // bit x holds pixel x−1
+        let right = (cur >> 1) | (next << 63); // bit x holds pixel x+1
+        out[w] = if erode { cur & left & right } else { cur | left | right };
+    }
+    if erode {
+        // The right neighbour of the last pixel lies outside the frame (background).
+        out[n - 1] &= last_mask >> 1;
+    } else {
+        out[n - 1] &= last_mask;
+    }
+}
+
+/// 3 × 3 erosion (`erode`) or dilation of `src` into `dst`, using `tmp` as scratch.
+pub fn morph3(src: &BitImage, dst: &mut BitImage, tmp: &mut BitImage, erode: bool) {
+    let (w, h, wpr) = (src.width, src.height, src.words_per_row);
+    dst.reshape(w, h);
+    tmp.reshape(w, h);
+    let mask = src.last_word_mask();
+    for y in 0..h {
+        horizontal(src.row(y), &mut tmp.bits[y * wpr..(y + 1) * wpr], erode, mask);
+    }
+    for y in 0..h {
+        for k in 0..wpr {
+            let c = tmp.bits[y * wpr + k];
+            let up = if y > 0 { tmp.bits[(y - 1) * wpr + k] } else { 0 };
+            let down = if y + 1 < h { tmp.bits[(y + 1) * wpr + k] } else { 0 };
+            dst.bits[y * wpr + k] = if erode { c & up & down } else { c | up | down };
+        }
+    }
+}
+
+/// Opening (erosion, then dilation) by the 3 × 3 square: removes specks and bridges up to
+/// two pixels wide, keeps larger shapes. The result is written back into `img`.
+pub fn open3(img: &mut BitImage, a: &mut BitImage, b: &mut BitImage) {
+    morph3(img, a, b, true);
+    morph3(a, img, b, false);
+}
+
+/// Closing (dilation, then erosion) by the 3 × 3 square: fills holes and notches up to two
+/// pixels wide. The result is written back into `img`.
+pub fn close3(img: &mut BitImage, a: &mut BitImage, b: &mut BitImage) {
+    morph3(img, a, b, false);
+    morph3(a, img, b, true);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn from_rows(rows: &[&str]) -> BitImage {
+        let (w, h) = (rows[0].len(), rows.len());
+        let px: Vec<u8> = rows
+            .iter()
+            .flat_map(|r| r.bytes().map(|b| if b == b'#' { 255 } else { 0 }))
+            .collect();
+        let mut img = BitImage::with_capacity(w, h);
+        threshold(&px, w, h, 127, true, &mut img);
+        img
+    }
+
+    fn to_rows(img: &BitImage) -> Vec<String> {
+        (0..img.height)
+            .map(|y| (0..img.width).map(|x| if img.get(x, y) { '#' } else { '.' }).collect())
+            .collect()
+    }
+
+    #[test]
+    fn threshold_packs_every_width() {
+        for w in [1usize, 5, 63, 64, 65, 127, 128, 132, 200] {
+            let px: Vec<u8> = (0..w * 3).map(|i| if i % 3 == 0 { 200 } else { 10 }).collect();
+            let mut img = BitImage::with_capacity(w, 3);
+            threshold(&px, w, 3, 100, true, &mut img);
+            for y in 0..3 {
+                for x in 0..w {
+                    assert_eq!(img.get(x, y), (y * w + x) % 3 == 0, "w {w} x {x} y {y}");
+                }
+            }
+            let mut inv = BitImage::with_capacity(w, 3);
+            threshold(&px, w, 3, 100, false, &mut inv);
+            assert_eq!(img.count_ones() + inv.count_ones(), w * 3);
+        }
+    }
+
+    #[test]
+    fn opening_removes_specks_and_keeps_blocks() {
+        let mut img = from_rows(&[
+            "..........",
+            ".####...#.",
+            ".####.....",
+            ".####..#..",
+            "......###.",
+            "#.........",
+        ]);
+        let (mut a, mut b) = (BitImage::with_capacity(1, 1), BitImage::with_capacity(1, 1));
+        open3(&mut img, &mut a, &mut b);
+        assert_eq!(
+            to_rows(&img),
+            vec![
+                "..........",
+                ".####.....",
+                ".####.....",
+                ".####.....",
+                "..........",
+                ".........."
+            ]
+        );
+    }
+
+    #[test]
+    fn erosion_treats_outside_as_background() {
+        let img = from_rows(&["####", "####", "####"]);
+        let (mut e, mut t) = (BitImage::with_capacity(1, 1), BitImage::with_capacity(1, 1));
+        morph3(&img, &mut e, &mut t, true);
+        assert_eq!(to_rows(&e), vec!["....", ".##.", "...."]);
+    }
+}
+
+/// Thresholds with a per-column threshold for each tile row: pixel (x, y) is foreground
+/// when `pixel > thr[row_tile[y]·width + x]` (`above`), else when it is ≤.
+pub fn threshold_by_column(
+    pixels: &[u8],
+    width: usize,
+    height: usize,
+    thr: &[u8],
+    row_tile: &[u8],
+    above: bool,
+    out: &mut BitImage,
+) {
+    out.reshape(width, height);
+    let wpr = out.words_per_row;
+    let mask = out.last_word_mask();
+    for y in 0..height {
+        let row = &pixels[y * width..(y + 1) * width];
+        let t = &thr[row_tile[y] as usize * width..(row_tile[y] as usize + 1) * width];
+        let dst = &mut out.bits[y * wpr..(y + 1) * wpr];
+        for (w, (chunk, tc)) in row.chunks(64).zip(t.chunks(64)).enumerate() {
+            dst[w] = pack_above_each(chunk, tc);
+        }
+        if !above {
+            for w in dst.iter_mut() {
+                *w = !*w;
+            }
+            dst[wpr - 1] &= mask;
+        }
+    }
+}
+
+/// Bits of (p[i] > t[i]) for up to 64 pixels.
+#[inline]
+fn pack_above_each(chunk: &[u8], t: &[u8]) -> u64 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if chunk.len() == 64 && t.len() == 64 {
+            // SAFETY: SSE2 is part of the x86_64 baseline; both slices have 64 bytes.
+            return unsafe { pack_above_each_sse2(chunk, t) };
+        }
+    }
+    let mut w = 0u64;
+    for (i, (&p, &q)) in chunk.iter().zip(t).enumerate() {
+        w |= ((p > q) as u64) << i;
+    }
+    w
+}
+
+#[cfg(target_arch = "x86_64")]
+#[inline]
+unsafe fn pack_above_each_sse2(chunk: &[u8], t: &[u8]) -> u64 {
+    use std::arch::x86_64::*;
+    // SAFETY: the caller guarantees 64 readable bytes in each slice; loads are unaligned.
+    unsafe {
+        let bias = _mm_set1_epi8(i8::MIN);
+        let mut w = 0u64;
+        for k in 0..4 {
+            let v = _mm_loadu_si128(chunk.as_ptr().add(16 * k) as *const __m128i);
+            let tv = _mm_loadu_si128(t.as_ptr().add(16 * k) as *const __m128i);
+            let gt = _mm_cmpgt_epi8(_mm_xor_si128(v, bias), _mm_xor_si128(tv, bias));
+            w |= (_mm_movemask_epi8(gt) as u16 as u64) << (16 * k);
+        }
+        w
+    }
+}

@@ -1,0 +1,336 @@
+//! Connected components of a binary image, and boundary following.
+//!
+//! Components are found on runs (maximal horizontal stretches of foreground): each run is
+//! joined to the 8-connected runs of the row above with union–find, and per-component
+//! statistics (bounding box, area, first moments) are accumulated in the same pass. This
+//! is the run-based labelling of Rosenfeld and Pfaltz (1966) in the form of He, Chao and
+//! Suzuki, "A run-based two-scan labeling algorithm" (IEEE TIP 17, 2008). Work is bounded
+//! by `max_runs`: a frame with more runs (noise, a checkerboard) is reported as
+//! overflowing instead of being labelled slowly.
+
+use crate::binary::BitImage;
+
+#[derive(Debug, Clone, Copy, Default)]
+struct Run {
+    y: u16,
+    x0: u16,
+    /// One past the last pixel.
+    x1: u16,
+    label: u32,
+}
+
+/// A connected component's statistics.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Blob {
+    /// Bounding box, inclusive pixel indices.
+    pub x0: u16,
+    pub y0: u16,
+    pub x1: u16,
+    pub y1: u16,
+    pub area: u32,
+    pub sum_x: u64,
+    pub sum_y: u64,
+    /// Index into the run list of the component's first (top-left) run.
+    pub first_run: u32,
+}
+
+impl Blob {
+    pub fn width(&self) -> u32 {
+        (self.x1 - self.x0) as u32 + 1
+    }
+    pub fn height(&self) -> u32 {
+        (self.y1 - self.y0) as u32 + 1
+    }
+    pub fn touches_border(&self, width: usize, height: usize) -> bool {
+        self.x0 == 0 || self.y0 == 0 || self.x1 as usize + 1 >= width || self.y1 as usize + 1 >= height
+    }
+    /// The centre of the bounding box in image coordinates (origin at a pixel's centre).
+    pub fn box_centre(&self) -> [f64; 2] {
+        [
+            (self.x0 as f64 + self.x1 as f64) / 2.0,
+            (self.y0 as f64 + self.y1 as f64) / 2.0,
+        ]
+    }
+}
+
+/// Labels components; owns its scratch buffers.
+#[derive(Debug, Clone)]
+pub struct Labeler {
+    runs: Vec<Run>,
+    parent: Vec<u32>,
+    root_blob: Vec<u32>,
+    pub blobs: Vec<Blob>,
+    pub max_runs: usize,
+    pub max_blobs: usize,
+    /// Set when the frame had more runs or components than the caps.
+    pub overflow: bool,
+}
+
+impl Labeler {
+    pub fn new(max_runs: usize, max_blobs: usize) -> Self {
+        Self {
+            runs: Vec::with_capacity(max_runs),
+            parent: Vec::with_capacity(max_runs),
+            root_blob: Vec::with_capacity(max_runs),
+            blobs: Vec::with_capacity(max_blobs),
+            max_runs,
+            max_blobs,
+            overflow: false,
+        }
+    }
+
+    fn find(&mut self, mut a: u32) -> u32 {
+        while self.parent[a as usize] != a {
+            let p = self.parent[a as usize];
+            self.parent[a as usize] = self.parent[p as usize];
+            a = p;
+        }
+        a
+    }
+
+    fn union(&mut self, a: u32, b: u32) {
+        let (ra, rb) = (self.find(a), self.find(b));
+        if ra != rb {
+            // Keep the smaller label (the earlier, upper-left run) as root.
+            let (lo, hi) = if ra < rb { (ra, rb) } else { (rb, ra) };
+            self.parent[hi as usize] = lo;
+        }
+    }
+
+    /// Labels the 8-connected components of `img`. Results are in `self.blobs`, in order of
+    /// their first run (top to bottom, left to right).
+    pub fn label(&mut self, img: &BitImage) {
+        self.runs.clear();
+        self.parent.clear();
+        self.blobs.clear();
+        self.overflow = false;
+        let mut prev = 0..0usize;
+        'rows: for y in 0..img.height {
+            let start = self.runs.len();
+            let row = img.row(y);
+            let mut x = 0usize;
+            while x < img.width {
+                // Next set bit at or after x.
+                let Some(s) = next_bit(row, x, true, img.width) else {
+                    break;
+                };
+                let e = next_bit(row, s, false, img.width).unwrap_or(img.width);
+                if self.runs.len() >= self.max_runs {
+                    self.overflow = true;
+                    break 'rows;
+                }
+                let id = self.runs.len() as u32;
+                self.runs.push(Run {
+                    y: y as u16,
+                    x0: s as u16,
+                    x1: e as u16,
+                    label: id,
+                });
+                self.parent.push(id);
+                x = e;
+            }
+            // Join with 8-connected runs of the row above (two-pointer sweep).
+            let cur = start..self.runs.len();
+            let (mut i, mut j) = (prev.start, cur.start);
+            while i < prev.end && j < cur.end {
+                let (p, c) = (self.runs[i], self.runs[j]);
+                if (p.x0 as usize) <= c.x1 as usize && (c.x0 as usize) <= p.x1 as usize {
+                    self.union(p.label, c.label);
+                }
+                if p.x1 < c.x1 {
+                    i += 1;
+                } else {
+                    j += 1;
+                }
+            }
+            prev = cur;
+        }
+        // Second pass: statistics per root.
+        self.root_blob.clear();
+        self.root_blob.resize(self.runs.len(), u32::MAX);
+        for k in 0..self.runs.len() {
+            let root = self.find(k as u32);
+            let r = self.runs[k];
+            self.runs[k].label = root;
+            let slot = self.root_blob[root as usize];
+            let bi = if slot == u32::MAX {
+                if self.blobs.len() >= self.max_blobs {
+                    self.overflow = true;
+                    continue;
+                }
+                self.root_blob[root as usize] = self.blobs.len() as u32;
+                self.blobs.push(Blob {
+                    x0: r.x0,
+                    y0: r.y,
+                    x1: r.x1 - 1,
+                    y1: r.y,
+                    first_run: k as u32,
+                    ..Default::default()
+                });
+                self.blobs.len() - 1
+            } else {
+                slot as usize
+            };
+            let b = &mut self.blobs[bi];
+            let n = (r.x1 - r.x0) as u64;
+            b.x0 = b.x0.min(r.x0);
+            b.x1 = b.x1.max(r.x1 - 1);
+            b.y1 = r.y;
+            b.area += n as u32;
+            // Σx over the run x0..x1−1.
+            b.sum_x += n * (r.x0 as u64 + r.x1 as u64 - 1) / 2;
+            b.sum_y += n * r.y as u64;
+        }
+    }
+}
+
+/// Index of the next pixel at or after `from` whose bit equals `set`.
+#[inline]
+fn next_bit(row: &[u64], from: usize, set: bool, width: usize) -> Option<usize> {
+    let mut w = from / 64;
+    if w >= row.len() {
+        return None;
+    }
+    let mut word = if set { row[w] } else { !row[w] };
+    word &= u64::MAX << (from % 64);
+    loop {
+        if word != 0 {
+            let x = w * 64 + word.trailing_zeros() as usize;
+            return (x < width).then_some(x);
+        }
+        w += 1;
+        if w >= row.len() {
+            return None;
+        }
+        word = if set { row[w] } else { !row[w] };
+    }
+}
+
+/// Moore-neighbour tracing of the outer boundary of the component containing the
+/// foreground pixel `start`, which must be its top-most, left-most pixel (as a component's
+/// first run gives). Boundary pixels are appended to `out` in clockwise order, at most
+/// `max_len` of them; returns false when the cap was hit. Jacob's stopping criterion
+/// (re-entering the start pixel from the first direction) makes it terminate on any shape.
+pub fn trace_boundary(img: &BitImage, start: (usize, usize), out: &mut Vec<(u16, u16)>, max_len: usize) -> bool {
+    // Neighbours clockwise starting west: W, NW, N, NE, E, SE, S, SW.
+    const DX: [i32; 8] = [-1, -1, 0, 1, 1, 1, 0, -1];
+    const DY: [i32; 8] = [0, -1, -1, -1, 0, 1, 1, 1];
+    let fg = |x: i32, y: i32| x >= 0 && y >= 0 && img.get(x as usize, y as usize);
+    let (sx, sy) = (start.0 as i32, start.1 as i32);
+    out.push((start.0 as u16, start.1 as u16));
+    // Coming into the start pixel from the west (its west neighbour is background).
+    let (mut x, mut y) = (sx, sy);
+    let mut dir = 0usize; // direction we look first: from the backtrack position
+    let mut first_move: Option<usize> = None;
+    loop {
+        let mut found = None;
+        for k in 0..8 {
+            let d = (dir + k) % 8;
+            if fg(x + DX[d], y + DY[d]) {
+                found = Some(d);
+                break;
+            }
+        }
+        let Some(d) = found else {
+            return true; // a single isolated pixel
+        };
+        if x == sx && y == sy {
+            match first_move {
+                None => first_move = Some(d),
+                Some(f) if f == d => return true,
+                _ => {}
+            }
+        }
+        x += DX[d];
+        y += DY[d];
+        if x == sx && y == sy {
+            // Continue: the stop test is made when leaving the start pixel.
+        } else {
+            if out.len() >= max_len {
+                return false;
+            }
+            out.push((x as u16, y as u16));
+        }
+        // Backtrack: start the next search from the neighbour after the one we came from.
+        dir = (d + 6) % 8;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::binary::threshold;
+
+    fn image(rows: &[&str]) -> BitImage {
+        let (w, h) = (rows[0].len(), rows.len());
+        let px: Vec<u8> = rows
+            .iter()
+            .flat_map(|r| r.bytes().map(|b| if b == b'#' { 255 } else { 0 }))
+            .collect();
+        let mut img = BitImage::with_capacity(w, h);
+        threshold(&px, w, h, 127, true, &mut img);
+        img
+    }
+
+    #[test]
+    fn labels_components_with_statistics() {
+        let img = image(&["##....#.", "##...##.", "....#...", "........", ".###...#"]);
+        let mut l = Labeler::new(64, 16);
+        l.label(&img);
+        assert!(!l.overflow);
+        assert_eq!(l.blobs.len(), 3);
+        let a = l.blobs[0];
+        assert_eq!((a.x0, a.y0, a.x1, a.y1, a.area), (0, 0, 1, 1, 4));
+        assert_eq!(a.box_centre(), [0.5, 0.5]);
+        let b = l.blobs[1]; // 8-connected diagonal chain
+        assert_eq!((b.x0, b.y0, b.x1, b.y1, b.area), (4, 0, 6, 2, 4));
+        assert_eq!((b.sum_x, b.sum_y), (6 + 5 + 6 + 4, 0 + 1 + 1 + 2));
+        let c = l.blobs[2];
+        assert_eq!((c.x0, c.y0, c.x1, c.y1, c.area), (1, 4, 3, 4, 3));
+        assert_eq!(c.sum_x, 1 + 2 + 3);
+        assert_eq!(c.first_run, l.runs.iter().position(|r| r.y == 4).expect("run") as u32);
+    }
+
+    #[test]
+    fn u_shape_merges_late() {
+        let img = image(&["#...#", "#...#", "#####"]);
+        let mut l = Labeler::new(64, 16);
+        l.label(&img);
+        assert_eq!(l.blobs.len(), 1);
+        assert_eq!(l.blobs[0].area, 9);
+    }
+
+    #[test]
+    fn caps_bound_the_work() {
+        let rows: Vec<String> = (0..8)
+            .map(|y| (0..16).map(|x| if (x + y) % 2 == 0 { '#' } else { '.' }).collect())
+            .collect();
+        let refs: Vec<&str> = rows.iter().map(String::as_str).collect();
+        let img = image(&refs);
+        let mut l = Labeler::new(10, 4);
+        l.label(&img);
+        assert!(l.overflow);
+        assert!(l.blobs.len() <= 4);
+    }
+
+    #[test]
+    fn traces_a_rectangle_boundary() {
+        let img = image(&["......", ".####.", ".####.", ".####.", "......"]);
+        let mut out = Vec::new();
+        assert!(trace_boundary(&img, (1, 1), &mut out, 100));
+        assert_eq!(out.len(), 10); // perimeter pixels of a 4 × 3 block
+        assert!(out.contains(&(4, 3)) && out.contains(&(1, 3)) && !out.contains(&(2, 2)));
+    }
+
+    #[test]
+    fn traces_single_pixel_and_caps() {
+        let img = image(&["...", ".#.", "..."]);
+        let mut out = Vec::new();
+        assert!(trace_boundary(&img, (1, 1), &mut out, 100));
+        assert_eq!(out, vec![(1, 1)]);
+        let big = image(&["########", "########", "########"]);
+        let mut out = Vec::new();
+        assert!(!trace_boundary(&big, (0, 0), &mut out, 5));
+        assert_eq!(out.len(), 5);
+    }
+}

@@ -1,0 +1,1130 @@
+//! The per-frame detector: threshold, morphology, components, a centre method per cup,
+//! defect rejection and grid completion. It owns every buffer it uses, so `detect` does not
+//! allocate once the detector has seen a frame of the largest size.
+
+use crate::binary::{close3, open3, BitImage};
+use crate::components::{trace_boundary, Blob, Labeler};
+use crate::edges::{fit_rect, FitScratch, LnTable, PeakSample, Profile, RectFit, SidePoints, BOTTOM, LEFT, RIGHT, TOP};
+use crate::grid::{complete, GridInput, GridLayout, GridSpec};
+use crate::otsu::{otsu, OtsuSplit};
+
+/// A centre method.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Algorithm {
+    /// Centre of the bounding box (paper, table II).
+    BBox,
+    /// The paper's ruler method, eq. (3)–(7).
+    Ruler,
+    /// Boundary following and grey-value centre of gravity (the paper's reference [14]).
+    Cog,
+    /// Ours: sub-pixel edge points along all four sides, a robust rectangle fit.
+    EdgeFit,
+}
+
+impl Algorithm {
+    pub const ALL: [Algorithm; 4] = [Algorithm::BBox, Algorithm::Ruler, Algorithm::Cog, Algorithm::EdgeFit];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Algorithm::BBox => "bbox",
+            Algorithm::Ruler => "ruler",
+            Algorithm::Cog => "cog",
+            Algorithm::EdgeFit => "edgefit",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|a| a.name() == s)
+    }
+}
+
+/// Which grey levels are cups.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Polarity {
+    /// Decide per frame: the polarity under which cup-shaped blobs appear.
+    Auto,
+    /// Cups brighter than the bank.
+    Bright,
+    /// Cups darker than the bank.
+    Dark,
+}
+
+impl Polarity {
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "auto" => Some(Polarity::Auto),
+            "bright" => Some(Polarity::Bright),
+            "dark" => Some(Polarity::Dark),
+            _ => None,
+        }
+    }
+}
+
+/// Detector settings; sizes in pixels.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DetectorConfig {
+    pub algorithm: Algorithm,
+    pub polarity: Polarity,
+    /// Nominal cup size and pitch, px (DESIGN.md §3 at 6 µm/px: 36 × 11 on 44 × 15).
+    pub cup_w_px: f64,
+    pub cup_h_px: f64,
+    pub pitch_x_px: f64,
+    pub pitch_y_px: f64,
+    /// Grid window reported per frame (the ROI's 3 × 3).
+    pub grid_cols: usize,
+    pub grid_rows: usize,
+    /// Largest frame accepted; larger frames are refused, which bounds the work.
+    pub max_width: usize,
+    pub max_height: usize,
+    /// Width of the gradient peak for `edgefit`: one per frame and direction (default), or
+    /// fitted per profile.
+    pub peak_width: PeakWidth,
+}
+
+impl Default for DetectorConfig {
+    fn default() -> Self {
+        Self {
+            algorithm: Algorithm::EdgeFit,
+            polarity: Polarity::Auto,
+            cup_w_px: 36.0,
+            cup_h_px: 11.0,
+            pitch_x_px: 44.0,
+            pitch_y_px: 15.0,
+            grid_cols: 3,
+            grid_rows: 3,
+            max_width: 1024,
+            max_height: 1024,
+            peak_width: PeakWidth::PerFrame,
+        }
+    }
+}
+
+/// How `edgefit` knows the width of a gradient peak.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PeakWidth {
+    /// The median over all edges of the frame, separately for vertical and horizontal
+    /// profiles (motion blur widens one of them): the least noisy.
+    PerFrame,
+    /// Each profile's own three-point log-parabola.
+    PerProfile,
+}
+
+/// What a cup position in a frame is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CupStatus {
+    /// Measured by the centre method.
+    Measured,
+    /// Not measured: the position is completed from the grid. No drop may be fired here.
+    Filled,
+    /// Seen but refused; see the reason. Its cell, if in the grid window, is also filled.
+    Rejected,
+}
+
+/// Why a blob was not measured.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Rejection {
+    /// Cut by the frame's edge.
+    TouchesBorder,
+    /// Bounding box or fitted rectangle too far from the nominal cup size.
+    Size,
+    /// Not a filled rectangle (a bite, a hole, merged with something).
+    Shape,
+    /// The edges were not found where the blob says they are.
+    EdgeFit,
+    /// A side seen along less than three quarters of its length.
+    FewEdgePoints,
+    /// A side with edge points off its line (a bite, dust or a scratch on the edge).
+    EdgeOutliers,
+    /// Edge points scattered about the fitted sides more than a cup's edges are.
+    EdgeResidual,
+    /// Dark or bright spots inside the cup (dust, scratch).
+    Intensity,
+    /// One side's edge much fainter than the opposite one (a scratch or dust along it).
+    EdgeContrast,
+    /// A cup's fitted size differs from the frame's other cups beyond measurement noise.
+    SizeAnomaly,
+    /// A second blob in a grid cell that already has a better one.
+    Duplicate,
+}
+
+impl Rejection {
+    pub fn name(self) -> &'static str {
+        match self {
+            Rejection::TouchesBorder => "touches-border",
+            Rejection::Size => "size",
+            Rejection::Shape => "shape",
+            Rejection::EdgeFit => "edge-fit",
+            Rejection::FewEdgePoints => "few-edge-points",
+            Rejection::EdgeOutliers => "edge-outliers",
+            Rejection::EdgeResidual => "edge-residual",
+            Rejection::EdgeContrast => "edge-contrast",
+            Rejection::SizeAnomaly => "size-anomaly",
+            Rejection::Intensity => "intensity",
+            Rejection::Duplicate => "duplicate",
+        }
+    }
+}
+
+/// One cup position of a frame, image pixels (origin at the centre of the top-left pixel).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CupResult {
+    pub x: f64,
+    pub y: f64,
+    pub status: CupStatus,
+    pub rejection: Option<Rejection>,
+    /// RMS residual of the edge fit, px (edgefit only; 0 otherwise).
+    pub residual_px: f32,
+    /// Cell (col, row) in the grid window, if inside it.
+    pub cell: Option<(u8, u8)>,
+    /// Bounding box of the blob, inclusive (x0, y0, x1, y1); zero for filled positions.
+    pub bbox: [u16; 4],
+    /// Foreground pixels of the blob; zero for filled positions.
+    pub area_px: u32,
+    /// Fitted width and height (edgefit), px; zero otherwise.
+    pub size_px: [f32; 2],
+    /// Their standard error from the edge points' scatter, px.
+    pub size_sigma_px: [f32; 2],
+}
+
+/// The detector's answer for one frame.
+#[derive(Debug, Clone, Default)]
+pub struct Detection {
+    pub cups: Vec<CupResult>,
+    /// Grid angle: the grid's x axis is (cos a, sin a) in image coordinates.
+    pub angle_rad: f64,
+    /// Whether `angle_rad` was measured (else 0).
+    pub angle_measured: bool,
+    /// The polarity used, `Bright` or `Dark`; `Auto` when no cups were found.
+    pub polarity: Option<Polarity>,
+    /// Mean grey-level difference between the cup and bank classes.
+    pub contrast: f64,
+    /// The frame had more structure than the work caps allow (noise, a checkerboard).
+    pub overflow: bool,
+}
+
+impl Detection {
+    pub fn measured(&self) -> impl Iterator<Item = &CupResult> {
+        self.cups.iter().filter(|c| c.status == CupStatus::Measured)
+    }
+    pub fn filled(&self) -> impl Iterator<Item = &CupResult> {
+        self.cups.iter().filter(|c| c.status == CupStatus::Filled)
+    }
+    pub fn rejected(&self) -> impl Iterator<Item = &CupResult> {
+        self.cups.iter().filter(|c| c.status == CupStatus::Rejected)
+    }
+}
+
+/// A frame that cannot be processed at all.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum DetectError {
+    #[error("frame of {width} × {height} px needs {expected} bytes, got {got}")]
+    FrameSize {
+        width: usize,
+        height: usize,
+        expected: usize,
+        got: usize,
+    },
+    #[error("empty frame ({width} × {height} px)")]
+    Empty { width: usize, height: usize },
+    #[error("frame of {width} × {height} px exceeds the detector's {max_width} × {max_height}")]
+    TooLarge {
+        width: usize,
+        height: usize,
+        max_width: usize,
+        max_height: usize,
+    },
+}
+
+/// Largest |ln| ratio of the mean gradient steps of opposite sides of a cup (±35 %).
+const MAX_SIDE_STEP_LN: f32 = 0.3;
+
+/// Caps that bound the work on any input.
+const MAX_RUNS: usize = 8192;
+const MAX_BLOBS: usize = 256;
+const MAX_CUPS: usize = 64;
+const MAX_TRACE: usize = 1024;
+/// Largest number of threshold tiles across and down.
+const MAX_TILES: usize = 32;
+
+/// A detector for frames up to `config.max_width × config.max_height`.
+#[derive(Debug, Clone)]
+pub struct Detector {
+    pub config: DetectorConfig,
+    bits: BitImage,
+    tmp_a: BitImage,
+    tmp_b: BitImage,
+    labeler: Labeler,
+    points: SidePoints,
+    fit_scratch: FitScratch,
+    trace: Vec<(u16, u16)>,
+    hist: Vec<[u32; 256]>,
+    col_threshold: Vec<u8>,
+    row_tile: Vec<u8>,
+    tile_split: Vec<Option<OtsuSplit>>,
+    grid_in: Vec<GridInput>,
+    grid_out: GridLayout,
+    candidates: Vec<CupResult>,
+    candidate_blob: Vec<usize>,
+    edge_obs: Vec<EdgeObs>,
+    obs_range: Vec<(usize, usize)>,
+    /// Log-gradient curvatures of vertical (top, bottom) and horizontal (left, right) profiles.
+    kappa: [Vec<f32>; 2],
+    ln: LnTable,
+    blob_scratch: Vec<Blob>,
+    noise_scratch: Vec<u16>,
+    last_polarity: Polarity,
+    detection: Detection,
+}
+
+/// The class levels of a frame. Thresholds come from Otsu per tile of about one cup pitch
+/// (each tile holds cup and bank), so that shading across the frame does not move the
+/// threshold off the cups' edges.
+struct Levels {
+    low: f64,
+    high: f64,
+    separability: f64,
+}
+
+impl Detector {
+    pub fn new(config: DetectorConfig) -> Self {
+        let (w, h) = (config.max_width.max(1), config.max_height.max(1));
+        let side = (config.cup_w_px.max(config.cup_h_px) * 1.5) as usize + 8;
+        Self {
+            config,
+            bits: BitImage::with_capacity(w, h),
+            tmp_a: BitImage::with_capacity(w, h),
+            tmp_b: BitImage::with_capacity(w, h),
+            labeler: Labeler::new(MAX_RUNS, MAX_BLOBS),
+            points: SidePoints::with_capacity(side),
+            fit_scratch: FitScratch::default(),
+            trace: Vec::with_capacity(MAX_TRACE),
+            hist: vec![[0; 256]; MAX_TILES * MAX_TILES],
+            col_threshold: vec![0; w * MAX_TILES],
+            row_tile: vec![0; h],
+            tile_split: vec![None; MAX_TILES * MAX_TILES],
+            grid_in: Vec::with_capacity(MAX_CUPS),
+            grid_out: GridLayout {
+                cell_of: Vec::with_capacity(MAX_CUPS),
+                filled: Vec::with_capacity(MAX_CUPS),
+                ..Default::default()
+            },
+            candidates: Vec::with_capacity(MAX_CUPS),
+            candidate_blob: Vec::with_capacity(MAX_CUPS),
+            edge_obs: Vec::with_capacity(MAX_CUPS * 4 * side),
+            obs_range: Vec::with_capacity(MAX_CUPS),
+            kappa: [
+                Vec::with_capacity(MAX_CUPS * 2 * side),
+                Vec::with_capacity(MAX_CUPS * 2 * side),
+            ],
+            ln: LnTable::default(),
+            blob_scratch: Vec::with_capacity(MAX_CUPS),
+            noise_scratch: Vec::with_capacity(4096),
+            last_polarity: Polarity::Bright,
+            detection: Detection {
+                cups: Vec::with_capacity(MAX_CUPS * 2),
+                ..Default::default()
+            },
+        }
+    }
+
+    pub fn set_algorithm(&mut self, algorithm: Algorithm) {
+        self.config.algorithm = algorithm;
+    }
+
+    /// Detects the cups of one 8-bit frame, row-major with stride = width.
+    pub fn detect(&mut self, pixels: &[u8], width: usize, height: usize) -> Result<&Detection, DetectError> {
+        if width == 0 || height == 0 {
+            return Err(DetectError::Empty { width, height });
+        }
+        if width > self.config.max_width || height > self.config.max_height {
+            return Err(DetectError::TooLarge {
+                width,
+                height,
+                max_width: self.config.max_width,
+                max_height: self.config.max_height,
+            });
+        }
+        let expected = width * height;
+        if pixels.len() != expected {
+            return Err(DetectError::FrameSize {
+                width,
+                height,
+                expected,
+                got: pixels.len(),
+            });
+        }
+        let det = &mut self.detection;
+        det.cups.clear();
+        det.angle_rad = 0.0;
+        det.angle_measured = false;
+        det.polarity = None;
+        det.contrast = 0.0;
+        det.overflow = false;
+        let Some(levels) = self.tile_thresholds(pixels, width, height) else {
+            return Ok(&self.detection);
+        };
+        if levels.separability < 0.3 {
+            return Ok(&self.detection);
+        }
+        let first = match self.config.polarity {
+            Polarity::Auto => self.last_polarity,
+            p => p,
+        };
+        let contrast = levels.high - levels.low;
+        let n_first = self.run_polarity(pixels, width, height, first, contrast);
+        if self.config.polarity == Polarity::Auto {
+            let want = (self.config.grid_cols * self.config.grid_rows).div_ceil(2).min(3);
+            if n_first < want {
+                let other = if first == Polarity::Bright {
+                    Polarity::Dark
+                } else {
+                    Polarity::Bright
+                };
+                let kept = std::mem::take(&mut self.detection.cups);
+                let kept_meta = (
+                    self.detection.angle_rad,
+                    self.detection.angle_measured,
+                    self.detection.overflow,
+                );
+                let n_other = self.run_polarity(pixels, width, height, other, contrast);
+                if n_other > n_first {
+                    self.last_polarity = other;
+                    // Reuse the first attempt's buffer next time.
+                    let mut spare = kept;
+                    spare.clear();
+                    let _ = spare;
+                } else {
+                    self.detection.cups = kept;
+                    (
+                        self.detection.angle_rad,
+                        self.detection.angle_measured,
+                        self.detection.overflow,
+                    ) = kept_meta;
+                    self.detection.polarity = Some(first);
+                }
+            }
+        }
+        self.detection.contrast = contrast;
+        Ok(&self.detection)
+    }
+
+    /// Otsu per tile; fills `col_threshold` (per tile row, per column) and `row_tile`.
+    fn tile_thresholds(&mut self, pixels: &[u8], width: usize, height: usize) -> Option<Levels> {
+        let ntx = ((width as f64 / self.config.pitch_x_px).round() as usize).clamp(1, MAX_TILES);
+        let nty = ((height as f64 / self.config.pitch_y_px).round() as usize).clamp(1, MAX_TILES);
+        let tiles = ntx * nty;
+        for h in &mut self.hist[..tiles] {
+            *h = [0; 256];
+        }
+        let tile_x = |i: usize| -> usize { (i * ntx / width).min(ntx - 1) };
+        let col_bounds: [usize; MAX_TILES + 1] = std::array::from_fn(|t| (t * width).div_ceil(ntx).min(width));
+        for y in 0..height {
+            let ty = (y * nty / height).min(nty - 1);
+            self.row_tile[y] = ty as u8;
+            let row = &pixels[y * width..(y + 1) * width];
+            for tx in 0..ntx {
+                let seg = &row[col_bounds[tx]..col_bounds[tx + 1]];
+                let hist = &mut self.hist[ty * ntx + tx];
+                for &p in seg {
+                    hist[p as usize] += 1;
+                }
+            }
+        }
+        let _ = tile_x;
+        let mut global = [0u32; 256];
+        for h in &self.hist[..tiles] {
+            for (g, &c) in global.iter_mut().zip(h.iter()) {
+                *g += c;
+            }
+        }
+        let g = otsu(&global)?;
+        for t in 0..tiles {
+            let s = otsu(&self.hist[t]);
+            // A tile without two populations (all bank, all cup) takes the global split.
+            self.tile_split[t] = match s {
+                Some(s) if s.separability > 0.5 && s.mean_high - s.mean_low > 0.4 * (g.mean_high - g.mean_low) => {
+                    Some(s)
+                }
+                _ => None,
+            };
+        }
+        for ty in 0..nty {
+            for tx in 0..ntx {
+                let t = self.tile_split[ty * ntx + tx].map_or(g.threshold, |s| s.threshold);
+                for x in col_bounds[tx]..col_bounds[tx + 1] {
+                    self.col_threshold[ty * width + x] = t;
+                }
+            }
+        }
+        let (mut low, mut high, mut n) = (0.0, 0.0, 0.0);
+        for s in self.tile_split[..tiles].iter().flatten() {
+            low += s.mean_low;
+            high += s.mean_high;
+            n += 1.0;
+        }
+        let (low, high) = if n > 0.0 {
+            (low / n, high / n)
+        } else {
+            (g.mean_low, g.mean_high)
+        };
+        Some(Levels {
+            low,
+            high,
+            separability: g.separability,
+        })
+    }
+
+    /// One attempt with a fixed polarity; returns the number of measured cups.
+    fn run_polarity(&mut self, pixels: &[u8], width: usize, height: usize, polarity: Polarity, contrast: f64) -> usize {
+        let bright = polarity != Polarity::Dark;
+        crate::binary::threshold_by_column(
+            pixels,
+            width,
+            height,
+            &self.col_threshold,
+            &self.row_tile,
+            bright,
+            &mut self.bits,
+        );
+        open3(&mut self.bits, &mut self.tmp_a, &mut self.tmp_b);
+        close3(&mut self.bits, &mut self.tmp_a, &mut self.tmp_b);
+        self.labeler.label(&self.bits);
+        self.detection.cups.clear();
+        self.detection.overflow = self.labeler.overflow;
+        self.detection.polarity = Some(polarity);
+        if self.labeler.overflow {
+            return 0;
+        }
+        let cfg = self.config;
+        let frame = FrameRef {
+            px: pixels,
+            width,
+            height,
+        };
+        let sign = if bright { 1i32 } else { -1 };
+        // Pass 1: blobs that could be cups; for edgefit, the gradient peaks along their sides.
+        self.candidates.clear();
+        self.edge_obs.clear();
+        self.obs_range.clear();
+        self.kappa[0].clear();
+        self.kappa[1].clear();
+        let nominal_area = cfg.cup_w_px * cfg.cup_h_px;
+        for bi in 0..self.labeler.blobs.len() {
+            let blob = self.labeler.blobs[bi];
+            if (blob.area as f64) < 0.3 * nominal_area {
+                continue; // specks: noise, dust on the bank
+            }
+            if self.candidates.len() >= MAX_CUPS {
+                self.detection.overflow = true;
+                break;
+            }
+            let (bw, bh) = (blob.width() as f64, blob.height() as f64);
+            let size_ok = (bw - cfg.cup_w_px).abs() <= (0.12 * cfg.cup_w_px).max(3.0)
+                && (bh - cfg.cup_h_px).abs() <= (0.2 * cfg.cup_h_px).max(2.0);
+            let border = blob.touches_border(width, height);
+            let fill = blob.area as f64 / (bw * bh);
+            let rejection = if border && (cfg.algorithm != Algorithm::EdgeFit || !size_ok) {
+                Some(Rejection::TouchesBorder)
+            } else if !size_ok {
+                Some(Rejection::Size)
+            } else if fill < if cfg.algorithm == Algorithm::EdgeFit { 0.6 } else { 0.85 } {
+                // The edge fit judges the outline itself; the fill of a noisy
+                // binarisation only screens out what is plainly not a cup.
+                Some(Rejection::Shape)
+            } else {
+                None
+            };
+            let start = self.edge_obs.len();
+            if rejection.is_none() && cfg.algorithm == Algorithm::EdgeFit {
+                collect_edges(
+                    &frame,
+                    &blob,
+                    sign,
+                    contrast,
+                    &cfg,
+                    &self.ln,
+                    &mut self.edge_obs,
+                    &mut self.kappa,
+                );
+            }
+            self.obs_range.push((start, self.edge_obs.len()));
+            let c = blob.box_centre();
+            self.candidates.push(CupResult {
+                x: c[0],
+                y: c[1],
+                status: CupStatus::Rejected,
+                rejection,
+                residual_px: 0.0,
+                cell: None,
+                bbox: [blob.x0, blob.y0, blob.x1, blob.y1],
+                area_px: blob.area,
+                size_px: [0.0; 2],
+                size_sigma_px: [0.0; 2],
+            });
+            self.candidate_blob.push(bi);
+        }
+        let kappa = [median_or(&mut self.kappa[0], -1.0), median_or(&mut self.kappa[1], -1.0)];
+        self.blob_scratch.clear();
+        self.blob_scratch.extend(
+            self.candidates
+                .iter()
+                .zip(&self.candidate_blob)
+                .filter(|(c, _)| c.rejection.is_none())
+                .map(|(_, &bi)| self.labeler.blobs[bi]),
+        );
+        let noise = noise_scale(&frame, &self.blob_scratch, &mut self.noise_scratch);
+        // Pass 2: a centre per candidate.
+        let mut slope_sum = 0.0;
+        let mut slope_weight = 0.0;
+        for ci in 0..self.candidates.len() {
+            if self.candidates[ci].rejection.is_some() {
+                continue;
+            }
+            let blob = self.labeler.blobs[self.candidate_blob[ci]];
+            let measured = match cfg.algorithm {
+                Algorithm::BBox => Ok((blob.box_centre(), 0.0)),
+                Algorithm::Ruler => ruler_centre(&frame, &blob).ok_or(Rejection::EdgeFit),
+                Algorithm::Cog => cog_centre(&frame, &self.bits, &blob, sign as f32, contrast, &cfg, &mut self.trace),
+                Algorithm::EdgeFit => {
+                    let (a, b) = self.obs_range[ci];
+                    edgefit_centre(
+                        &blob,
+                        &self.edge_obs[a..b],
+                        kappa,
+                        cfg.peak_width,
+                        noise,
+                        &cfg,
+                        &mut self.points,
+                        &mut self.fit_scratch,
+                    )
+                    .map(|(c, fit)| {
+                        let w = (fit.inliers[TOP] + fit.inliers[BOTTOM]) as f64;
+                        slope_sum += fit.slope.atan() * w;
+                        slope_weight += w;
+                        let size = fit.size();
+                        let n = fit.inliers.map(|k| k.max(1) as f64);
+                        let cand = &mut self.candidates[ci];
+                        cand.size_px = [size[0] as f32, size[1] as f32];
+                        cand.size_sigma_px = [
+                            (fit.rms * (1.0 / n[LEFT] + 1.0 / n[RIGHT]).sqrt()) as f32,
+                            (fit.rms * (1.0 / n[TOP] + 1.0 / n[BOTTOM]).sqrt()) as f32,
+                        ];
+                        (c, fit.rms)
+                    })
+                }
+            };
+            let cand = &mut self.candidates[ci];
+            match measured {
+                Ok((c, rms)) => {
+                    cand.x = c[0];
+                    cand.y = c[1];
+                    cand.residual_px = rms as f32;
+                    cand.status = CupStatus::Measured;
+                    if cfg.algorithm != Algorithm::BBox && interior_anomaly(&frame, &blob, sign as f32, contrast, noise)
+                    {
+                        cand.status = CupStatus::Rejected;
+                        cand.rejection = Some(Rejection::Intensity);
+                    }
+                }
+                Err(r) => cand.rejection = Some(r),
+            }
+        }
+        self.candidate_blob.clear();
+        if cfg.algorithm == Algorithm::EdgeFit {
+            // Edge points scattered far more than those of the frame's other cups.
+            self.kappa[0].clear();
+            self.kappa[0].extend(
+                self.candidates
+                    .iter()
+                    .filter(|c| c.status == CupStatus::Measured)
+                    .map(|c| c.residual_px),
+            );
+            let typical = median_or(&mut self.kappa[0], 0.0);
+            let limit = (2.5 * typical).max(0.25);
+            for c in self.candidates.iter_mut().filter(|c| c.status == CupStatus::Measured) {
+                if c.residual_px > limit {
+                    c.status = CupStatus::Rejected;
+                    c.rejection = Some(Rejection::EdgeResidual);
+                }
+            }
+            // Cups of one substrate have one size: a cup whose fitted width or height is off
+            // the frame's median by more than its own measurement noise has a side displaced
+            // by something lying along it.
+            let n = self
+                .candidates
+                .iter()
+                .filter(|c| c.status == CupStatus::Measured)
+                .count();
+            if n >= 4 {
+                let mut med = [0f32; 2];
+                for (a, m) in med.iter_mut().enumerate() {
+                    self.kappa[0].clear();
+                    self.kappa[0].extend(
+                        self.candidates
+                            .iter()
+                            .filter(|c| c.status == CupStatus::Measured)
+                            .map(|c| c.size_px[a]),
+                    );
+                    *m = median_or(&mut self.kappa[0], 0.0);
+                }
+                for c in self.candidates.iter_mut().filter(|c| c.status == CupStatus::Measured) {
+                    let off = (0..2).any(|a| (c.size_px[a] - med[a]).abs() > (3.5 * c.size_sigma_px[a]).max(0.3));
+                    if off {
+                        c.status = CupStatus::Rejected;
+                        c.rejection = Some(Rejection::SizeAnomaly);
+                    }
+                }
+            }
+        }
+        // Grid: cells for every candidate, filled positions for empty cells.
+        self.grid_in.clear();
+        self.grid_in.extend(self.candidates.iter().map(|c| GridInput {
+            x: c.x,
+            y: c.y,
+            measured: c.status == CupStatus::Measured,
+        }));
+        let spec = GridSpec {
+            pitch_x_px: cfg.pitch_x_px,
+            pitch_y_px: cfg.pitch_y_px,
+            cols: cfg.grid_cols,
+            rows: cfg.grid_rows,
+        };
+        let angle_guess = if slope_weight > 0.0 {
+            slope_sum / slope_weight
+        } else {
+            0.0
+        };
+        let centre = [(width as f64 - 1.0) / 2.0, (height as f64 - 1.0) / 2.0];
+        complete(&self.grid_in, &spec, angle_guess, centre, &mut self.grid_out);
+        let det = &mut self.detection;
+        let mut n_measured = 0;
+        for (k, c) in self.candidates.iter().enumerate() {
+            let mut c = *c;
+            c.cell = self.grid_out.cell_of[k];
+            if c.status == CupStatus::Measured {
+                // Two measured cups in one cell: keep the better fit.
+                if let Some(cell) = c.cell {
+                    if let Some(other) = det
+                        .cups
+                        .iter_mut()
+                        .find(|o| o.status == CupStatus::Measured && o.cell == Some(cell))
+                    {
+                        if other.residual_px <= c.residual_px {
+                            c.status = CupStatus::Rejected;
+                            c.rejection = Some(Rejection::Duplicate);
+                        } else {
+                            other.status = CupStatus::Rejected;
+                            other.rejection = Some(Rejection::Duplicate);
+                            n_measured -= 1;
+                        }
+                    }
+                }
+                if c.status == CupStatus::Measured {
+                    n_measured += 1;
+                }
+            }
+            det.cups.push(c);
+        }
+        for &(col, row, x, y) in &self.grid_out.filled {
+            det.cups.push(CupResult {
+                x,
+                y,
+                status: CupStatus::Filled,
+                rejection: None,
+                residual_px: 0.0,
+                cell: Some((col, row)),
+                bbox: [0; 4],
+                area_px: 0,
+                size_px: [0.0; 2],
+                size_sigma_px: [0.0; 2],
+            });
+        }
+        if slope_weight > 0.0 {
+            det.angle_rad = angle_guess;
+            det.angle_measured = true;
+        } else if self.grid_out.fitted {
+            let a = self.grid_out.along_row;
+            det.angle_rad = a[1].atan2(a[0]);
+            det.angle_measured = true;
+        }
+        n_measured
+    }
+}
+
+/// Median of `v` (reordered), or `default` when empty.
+fn median_or(v: &mut [f32], default: f32) -> f32 {
+    if v.is_empty() {
+        return default;
+    }
+    let mid = v.len() / 2;
+    let (_, m, _) = v.select_nth_unstable_by(mid, f32::total_cmp);
+    *m
+}
+
+/// A gradient peak on one side of a cup, in coordinates local to the cup's box centre:
+/// `along` is the position along the side, `peak.k` across it.
+#[derive(Debug, Clone, Copy)]
+struct EdgeObs {
+    side: u8,
+    along: f32,
+    peak: PeakSample,
+}
+
+/// A frame borrowed for measurement.
+struct FrameRef<'a> {
+    px: &'a [u8],
+    width: usize,
+    height: usize,
+}
+
+impl FrameRef<'_> {
+    fn column(&self, x: usize) -> Profile<'_> {
+        Profile {
+            px: self.px,
+            base: x,
+            step: self.width,
+            len: self.height,
+        }
+    }
+    fn row(&self, y: usize) -> Profile<'_> {
+        Profile {
+            px: self.px,
+            base: y * self.width,
+            step: 1,
+            len: self.width,
+        }
+    }
+}
+
+/// The paper's ruler (eq. 3–7): at hx₁ = box.x + 0.2·w and hx₂ = box.x + 0.8·w, the
+/// sub-pixel top and bottom edges (parabola through the gradient norm, averaged over the
+/// columns hx − 1, hx, hx + 1); the centre is where the lines through opposite points cross.
+fn ruler_centre(f: &FrameRef, b: &Blob) -> Option<([f64; 2], f64)> {
+    let w = b.width() as usize;
+    let hx = [b.x0 as usize + w / 5, b.x0 as usize + (4 * w) / 5];
+    let mut pts = [[0f64; 2]; 4]; // top₁, top₂, bottom₁, bottom₂
+    for (k, &x) in hx.iter().enumerate() {
+        let (mut top, mut bottom) = (0.0, 0.0);
+        for dx in [-1isize, 0, 1] {
+            let col = f.column((x as isize + dx).clamp(0, f.width as isize - 1) as usize);
+            top += col.ruler_step(b.y0 as usize)? as f64;
+            bottom += col.ruler_step(b.y1 as usize + 1)? as f64;
+        }
+        pts[k] = [x as f64, top / 3.0];
+        pts[2 + k] = [x as f64, bottom / 3.0];
+    }
+    // Lines top₁–bottom₂ and top₂–bottom₁.
+    let c = intersect(pts[0], pts[3], pts[1], pts[2])?;
+    Some((c, 0.0))
+}
+
+fn intersect(p1: [f64; 2], p2: [f64; 2], q1: [f64; 2], q2: [f64; 2]) -> Option<[f64; 2]> {
+    let d1 = [p2[0] - p1[0], p2[1] - p1[1]];
+    let d2 = [q2[0] - q1[0], q2[1] - q1[1]];
+    let den = d1[0] * d2[1] - d1[1] * d2[0];
+    if den.abs() < 1e-9 {
+        return None;
+    }
+    let t = ((q1[0] - p1[0]) * d2[1] - (q1[1] - p1[1]) * d2[0]) / den;
+    Some([p1[0] + t * d1[0], p1[1] + t * d1[1]])
+}
+
+/// Boundary following and centre of gravity: the outer boundary is traced (and must be
+/// that of a compact rectangle), then the grey-value centre of gravity of the cup above the
+/// bank level is taken over the boundary's box grown by the blur reach.
+fn cog_centre(
+    f: &FrameRef,
+    bits: &BitImage,
+    b: &Blob,
+    sign: f32,
+    contrast: f64,
+    cfg: &DetectorConfig,
+    trace: &mut Vec<(u16, u16)>,
+) -> Result<([f64; 2], f64), Rejection> {
+    trace.clear();
+    let start = (b.x0_of_first_run(bits), b.y0 as usize);
+    if !trace_boundary(bits, start, trace, MAX_TRACE) {
+        return Err(Rejection::Shape);
+    }
+    // A rectangle's 8-connected boundary has 2(w + h) − 4 pixels; a bite or a hole-free
+    // ragged outline has more.
+    let nominal = 2.0 * (cfg.cup_w_px + cfg.cup_h_px) - 4.0;
+    if trace.len() as f64 > 1.15 * nominal + 4.0 {
+        return Err(Rejection::Shape);
+    }
+    let (mut x0, mut y0, mut x1, mut y1) = (u16::MAX, u16::MAX, 0u16, 0u16);
+    for &(x, y) in trace.iter() {
+        x0 = x0.min(x);
+        y0 = y0.min(y);
+        x1 = x1.max(x);
+        y1 = y1.max(y);
+    }
+    let m = 2usize;
+    let (xa, ya) = ((x0 as usize).saturating_sub(m), (y0 as usize).saturating_sub(m));
+    let (xb, yb) = ((x1 as usize + m).min(f.width - 1), (y1 as usize + m).min(f.height - 1));
+    // Bank level: the darker (brighter, for dark cups) of the box's corners' neighbourhood
+    // is not needed; the bank is the cup level minus the contrast, from the interior.
+    let interior = sample_median(f, b);
+    let bank = interior as f64 - sign as f64 * contrast;
+    let (mut sw, mut sx, mut sy) = (0.0, 0.0, 0.0);
+    for y in ya..=yb {
+        let row = &f.px[y * f.width..(y + 1) * f.width];
+        for (x, &p) in row.iter().enumerate().take(xb + 1).skip(xa) {
+            let w = (sign as f64 * (p as f64 - bank)).max(0.0);
+            sw += w;
+            sx += w * x as f64;
+            sy += w * y as f64;
+        }
+    }
+    if sw <= 0.0 {
+        return Err(Rejection::Shape);
+    }
+    Ok(([sx / sw, sy / sw], 0.0))
+}
+
+impl Blob {
+    fn x0_of_first_run(&self, bits: &BitImage) -> usize {
+        // The first run starts at the left-most set pixel of the top row within the box.
+        (self.x0 as usize..=self.x1 as usize)
+            .find(|&x| bits.get(x, self.y0 as usize))
+            .unwrap_or(self.x0 as usize)
+    }
+}
+
+/// Median grey level of a sparse sample of the cup's interior (every other pixel of every
+/// other row, at least 3 px inside the box).
+fn sample_median(f: &FrameRef, b: &Blob) -> u8 {
+    let mut buf = [0u8; 256];
+    let mut n = 0usize;
+    let (ya, yb) = (b.y0 as usize + 3, (b.y1 as usize).saturating_sub(3));
+    let (xa, xb) = (b.x0 as usize + 3, (b.x1 as usize).saturating_sub(3));
+    let mut y = ya;
+    while y <= yb && n < buf.len() {
+        let row = &f.px[y * f.width..(y + 1) * f.width];
+        for &p in row[xa..=xb.max(xa)].iter().step_by(2) {
+            if n == buf.len() {
+                break;
+            }
+            buf[n] = p;
+            n += 1;
+        }
+        y += 2;
+    }
+    if n == 0 {
+        return f.px[((b.y0 as usize + b.y1 as usize) / 2) * f.width + (b.x0 as usize + b.x1 as usize) / 2];
+    }
+    let (_, m, _) = buf[..n].select_nth_unstable(n / 2);
+    *m
+}
+
+/// Robust noise scale of the frame, grey levels: the median absolute second difference
+/// 2·l(x) − l(x−2) − l(x+2) along the middle row of each candidate cup, over 0.6745·√6.
+/// Smooth reflectance changes contribute little to it; noise does.
+fn noise_scale(f: &FrameRef, blobs: &[Blob], scratch: &mut Vec<u16>) -> f64 {
+    scratch.clear();
+    for b in blobs {
+        let y = (b.y0 as usize + b.y1 as usize) / 2;
+        let row = &f.px[y * f.width..(y + 1) * f.width];
+        let (xa, xb) = (b.x0 as usize + 3, (b.x1 as usize).saturating_sub(3));
+        for x in xa..=xb {
+            if scratch.len() == scratch.capacity() {
+                break;
+            }
+            let d = 2 * row[x] as i32 - row[x - 2] as i32 - row[x + 2] as i32;
+            scratch.push(d.unsigned_abs() as u16);
+        }
+    }
+    if scratch.is_empty() {
+        return 0.0;
+    }
+    let mid = scratch.len() / 2;
+    let (_, m, _) = scratch.select_nth_unstable(mid);
+    *m as f64 / (0.6745 * 6f64.sqrt())
+}
+
+/// Dust or a scratch inside the cup: at least three interior pixels that are either a
+/// local dip or peak (second difference over ±2 px, across or along the cup, beyond 20 %
+/// of the contrast and five noise widths), or further than 35 % of the contrast plus three
+/// noise widths from the interior's median toward the bank (a large dark patch).
+fn interior_anomaly(f: &FrameRef, b: &Blob, sign: f32, contrast: f64, noise: f64) -> bool {
+    if b.height() < 7 || b.width() < 9 {
+        return false;
+    }
+    let med = sample_median(f, b) as i32;
+    let patch = (0.35 * contrast + 3.0 * noise) as i32;
+    let dip = (0.2 * contrast).max(5.0 * noise * 6f64.sqrt()) as i32;
+    let s = sign as i32;
+    // Second differences reach 2 px: keep their support 3 px inside the edges, where the
+    // blurred edge no longer curves the profile.
+    let (ya, yb) = (b.y0 as usize + 2, b.y1 as usize - 2);
+    let (xa, xb) = (b.x0 as usize + 5, b.x1 as usize - 5);
+    let mid = (b.y0 as usize + b.y1 as usize) / 2;
+    let w = f.width;
+    let mut bad = 0;
+    for y in ya..=yb {
+        let row = &f.px[y * w..(y + 1) * w];
+        let vertical = y + 1 >= mid && y <= mid + 1 && y >= b.y0 as usize + 5 && y + 5 <= b.y1 as usize;
+        for x in xa..=xb {
+            let p = row[x] as i32;
+            let dh = 2 * p - row[x - 2] as i32 - row[x + 2] as i32;
+            let dv = if vertical {
+                2 * p - f.px[(y - 2) * w + x] as i32 - f.px[(y + 2) * w + x] as i32
+            } else {
+                0
+            };
+            if dh.abs() > dip || dv.abs() > dip || s * (med - p) > patch {
+                bad += 1;
+            }
+        }
+    }
+    bad >= 3
+}
+
+/// Gradient peaks along the four sides of a blob (away from the rounded corners), each
+/// tracked from line to line: columns for the top and bottom, rows for the left and right.
+fn collect_edges(
+    f: &FrameRef,
+    b: &Blob,
+    sign: i32,
+    contrast: f64,
+    cfg: &DetectorConfig,
+    ln: &LnTable,
+    out: &mut Vec<EdgeObs>,
+    kappa: &mut [Vec<f32>; 2],
+) {
+    let c = b.box_centre();
+    let min_g = (0.25 * contrast) as i32;
+    let (x0, x1, y0, y1) = (b.x0 as i32, b.x1 as i32, b.y0 as i32, b.y1 as i32);
+    let (mx, my) = (3, 1);
+    let max_drift = 2.0f32;
+    // Differences two samples from the peak reach 3 px out: only where the gap to the
+    // neighbouring cup leaves 3 px on each side.
+    let reach = [
+        if cfg.pitch_y_px - cfg.cup_h_px >= 6.0 { 2 } else { 1 },
+        if cfg.pitch_x_px - cfg.cup_w_px >= 6.0 { 2 } else { 1 },
+    ];
+    let sides = [
+        (TOP, y0 as f32 - 0.5, sign, true),
+        (BOTTOM, y1 as f32 + 0.5, -sign, true),
+        (LEFT, x0 as f32 - 0.5, sign, false),
+        (RIGHT, x1 as f32 + 0.5, -sign, false),
+    ];
+    for (side, start, s, vertical) in sides {
+        let mut near = start;
+        let (from, to) = if vertical {
+            (x0 + mx, x1 - mx)
+        } else {
+            (y0 + my, y1 - my)
+        };
+        let (along0, across0) = if vertical { (c[0], c[1]) } else { (c[1], c[0]) };
+        for t in from..=to {
+            let profile = if vertical {
+                f.column(t as usize)
+            } else {
+                f.row(t as usize)
+            };
+            let Some(mut p) = profile.peak_sample(near, s, min_g, reach[usize::from(!vertical)], ln) else {
+                continue;
+            };
+            if (p.k - start).abs() > max_drift {
+                continue;
+            }
+            near = p.k;
+            let curv = p.curvature();
+            if curv.is_finite() {
+                kappa[usize::from(!vertical)].push(curv);
+            }
+            p.k -= across0 as f32;
+            out.push(EdgeObs {
+                side: side as u8,
+                along: (t as f64 - along0) as f32,
+                peak: p,
+            });
+        }
+    }
+}
+
+/// Ours: sub-pixel edge points along the whole length of each side, a robust rectangle fit
+/// with one slope, the centre where the mid-lines cross.
+fn edgefit_centre(
+    b: &Blob,
+    obs: &[EdgeObs],
+    kappa: [f32; 2],
+    width: PeakWidth,
+    noise: f64,
+    cfg: &DetectorConfig,
+    pts: &mut SidePoints,
+    scratch: &mut FitScratch,
+) -> Result<([f64; 2], RectFit), Rejection> {
+    pts.clear();
+    let mut step = [0f32; 4];
+    for o in obs {
+        let side = o.side as usize;
+        let k = kappa[usize::from(side >= LEFT)];
+        let own = o.peak.curvature();
+        let k = if width == PeakWidth::PerProfile && own < -1e-3 {
+            own
+        } else {
+            k
+        };
+        if let Some(e) = o.peak.position(k) {
+            pts.sides[side].push([o.along, e]);
+            step[side] += o.peak.l[2];
+        }
+    }
+    // Opposite sides of a cup see the same step (shading and reflectance change little
+    // across one cup); a side whose step is much fainter has something lying along it.
+    for s in 0..4 {
+        step[s] /= pts.sides[s].len().max(1) as f32;
+    }
+    if (step[TOP] - step[BOTTOM]).abs() > MAX_SIDE_STEP_LN || (step[LEFT] - step[RIGHT]).abs() > MAX_SIDE_STEP_LN {
+        return Err(Rejection::EdgeContrast);
+    }
+    // A scratch or a particle crossing a side dims the step over a few profiles: more than
+    // one profile fainter than the side's mean by 20 % and four noise widths.
+    let sigma_g = (noise * std::f64::consts::SQRT_2) as f32;
+    let mut dips = [0u32; 4];
+    for o in obs {
+        let s = o.side as usize;
+        let g = o.peak.l[2].exp();
+        let tol = (4.0 * sigma_g / g).max(0.22);
+        if o.peak.l[2] < step[s] - tol {
+            dips[s] += 1;
+        }
+    }
+    if dips.iter().any(|&n| n >= 2) {
+        return Err(Rejection::EdgeContrast);
+    }
+    let c = b.box_centre();
+    let (mx, my) = (3i32, 1i32);
+    // Every side must be seen along most of its length.
+    let long = ((b.width() as i32 - 2 * mx).max(1)) as usize;
+    let short = ((b.height() as i32 - 2 * my).max(1)) as usize;
+    let need = [
+        long * 3 / 5,
+        long * 3 / 5,
+        (short * 3 / 5).max(2),
+        (short * 3 / 5).max(2),
+    ];
+    for s in 0..4 {
+        if pts.sides[s].len() < need[s] {
+            return Err(Rejection::FewEdgePoints);
+        }
+    }
+    let rect = fit_rect(pts, [need[0].max(2), need[1].max(2), 2, 2], 0.5, scratch).ok_or(Rejection::FewEdgePoints)?;
+    // Outliers mean a bite, dust or a scratch on that side.
+    for s in 0..4 {
+        let n = pts.sides[s].len() as u32;
+        if rect.outliers[s] >= 2 && rect.outliers[s] * 12 > n {
+            return Err(Rejection::EdgeOutliers);
+        }
+    }
+    let size = rect.size();
+    if (size[0] - cfg.cup_w_px).abs() > (0.08 * cfg.cup_w_px).max(2.0)
+        || (size[1] - cfg.cup_h_px).abs() > (0.12 * cfg.cup_h_px).max(1.2)
+    {
+        return Err(Rejection::Size);
+    }
+    let lc = rect.centre();
+    Ok(([c[0] + lc[0], c[1] + lc[1]], rect))
+}

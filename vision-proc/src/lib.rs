@@ -1,0 +1,16 @@
+//! Sub-pixel OLED cup centres from 8-bit frames.
+//!
+//! A pure library: slices in, values out, no I/O, no clocks, no allocation per frame once a
+//! [`Detector`] has been built. The stages follow the paper's §III.B–C (Otsu's threshold,
+//! morphology, components, a centre per cup, grid completion); see each module.
+
+pub mod binary;
+pub mod components;
+pub mod detector;
+pub mod edges;
+pub mod grid;
+pub mod otsu;
+
+pub use detector::{
+    Algorithm, CupResult, CupStatus, DetectError, Detection, Detector, DetectorConfig, PeakWidth, Polarity, Rejection,
+};

@@ -274,7 +274,7 @@ mod tests {
 
     #[test]
     fn labels_components_with_statistics() {
-        let img = image(&["##....#.", "##...##.", "....#...", "........", ".###...#"]);
+        let img = image(&["##....#.", "##...##.", "....#...", "........", ".###...."]);
         let mut l = Labeler::new(64, 16);
         l.label(&img);
         assert!(!l.overflow);

@@ -117,43 +117,39 @@ unsafe fn pack_above_sse2(chunk: &[u8], t: u8) -> u64 {
     }
 }
 
-/// Horizontal 3-neighbourhood of a row of words: AND (erode) or OR (dilate) of the pixel
-/// and its left and right neighbours.
-#[inline]
-fn horizontal(row: &[u64], out: &mut [u64], erode: bool, last_mask: u64) {
-    let n = row.len();
-    for w in 0..n {
-        let cur = row[w];
-        let prev = if w > 0 { row[w - 1] } else { 0 };
-        let next = if w + 1 < n { row[w + 1] } else { 0 };
-        let left = (cur << 1) | (prev >> 63); // bit x holds pixel x−1
-        let right = (cur >> 1) | (next << 63); // bit x holds pixel x+1
-        out[w] = if erode { cur & left & right } else { cur | left | right };
-    }
-    if erode {
-        // The right neighbour of the last pixel lies outside the frame (background).
-        out[n - 1] &= last_mask >> 1;
-    } else {
-        out[n - 1] &= last_mask;
-    }
-}
-
-/// 3 × 3 erosion (`erode`) or dilation of `src` into `dst`, using `tmp` as scratch.
+/// 3 × 3 erosion (`erode`) or dilation of `src` into `dst`, using `tmp` as scratch: the
+/// horizontal pass (the pixel and its left and right neighbours, with carries between
+/// words) into `tmp`, then the vertical pass (rows above and below) into `dst`.
 pub fn morph3(src: &BitImage, dst: &mut BitImage, tmp: &mut BitImage, erode: bool) {
     let (w, h, wpr) = (src.width, src.height, src.words_per_row);
     dst.reshape(w, h);
     tmp.reshape(w, h);
-    let mask = src.last_word_mask();
-    for y in 0..h {
-        horizontal(src.row(y), &mut tmp.bits[y * wpr..(y + 1) * wpr], erode, mask);
-    }
-    for y in 0..h {
-        for k in 0..wpr {
-            let c = tmp.bits[y * wpr + k];
-            let up = if y > 0 { tmp.bits[(y - 1) * wpr + k] } else { 0 };
-            let down = if y + 1 < h { tmp.bits[(y + 1) * wpr + k] } else { 0 };
-            dst.bits[y * wpr + k] = if erode { c & up & down } else { c | up | down };
+    let n = wpr * h;
+    let last = src.last_word_mask();
+    // The right neighbour of the last pixel lies outside the frame (background).
+    let last_h = if erode { last >> 1 } else { last };
+    {
+        let s = &src.bits[..n];
+        let t = &mut tmp.bits[..n];
+        for (srow, trow) in s.chunks_exact(wpr).zip(t.chunks_exact_mut(wpr)) {
+            let mut prev = 0u64;
+            for k in 0..wpr {
+                let cur = srow[k];
+                let next = if k + 1 < wpr { srow[k + 1] } else { 0 };
+                let left = (cur << 1) | (prev >> 63); // bit x holds pixel x−1
+                let right = (cur >> 1) | (next << 63); // bit x holds pixel x+1
+                trow[k] = if erode { cur & left & right } else { cur | left | right };
+                prev = cur;
+            }
+            trow[wpr - 1] &= last_h;
         }
+    }
+    let t = &tmp.bits[..n];
+    let d = &mut dst.bits[..n];
+    for i in 0..n {
+        let up = if i >= wpr { t[i - wpr] } else { 0 };
+        let down = if i + wpr < n { t[i + wpr] } else { 0 };
+        d[i] = if erode { t[i] & up & down } else { t[i] | up | down };
     }
 }
 

@@ -235,8 +235,8 @@ pub enum DetectError {
     },
 }
 
-/// Largest |ln| ratio of the mean gradient steps of opposite sides of a cup (±35 %).
-const MAX_SIDE_STEP_LN: f32 = 0.3;
+/// Largest |ln| ratio of the mean gradient steps of opposite sides of a cup (a factor 1.5).
+const MAX_SIDE_STEP_LN: f32 = 0.4;
 
 /// Caps that bound the work on any input.
 const MAX_RUNS: usize = 8192;
@@ -257,7 +257,7 @@ pub struct Detector {
     points: SidePoints,
     fit_scratch: FitScratch,
     trace: Vec<(u16, u16)>,
-    hist: Vec<[u32; 256]>,
+    hist: Vec<[u32; 64]>,
     col_threshold: Vec<u8>,
     row_tile: Vec<u8>,
     tile_split: Vec<Option<OtsuSplit>>,
@@ -271,7 +271,6 @@ pub struct Detector {
     kappa: [Vec<f32>; 2],
     ln: LnTable,
     blob_scratch: Vec<Blob>,
-    noise_scratch: Vec<u16>,
     last_polarity: Polarity,
     detection: Detection,
 }
@@ -298,7 +297,7 @@ impl Detector {
             points: SidePoints::with_capacity(side),
             fit_scratch: FitScratch::default(),
             trace: Vec::with_capacity(MAX_TRACE),
-            hist: vec![[0; 256]; MAX_TILES * MAX_TILES],
+            hist: vec![[0; 64]; MAX_TILES * MAX_TILES],
             col_threshold: vec![0; w * MAX_TILES],
             row_tile: vec![0; h],
             tile_split: vec![None; MAX_TILES * MAX_TILES],
@@ -318,7 +317,6 @@ impl Detector {
             ],
             ln: LnTable::default(),
             blob_scratch: Vec::with_capacity(MAX_CUPS),
-            noise_scratch: Vec::with_capacity(4096),
             last_polarity: Polarity::Bright,
             detection: Detection {
                 cups: Vec::with_capacity(MAX_CUPS * 2),
@@ -410,28 +408,35 @@ impl Detector {
 
     /// Otsu per tile; fills `col_threshold` (per tile row, per column) and `row_tile`.
     fn tile_thresholds(&mut self, pixels: &[u8], width: usize, height: usize) -> Option<Levels> {
+        // Tiles take 64-bin histograms (4 grey levels a bin): the threshold only has to
+        // separate cups from bank; sub-pixel positions come from the grey values.
+        const SHIFT: u32 = 2;
+        const BINS: usize = 256 >> SHIFT;
+        let to_level = |bin: f64| bin * (1 << SHIFT) as f64 + ((1 << SHIFT) as f64 - 1.0) / 2.0;
         let ntx = ((width as f64 / self.config.pitch_x_px).round() as usize).clamp(1, MAX_TILES);
         let nty = ((height as f64 / self.config.pitch_y_px).round() as usize).clamp(1, MAX_TILES);
         let tiles = ntx * nty;
         for h in &mut self.hist[..tiles] {
-            *h = [0; 256];
+            *h = [0; BINS];
         }
-        let tile_x = |i: usize| -> usize { (i * ntx / width).min(ntx - 1) };
         let col_bounds: [usize; MAX_TILES + 1] = std::array::from_fn(|t| (t * width).div_ceil(ntx).min(width));
         for y in 0..height {
             let ty = (y * nty / height).min(nty - 1);
             self.row_tile[y] = ty as u8;
+            // Every other row is a fair sample of a tile's two populations.
+            if y % 2 == 1 && height > 1 {
+                continue;
+            }
             let row = &pixels[y * width..(y + 1) * width];
             for tx in 0..ntx {
                 let seg = &row[col_bounds[tx]..col_bounds[tx + 1]];
                 let hist = &mut self.hist[ty * ntx + tx];
                 for &p in seg {
-                    hist[p as usize] += 1;
+                    hist[(p >> SHIFT) as usize] += 1;
                 }
             }
         }
-        let _ = tile_x;
-        let mut global = [0u32; 256];
+        let mut global = [0u32; BINS];
         for h in &self.hist[..tiles] {
             for (g, &c) in global.iter_mut().zip(h.iter()) {
                 *g += c;
@@ -448,12 +453,11 @@ impl Detector {
                 _ => None,
             };
         }
+        let level = |bin: u8| ((bin as u32) << SHIFT | ((1 << SHIFT) - 1)) as u8;
         for ty in 0..nty {
             for tx in 0..ntx {
-                let t = self.tile_split[ty * ntx + tx].map_or(g.threshold, |s| s.threshold);
-                for x in col_bounds[tx]..col_bounds[tx + 1] {
-                    self.col_threshold[ty * width + x] = t;
-                }
+                let t = level(self.tile_split[ty * ntx + tx].map_or(g.threshold, |s| s.threshold));
+                self.col_threshold[ty * width + col_bounds[tx]..ty * width + col_bounds[tx + 1]].fill(t);
             }
         }
         let (mut low, mut high, mut n) = (0.0, 0.0, 0.0);
@@ -468,8 +472,8 @@ impl Detector {
             (g.mean_low, g.mean_high)
         };
         Some(Levels {
-            low,
-            high,
+            low: to_level(low),
+            high: to_level(high),
             separability: g.separability,
         })
     }
@@ -563,7 +567,10 @@ impl Detector {
             });
             self.candidate_blob.push(bi);
         }
-        let kappa = [median_or(&mut self.kappa[0], -1.0), median_or(&mut self.kappa[1], -1.0)];
+        let kappa = [
+            histogram_median(&self.kappa[0], -1.0),
+            histogram_median(&self.kappa[1], -1.0),
+        ];
         self.blob_scratch.clear();
         self.blob_scratch.extend(
             self.candidates
@@ -572,7 +579,7 @@ impl Detector {
                 .filter(|(c, _)| c.rejection.is_none())
                 .map(|(_, &bi)| self.labeler.blobs[bi]),
         );
-        let noise = noise_scale(&frame, &self.blob_scratch, &mut self.noise_scratch);
+        let noise = noise_scale(&frame, &self.blob_scratch);
         // Pass 2: a centre per candidate.
         let mut slope_sum = 0.0;
         let mut slope_weight = 0.0;
@@ -668,7 +675,7 @@ impl Detector {
                     *m = median_or(&mut self.kappa[0], 0.0);
                 }
                 for c in self.candidates.iter_mut().filter(|c| c.status == CupStatus::Measured) {
-                    let off = (0..2).any(|a| (c.size_px[a] - med[a]).abs() > (3.5 * c.size_sigma_px[a]).max(0.3));
+                    let off = (0..2).any(|a| (c.size_px[a] - med[a]).abs() > (3.5 * c.size_sigma_px[a]).max(0.4));
                     if off {
                         c.status = CupStatus::Rejected;
                         c.rejection = Some(Rejection::SizeAnomaly);
@@ -749,6 +756,33 @@ impl Detector {
         }
         n_measured
     }
+}
+
+/// Median of curvatures in [−4, 0) from a 512-bin histogram (resolution 1/128), or
+/// `default` when there are none.
+fn histogram_median(v: &[f32], default: f32) -> f32 {
+    const BINS: usize = 512;
+    const PER_UNIT: f32 = 128.0;
+    let mut h = [0u16; BINS];
+    let mut n = 0usize;
+    for &k in v {
+        if k < 0.0 && k > -4.0 {
+            h[((-k * PER_UNIT) as usize).min(BINS - 1)] += 1;
+            n += 1;
+        }
+    }
+    if n == 0 {
+        return default;
+    }
+    let half = n.div_ceil(2);
+    let mut acc = 0usize;
+    for (i, &c) in h.iter().enumerate() {
+        acc += c as usize;
+        if acc >= half {
+            return -((i as f32 + 0.5) / PER_UNIT);
+        }
+    }
+    default
 }
 
 /// Median of `v` (reordered), or `default` when empty.
@@ -891,17 +925,17 @@ impl Blob {
     }
 }
 
-/// Median grey level of a sparse sample of the cup's interior (every other pixel of every
-/// other row, at least 3 px inside the box).
+/// Median grey level of a sparse sample of the cup's interior (every third pixel of every
+/// other row, at least 3 px inside the box; at most 64 samples).
 fn sample_median(f: &FrameRef, b: &Blob) -> u8 {
-    let mut buf = [0u8; 256];
+    let mut buf = [0u8; 64];
     let mut n = 0usize;
     let (ya, yb) = (b.y0 as usize + 3, (b.y1 as usize).saturating_sub(3));
     let (xa, xb) = (b.x0 as usize + 3, (b.x1 as usize).saturating_sub(3));
     let mut y = ya;
     while y <= yb && n < buf.len() {
         let row = &f.px[y * f.width..(y + 1) * f.width];
-        for &p in row[xa..=xb.max(xa)].iter().step_by(2) {
+        for &p in row[xa..=xb.max(xa)].iter().step_by(3) {
             if n == buf.len() {
                 break;
             }
@@ -920,26 +954,31 @@ fn sample_median(f: &FrameRef, b: &Blob) -> u8 {
 /// Robust noise scale of the frame, grey levels: the median absolute second difference
 /// 2·l(x) − l(x−2) − l(x+2) along the middle row of each candidate cup, over 0.6745·√6.
 /// Smooth reflectance changes contribute little to it; noise does.
-fn noise_scale(f: &FrameRef, blobs: &[Blob], scratch: &mut Vec<u16>) -> f64 {
-    scratch.clear();
+fn noise_scale(f: &FrameRef, blobs: &[Blob]) -> f64 {
+    let mut hist = [0u16; 256];
+    let mut n = 0usize;
     for b in blobs {
         let y = (b.y0 as usize + b.y1 as usize) / 2;
         let row = &f.px[y * f.width..(y + 1) * f.width];
         let (xa, xb) = (b.x0 as usize + 3, (b.x1 as usize).saturating_sub(3));
         for x in xa..=xb {
-            if scratch.len() == scratch.capacity() {
-                break;
-            }
             let d = 2 * row[x] as i32 - row[x - 2] as i32 - row[x + 2] as i32;
-            scratch.push(d.unsigned_abs() as u16);
+            hist[d.unsigned_abs().min(255) as usize] += 1;
+            n += 1;
         }
     }
-    if scratch.is_empty() {
+    if n == 0 {
         return 0.0;
     }
-    let mid = scratch.len() / 2;
-    let (_, m, _) = scratch.select_nth_unstable(mid);
-    *m as f64 / (0.6745 * 6f64.sqrt())
+    let half = n.div_ceil(2);
+    let mut acc = 0usize;
+    for (v, &c) in hist.iter().enumerate() {
+        acc += c as usize;
+        if acc >= half {
+            return v as f64 / (0.6745 * 6f64.sqrt());
+        }
+    }
+    255.0 / (0.6745 * 6f64.sqrt())
 }
 
 /// Dust or a scratch inside the cup: at least three interior pixels that are either a
@@ -954,27 +993,38 @@ fn interior_anomaly(f: &FrameRef, b: &Blob, sign: f32, contrast: f64, noise: f64
     let patch = (0.35 * contrast + 3.0 * noise) as i32;
     let dip = (0.2 * contrast).max(5.0 * noise * 6f64.sqrt()) as i32;
     let s = sign as i32;
-    // Second differences reach 2 px: keep their support 3 px inside the edges, where the
-    // blurred edge no longer curves the profile.
-    let (ya, yb) = (b.y0 as usize + 2, b.y1 as usize - 2);
+    // Second differences over ±2 px keep their support 3 px inside the edges, where the
+    // blurred edge no longer curves the profile (vertical ones only on the middle rows);
+    // the ends of each row, 3 to 5 px from the short sides, use ±1 px.
+    let (ya, yb) = (b.y0 as usize + 1, b.y1 as usize - 1);
     let (xa, xb) = (b.x0 as usize + 5, b.x1 as usize - 5);
     let mid = (b.y0 as usize + b.y1 as usize) / 2;
     let w = f.width;
-    let mut bad = 0;
+    let n = xb + 1 - xa;
+    let mut bad = 0u32;
     for y in ya..=yb {
-        let row = &f.px[y * w..(y + 1) * w];
+        let row = |yy: usize| &f.px[yy * w + xa - 2..yy * w + xb + 3];
+        let r = row(y);
         let vertical = y + 1 >= mid && y <= mid + 1 && y >= b.y0 as usize + 5 && y + 5 <= b.y1 as usize;
-        for x in xa..=xb {
-            let p = row[x] as i32;
-            let dh = 2 * p - row[x - 2] as i32 - row[x + 2] as i32;
-            let dv = if vertical {
-                2 * p - f.px[(y - 2) * w + x] as i32 - f.px[(y + 2) * w + x] as i32
-            } else {
-                0
-            };
-            if dh.abs() > dip || dv.abs() > dip || s * (med - p) > patch {
-                bad += 1;
-            }
+        let (up, down) = if vertical { (row(y - 2), row(y + 2)) } else { (r, r) };
+        // The rows next to the long sides are dimmed by their blur: no level test there.
+        let patch_here = if y > ya && y < yb { patch } else { i32::MAX };
+        // Branch-free over the row so that it vectorises.
+        for x in 0..n {
+            let p = r[x + 2] as i32;
+            let dh = 2 * p - r[x] as i32 - r[x + 4] as i32;
+            let dv = 2 * p - up[x + 2] as i32 - down[x + 2] as i32;
+            let hit = (dh.abs() > dip) | (dv.abs() > dip) | (s * (med - p) > patch_here);
+            bad += hit as u32;
+        }
+        if y == ya || y == yb {
+            continue; // the ends of these rows are in the rounded corners
+        }
+        let full = &f.px[y * w..(y + 1) * w];
+        for x in (b.x0 as usize + 3..xa).chain(xb + 1..=b.x1 as usize - 3) {
+            let p = full[x] as i32;
+            let d1 = 2 * p - full[x - 1] as i32 - full[x + 1] as i32;
+            bad += ((d1.abs() > dip) | (s * (med - p) > patch_here)) as u32;
         }
     }
     bad >= 3
@@ -1023,16 +1073,16 @@ fn collect_edges(
             } else {
                 f.row(t as usize)
             };
-            let Some(mut p) = profile.peak_sample(near, s, min_g, reach[usize::from(!vertical)], ln) else {
+            let Some(mut p) = profile.peak_sample(near, s, min_g, reach[usize::from(!vertical)] as usize, ln) else {
                 continue;
             };
             if (p.k - start).abs() > max_drift {
                 continue;
             }
             near = p.k;
-            let curv = p.curvature();
-            if curv.is_finite() {
-                kappa[usize::from(!vertical)].push(curv);
+            // Every fourth profile is plenty for the frame's median curvature.
+            if t % 4 == 0 && p.curvature.is_finite() {
+                kappa[usize::from(!vertical)].push(p.curvature);
             }
             p.k -= across0 as f32;
             out.push(EdgeObs {
@@ -1061,7 +1111,7 @@ fn edgefit_centre(
     for o in obs {
         let side = o.side as usize;
         let k = kappa[usize::from(side >= LEFT)];
-        let own = o.peak.curvature();
+        let own = o.peak.curvature;
         let k = if width == PeakWidth::PerProfile && own < -1e-3 {
             own
         } else {
@@ -1069,7 +1119,7 @@ fn edgefit_centre(
         };
         if let Some(e) = o.peak.position(k) {
             pts.sides[side].push([o.along, e]);
-            step[side] += o.peak.l[2];
+            step[side] += o.peak.lb;
         }
     }
     // Opposite sides of a cup see the same step (shading and reflectance change little
@@ -1080,15 +1130,14 @@ fn edgefit_centre(
     if (step[TOP] - step[BOTTOM]).abs() > MAX_SIDE_STEP_LN || (step[LEFT] - step[RIGHT]).abs() > MAX_SIDE_STEP_LN {
         return Err(Rejection::EdgeContrast);
     }
-    // A scratch or a particle crossing a side dims the step over a few profiles: more than
-    // one profile fainter than the side's mean by 20 % and four noise widths.
+    // A scratch or a particle crossing a side dims the step over a few profiles: two or
+    // more profiles fainter than the side's mean by 26 % (ln 0.3) and four noise widths.
     let sigma_g = (noise * std::f64::consts::SQRT_2) as f32;
     let mut dips = [0u32; 4];
     for o in obs {
         let s = o.side as usize;
-        let g = o.peak.l[2].exp();
-        let tol = (4.0 * sigma_g / g).max(0.22);
-        if o.peak.l[2] < step[s] - tol {
+        let tol = (4.0 * sigma_g / o.peak.g).max(0.3);
+        if o.peak.lb < step[s] - tol {
             dips[s] += 1;
         }
     }

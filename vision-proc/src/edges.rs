@@ -48,51 +48,86 @@ pub fn peak_offset(a: f32, b: f32, c: f32, fit: PeakFit) -> Option<f32> {
     Some((0.5 * (a - c) / den).clamp(-0.5, 0.5))
 }
 
-/// ln(g) for the integer gradients g = 1 ..= 510 a pair of 8-bit pixels can give.
+/// ln(g) for the integer gradients g = 1 ..= 510 a pair of 8-bit pixels can give (entry 0
+/// is 0: such samples carry no weight).
 #[derive(Debug, Clone)]
-pub struct LnTable(Vec<f32>);
+pub struct LnTable(Box<[f32; 512]>);
 
 impl Default for LnTable {
     fn default() -> Self {
-        Self(
-            (0..=510)
-                .map(|g| if g == 0 { f32::NAN } else { (g as f32).ln() })
-                .collect(),
-        )
+        Self(Box::new(std::array::from_fn(|g| {
+            if g == 0 {
+                0.0
+            } else {
+                (g as f32).ln()
+            }
+        })))
     }
 }
 
 impl LnTable {
-    /// ln(g), NaN for g ≤ 0.
+    /// ln(g) for 0 < g ≤ 510; 0 for g = 0.
     #[inline]
-    pub fn ln(&self, g: i32) -> f32 {
-        if g <= 0 {
-            f32::NAN
-        } else {
-            self.0[g.min(510) as usize]
-        }
+    pub fn ln(&self, g: u16) -> f32 {
+        self.0[(g & 511) as usize]
     }
 }
 
-/// The gradient peak of one profile: index `k` of the largest symmetric difference, and
-/// the logarithms of the differences at k − 2 ..= k + 2 with their weights (the squared
-/// difference; 0 where the sample is outside the frame or not positive).
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// The gradient peak of one profile: index `k` of the largest symmetric difference
+/// g(i) = sign·(l(i+1) − l(i−1)), and the weighted sums that fit a parabola of known
+/// curvature to ln g over the differences kept around it (offsets i = −2 ..= 2; weights g²,
+/// the inverse variance of the logarithm of a noisy sample; weight 0 where a difference is
+/// outside the frame, beyond the reach or not positive).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct PeakSample {
     pub k: f32,
-    pub l: [f32; 5],
-    pub w: [f32; 5],
+    /// The peak difference, grey levels, and its logarithm.
+    pub g: f32,
+    pub lb: f32,
+    /// ln g(k−1) − 2 ln g(k) + ln g(k+1): −1/s² for a Gaussian peak of width s (px); NaN
+    /// when a neighbour is missing.
+    pub curvature: f32,
+    sw: f32,
+    si: f32,
+    sii: f32,
+    siii: f32,
+    swl: f32,
+    swil: f32,
 }
 
 impl PeakSample {
-    /// Second difference of the log-gradient at the peak: −1/s² for a Gaussian peak of
-    /// width s (px); NaN when a neighbour is missing.
-    #[inline]
-    pub fn curvature(&self) -> f32 {
-        if self.w[1] > 0.0 && self.w[3] > 0.0 {
-            self.l[1] - 2.0 * self.l[2] + self.l[3]
+    #[inline(always)]
+    fn new<const R: usize>(k: f32, g: [u16; 5], ln: &LnTable) -> Self {
+        let l = g.map(|v| ln.ln(v));
+        let mut w = g.map(|v| v as f32 * v as f32);
+        if R < 2 {
+            w[0] = 0.0;
+            w[4] = 0.0;
+        }
+        // Offsets −2, −1, 0, 1, 2.
+        let sw = w[0] + w[1] + w[2] + w[3] + w[4];
+        let si = 2.0 * (w[4] - w[0]) + (w[3] - w[1]);
+        let sii = 4.0 * (w[4] + w[0]) + (w[3] + w[1]);
+        let siii = 8.0 * (w[4] - w[0]) + (w[3] - w[1]);
+        let wl = [w[0] * l[0], w[1] * l[1], w[2] * l[2], w[3] * l[3], w[4] * l[4]];
+        let swl = wl[0] + wl[1] + wl[2] + wl[3] + wl[4];
+        let swil = 2.0 * (wl[4] - wl[0]) + (wl[3] - wl[1]);
+        let curvature = if g[1] > 0 && g[3] > 0 {
+            l[1] - 2.0 * l[2] + l[3]
         } else {
             f32::NAN
+        };
+        Self {
+            k,
+            g: g[2] as f32,
+            lb: l[2],
+            curvature,
+            sw,
+            si,
+            sii,
+            siii,
+            swl,
+            swil,
         }
     }
 
@@ -100,30 +135,18 @@ impl PeakSample {
     ///
     /// The derivative of a blurred step is the line-spread function, close to a Gaussian,
     /// whose logarithm is a parabola of curvature −1/s². With s known for the frame (all
-    /// edges share the optics), only the parabola's slope is fitted, by least squares over
-    /// the five samples weighted by their squared gradient (the inverse variance of the
-    /// logarithm of a noisy sample). That is less noisy than a free three-point fit and
-    /// works with samples missing at the frame's border.
+    /// edges share the optics), only the parabola's offset and slope are fitted, by
+    /// weighted least squares over the samples near the peak. That is less noisy than a
+    /// free three-point fit and works with samples missing at the frame's border.
     #[inline]
     pub fn position(&self, kappa: f32) -> Option<f32> {
-        let (mut sw, mut si, mut sii, mut sy, mut siy) = (0f32, 0f32, 0f32, 0f32, 0f32);
-        for j in 0..5 {
-            let i = j as f32 - 2.0;
-            let w = self.w[j];
-            let y = self.l[j] - 0.5 * kappa * i * i;
-            let wy = if w > 0.0 { w * y } else { 0.0 };
-            sw += w;
-            si += w * i;
-            sii += w * i * i;
-            sy += wy;
-            siy += wy * i;
-        }
-        let den = sw * sii - si * si;
-        if den <= 1e-6 * sw * sw {
+        let sy = self.swl - 0.5 * kappa * self.sii;
+        let siy = self.swil - 0.5 * kappa * self.siii;
+        let den = self.sw * self.sii - self.si * self.si;
+        if den <= 1e-6 * self.sw * self.sw {
             return None;
         }
-        let beta = (sw * siy - si * sy) / den;
-        let d = -beta / kappa;
+        let d = -(self.sw * siy - self.si * sy) / (den * kappa);
         (d.abs() <= 0.75).then_some(self.k + d)
     }
 }
@@ -149,58 +172,73 @@ impl Profile<'_> {
     }
 
     /// The gradient peak of a step of sign `sign` (+1 rising, −1 falling) near `near`:
-    /// the largest symmetric difference g(i) = sign·(l(i+1) − l(i−1)) for i within ±1 of
-    /// `near`, at least `min_gradient`, and a local maximum.
+    /// the largest symmetric difference g(i) = sign·(l(i+1) − l(i−1)) for i within ±2 of
+    /// `near`, at least `min_gradient`, and a local maximum. `reach` (1 or 2) is how many
+    /// differences on each side of the peak are kept: the samples stay within `reach + 1`
+    /// px of the peak, so that they do not see the neighbouring cup.
     #[inline]
-    /// `reach` (1 or 2) is how many differences on each side of the peak are kept: the
-    /// samples used stay within `reach + 1` px of the peak, so that they do not see the
-    /// neighbouring cup.
     pub fn peak_sample(
         &self,
         near: f32,
         sign: i32,
         min_gradient: i32,
-        reach: isize,
+        reach: usize,
+        ln: &LnTable,
+    ) -> Option<PeakSample> {
+        if reach >= 2 {
+            self.peak_sample_r::<2>(near, sign, min_gradient, ln)
+        } else {
+            self.peak_sample_r::<1>(near, sign, min_gradient, ln)
+        }
+    }
+
+    #[inline(always)]
+    fn peak_sample_r<const R: usize>(
+        &self,
+        near: f32,
+        sign: i32,
+        min_gradient: i32,
         ln: &LnTable,
     ) -> Option<PeakSample> {
         let c = near.round() as isize;
         let len = self.len as isize;
-        let lo = (c - 1).max(1);
-        let hi = (c + 1).min(len - 2);
-        if lo > hi {
-            return None;
-        }
-        let g = |i: isize| sign * (self.at_i(i + 1) - self.at_i(i - 1));
-        let (mut k, mut gk) = (lo, g(lo));
-        for j in lo + 1..=hi {
-            let gj = g(j);
-            if gj > gk {
-                k = j;
-                gk = gj;
-            }
-        }
-        if gk < min_gradient.max(1) {
-            return None;
-        }
-        if (k >= 2 && g(k - 1) > gk) || (k + 2 < len && g(k + 1) > gk) {
-            return None;
-        }
-        let mut p = PeakSample {
-            k: k as f32,
-            l: [0.0; 5],
-            w: [0.0; 5],
+        // Samples c − 4 ..= c + 4 give differences at c − 3 ..= c + 3 (g[0..7]); near the
+        // frame's border the missing ones are marked and their differences dropped.
+        let g: [i32; 7] = if c >= 4 && c + 4 < len {
+            let st = self.step;
+            let b = self.base + (c as usize - 4) * st;
+            let px = &self.px[b..=b + 8 * st];
+            let s: [i32; 9] = std::array::from_fn(|j| px[j * st] as i32);
+            std::array::from_fn(|j| sign * (s[j + 2] - s[j]))
+        } else {
+            let s: [Option<i32>; 9] = std::array::from_fn(|j| {
+                let i = c + j as isize - 4;
+                (0..len).contains(&i).then(|| self.at_i(i))
+            });
+            std::array::from_fn(|j| match (s[j], s[j + 2]) {
+                (Some(a), Some(b)) => sign * (b - a),
+                _ => i32::MIN,
+            })
         };
-        for j in (2 - reach)..=(2 + reach) {
-            let i = k + j - 2;
-            if i >= 1 && i + 1 < len {
-                let gi = g(i);
-                if gi > 0 {
-                    p.l[j as usize] = ln.ln(gi);
-                    p.w[j as usize] = (gi * gi) as f32;
-                }
+        // Candidates c − 2 ..= c + 2 are g[1..=5]: the binarised edge may be a pixel off.
+        let mut kk = 1;
+        for j in 2..=5 {
+            if g[j] > g[kk] {
+                kk = j;
             }
         }
-        Some(p)
+        if g[kk] < min_gradient.max(1) || g[kk - 1] > g[kk] || g[kk + 1] > g[kk] {
+            return None;
+        }
+        let gk: [u16; 5] = std::array::from_fn(|j| {
+            let i = kk + j;
+            if (2..9).contains(&i) {
+                g[i - 2].clamp(0, 510) as u16
+            } else {
+                0
+            }
+        });
+        Some(PeakSample::new::<R>((c + kk as isize - 3) as f32, gk, ln))
     }
 
     /// The paper's ruler step: the gradient norm |l(i+1) − l(i−1)| (samples beyond the
@@ -280,37 +318,45 @@ impl RectFit {
     }
 }
 
-/// Least-squares rectangle through the side points, ignoring points whose weight is 0.
-/// Returns `None` when a side has fewer than `min_points`.
-fn fit_once(p: &SidePoints, keep: &[Vec<bool>; 4], min_points: [usize; 4]) -> Option<RectFit> {
+/// Per-side sums of the kept points: n, Σu, Σv, Σu², Σuv.
+#[derive(Debug, Clone, Copy, Default)]
+struct SideSums {
+    n: f64,
+    u: f64,
+    v: f64,
+    uu: f64,
+    uv: f64,
+}
+
+impl SideSums {
+    #[inline]
+    fn add(&mut self, q: [f32; 2]) {
+        let (u, v) = (q[0] as f64, q[1] as f64);
+        self.n += 1.0;
+        self.u += u;
+        self.v += v;
+        self.uu += u * u;
+        self.uv += u * v;
+    }
+}
+
+/// Least-squares rectangle from per-side sums; `None` when a side has fewer than
+/// `min_points`.
+fn fit_sums(sums: &[SideSums; 4], min_points: [usize; 4]) -> Option<RectFit> {
+    let (mut num, mut den) = (0.0, 0.0);
     let mut mean = [[0f64; 2]; 4];
-    let mut n = [0usize; 4];
     for s in 0..4 {
-        for (q, &k) in p.sides[s].iter().zip(&keep[s]) {
-            if k {
-                mean[s][0] += q[0] as f64;
-                mean[s][1] += q[1] as f64;
-                n[s] += 1;
-            }
-        }
-        if n[s] < min_points[s] {
+        let q = &sums[s];
+        if q.n < min_points[s] as f64 || q.n < 1.0 {
             return None;
         }
-        mean[s][0] /= n[s] as f64;
-        mean[s][1] /= n[s] as f64;
-    }
-    // Long sides: y − ȳ = b (x − x̄). Short sides, stored as (y, x): x − x̄ = −b (y − ȳ).
-    let (mut num, mut den) = (0.0, 0.0);
-    for s in 0..4 {
-        let sign = if s < 2 { 1.0 } else { -1.0 };
-        for (q, &k) in p.sides[s].iter().zip(&keep[s]) {
-            if k {
-                let du = q[0] as f64 - mean[s][0];
-                let dv = q[1] as f64 - mean[s][1];
-                num += sign * du * dv;
-                den += du * du;
-            }
-        }
+        mean[s] = [q.u / q.n, q.v / q.n];
+        // Centred second moments.
+        let suu = q.uu - q.u * mean[s][0];
+        let suv = q.uv - q.u * mean[s][1];
+        // Long sides: v − v̄ = b (u − ū); short sides, stored as (y, x): x − x̄ = −b (y − ȳ).
+        num += if s < LEFT { suv } else { -suv };
+        den += suu;
     }
     let b = if den > 1e-9 { num / den } else { 0.0 };
     let icpt = |s: usize, sign: f64| mean[s][1] - sign * b * mean[s][0];
@@ -321,19 +367,20 @@ fn fit_once(p: &SidePoints, keep: &[Vec<bool>; 4], min_points: [usize; 4]) -> Op
         left: icpt(LEFT, -1.0),
         right: icpt(RIGHT, -1.0),
         rms: 0.0,
-        inliers: [n[0] as u32, n[1] as u32, n[2] as u32, n[3] as u32],
+        inliers: std::array::from_fn(|s| sums[s].n as u32),
         outliers: [0; 4],
     })
 }
 
 impl RectFit {
-    fn residual(&self, side: usize, q: [f32; 2]) -> f64 {
-        let (u, v) = (q[0] as f64, q[1] as f64);
+    /// The side's line as v = a + b·u in its stored coordinates.
+    #[inline]
+    fn line(&self, side: usize) -> (f64, f64) {
         match side {
-            TOP => v - self.top - self.slope * u,
-            BOTTOM => v - self.bottom - self.slope * u,
-            LEFT => v - self.left + self.slope * u,
-            _ => v - self.right + self.slope * u,
+            TOP => (self.top, self.slope),
+            BOTTOM => (self.bottom, self.slope),
+            LEFT => (self.left, -self.slope),
+            _ => (self.right, -self.slope),
         }
     }
 }
@@ -341,51 +388,73 @@ impl RectFit {
 /// Scratch for the robust fit.
 #[derive(Debug, Clone, Default)]
 pub struct FitScratch {
-    keep: [Vec<bool>; 4],
     abs_res: Vec<f32>,
+    residual_of: Vec<f32>,
 }
 
 /// Robust rectangle fit: least squares, then points farther than
 /// max(`min_tol`, 3.5 × the robust residual spread) from their line are dropped and the fit
 /// repeated. Outliers are counted per side against the final fit.
 pub fn fit_rect(p: &SidePoints, min_points: [usize; 4], min_tol: f64, scratch: &mut FitScratch) -> Option<RectFit> {
+    let mut all = [SideSums::default(); 4];
     for s in 0..4 {
-        scratch.keep[s].clear();
-        scratch.keep[s].resize(p.sides[s].len(), true);
+        for &q in &p.sides[s] {
+            all[s].add(q);
+        }
     }
-    let mut fit = fit_once(p, &scratch.keep, min_points)?;
-    for _round in 0..2 {
-        scratch.abs_res.clear();
-        for s in 0..4 {
-            for &q in &p.sides[s] {
-                scratch.abs_res.push(fit.residual(s, q).abs() as f32);
-            }
+    let first = fit_sums(&all, min_points)?;
+    // Residuals of the first fit; when none exceeds `min_tol` there is nothing to drop.
+    scratch.abs_res.clear();
+    let (mut ss, mut worst) = (0.0f64, 0.0f64);
+    for s in 0..4 {
+        let (a, b) = first.line(s);
+        for &q in &p.sides[s] {
+            let r = q[1] as f64 - a - b * q[0] as f64;
+            ss += r * r;
+            worst = worst.max(r.abs());
+            scratch.abs_res.push(r.abs() as f32);
         }
-        let mid = scratch.abs_res.len() / 2;
-        let (_, med, _) = scratch.abs_res.select_nth_unstable_by(mid, f32::total_cmp);
-        let tol = (3.5 * 1.4826 * *med as f64).max(min_tol);
-        for s in 0..4 {
-            for (i, &q) in p.sides[s].iter().enumerate() {
-                scratch.keep[s][i] = fit.residual(s, q).abs() <= tol;
-            }
-        }
-        fit = fit_once(p, &scratch.keep, min_points)?;
-        let (mut ss, mut n) = (0.0, 0usize);
-        for s in 0..4 {
-            let mut out = 0;
-            for &q in &p.sides[s] {
-                let r = fit.residual(s, q);
-                if r.abs() <= tol {
-                    ss += r * r;
-                    n += 1;
-                } else {
-                    out += 1;
-                }
-            }
-            fit.outliers[s] = out;
-        }
-        fit.rms = (ss / n.max(1) as f64).sqrt();
     }
+    let total = scratch.abs_res.len();
+    if worst <= min_tol {
+        let mut fit = first;
+        fit.rms = (ss / total.max(1) as f64).sqrt();
+        return Some(fit);
+    }
+    // Robust spread: the median absolute residual.
+    let mid = total / 2;
+    scratch.residual_of.clear();
+    scratch.residual_of.extend_from_slice(&scratch.abs_res);
+    let (_, med, _) = scratch.abs_res.select_nth_unstable_by(mid, f32::total_cmp);
+    let med = *med;
+    let tol = (3.5 * 1.4826 * med as f64).max(min_tol);
+    let mut kept = [SideSums::default(); 4];
+    let mut i = 0;
+    for s in 0..4 {
+        for &q in &p.sides[s] {
+            if scratch.residual_of[i] as f64 <= tol {
+                kept[s].add(q);
+            }
+            i += 1;
+        }
+    }
+    let mut fit = fit_sums(&kept, min_points)?;
+    let (mut ss, mut n) = (0.0, 0usize);
+    for s in 0..4 {
+        let mut out = 0;
+        let (a, b) = fit.line(s);
+        for &q in &p.sides[s] {
+            let r = q[1] as f64 - a - b * q[0] as f64;
+            if r.abs() <= tol {
+                ss += r * r;
+                n += 1;
+            } else {
+                out += 1;
+            }
+        }
+        fit.outliers[s] = out;
+    }
+    fit.rms = (ss / n.max(1) as f64).sqrt();
     Some(fit)
 }
 

@@ -38,48 +38,51 @@ pub struct OtsuSplit {
     pub separability: f64,
 }
 
-/// Otsu's threshold. `None` for an empty histogram or a single grey level.
-pub fn otsu(hist: &[u32; 256]) -> Option<OtsuSplit> {
-    let total: u64 = hist.iter().map(|&c| c as u64).sum();
-    if total == 0 {
+/// Otsu's threshold over a histogram of up to 256 bins (threshold and means in bins).
+/// `None` for an empty histogram or a single occupied bin.
+///
+/// Only the occupied range of grey levels is scanned, and levels with no pixels are
+/// skipped (they leave the class statistics, hence the criterion, unchanged).
+pub fn otsu(hist: &[u32]) -> Option<OtsuSplit> {
+    let lo = hist.iter().position(|&c| c > 0)?;
+    let hi = hist.len() - 1 - hist.iter().rev().position(|&c| c > 0)?;
+    if lo == hi {
         return None;
     }
-    let sum: f64 = hist.iter().enumerate().map(|(i, &c)| i as f64 * c as f64).sum();
-    let sum_sq: f64 = hist.iter().enumerate().map(|(i, &c)| (i * i) as f64 * c as f64).sum();
-    let n = total as f64;
-    let mean = sum / n;
-    let var_total = sum_sq / n - mean * mean;
-    if var_total <= 1e-12 {
-        return None;
+    let occupied = &hist[lo..=hi];
+    let (mut n, mut sum, mut sum_sq) = (0u64, 0u64, 0u64);
+    for (i, &c) in occupied.iter().enumerate() {
+        let (c, t) = (c as u64, (lo + i) as u64);
+        n += c;
+        sum += t * c;
+        sum_sq += t * t * c;
     }
-    let (mut best_t, mut best_v) = (0usize, -1.0f64);
-    let (mut w0, mut s0) = (0.0f64, 0.0f64);
-    for (t, &c) in hist.iter().enumerate().take(255) {
-        w0 += c as f64;
-        s0 += t as f64 * c as f64;
-        let w1 = n - w0;
-        if w0 == 0.0 || w1 == 0.0 {
+    let (nf, sumf) = (n as f64, sum as f64);
+    let mean = sumf / nf;
+    let var_total = sum_sq as f64 / nf - mean * mean;
+    // Between-class variance × n²: (n·s₀ − S·w₀)² / (w₀·w₁).
+    let (mut best_t, mut best_v, mut best_w0, mut best_s0) = (lo, -1.0f64, 0u64, 0u64);
+    let (mut w0, mut s0) = (0u64, 0u64);
+    for (i, &c) in occupied[..occupied.len() - 1].iter().enumerate() {
+        if c == 0 {
             continue;
         }
-        let m0 = s0 / w0;
-        let m1 = (sum - s0) / w1;
-        let v = w0 * w1 * (m0 - m1) * (m0 - m1);
+        let t = lo + i;
+        w0 += c as u64;
+        s0 += t as u64 * c as u64;
+        let d = nf * s0 as f64 - sumf * w0 as f64;
+        let v = d * d / (w0 as f64 * (n - w0) as f64);
         if v > best_v {
-            best_v = v;
-            best_t = t;
+            (best_t, best_v, best_w0, best_s0) = (t, v, w0, s0);
         }
     }
-    let (w0, s0) = hist[..=best_t]
-        .iter()
-        .enumerate()
-        .fold((0.0, 0.0), |(w, s), (i, &c)| (w + c as f64, s + i as f64 * c as f64));
-    let w1 = n - w0;
+    let w1 = n - best_w0;
     Some(OtsuSplit {
         threshold: best_t as u8,
-        mean_low: s0 / w0,
-        mean_high: (sum - s0) / w1,
-        fraction_high: w1 / n,
-        separability: (best_v / (n * n)) / var_total,
+        mean_low: best_s0 as f64 / best_w0 as f64,
+        mean_high: (sum - best_s0) as f64 / w1 as f64,
+        fraction_high: w1 as f64 / nf,
+        separability: (best_v / (nf * nf)) / var_total,
     })
 }
 

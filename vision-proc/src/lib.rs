@@ -9,6 +9,7 @@ pub mod components;
 pub mod detector;
 pub mod edges;
 pub mod grid;
+pub mod message;
 pub mod otsu;
 
 pub use detector::{

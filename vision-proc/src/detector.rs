@@ -834,18 +834,20 @@ impl FrameRef<'_> {
 /// sub-pixel top and bottom edges (parabola through the gradient norm, averaged over the
 /// columns hx − 1, hx, hx + 1); the centre is where the lines through opposite points cross.
 fn ruler_centre(f: &FrameRef, b: &Blob) -> Option<([f64; 2], f64)> {
-    let w = b.width() as usize;
-    let hx = [b.x0 as usize + w / 5, b.x0 as usize + (4 * w) / 5];
+    // box.x is the box's left edge, half a pixel left of its first pixel centre.
+    let (bx, w) = (b.x0 as f64 - 0.5, b.width() as f64);
+    let hx = [bx + 0.2 * w, bx + 0.8 * w];
     let mut pts = [[0f64; 2]; 4]; // top₁, top₂, bottom₁, bottom₂
     for (k, &x) in hx.iter().enumerate() {
+        let col = x.round() as isize;
         let (mut top, mut bottom) = (0.0, 0.0);
         for dx in [-1isize, 0, 1] {
-            let col = f.column((x as isize + dx).clamp(0, f.width as isize - 1) as usize);
-            top += col.ruler_step(b.y0 as usize)? as f64;
-            bottom += col.ruler_step(b.y1 as usize + 1)? as f64;
+            let column = f.column((col + dx).clamp(0, f.width as isize - 1) as usize);
+            top += column.ruler_step(b.y0 as usize)? as f64;
+            bottom += column.ruler_step(b.y1 as usize + 1)? as f64;
         }
-        pts[k] = [x as f64, top / 3.0];
-        pts[2 + k] = [x as f64, bottom / 3.0];
+        pts[k] = [x, top / 3.0];
+        pts[2 + k] = [x, bottom / 3.0];
     }
     // Lines top₁–bottom₂ and top₂–bottom₁.
     let c = intersect(pts[0], pts[3], pts[1], pts[2])?;
@@ -925,30 +927,27 @@ impl Blob {
     }
 }
 
-/// Median grey level of a sparse sample of the cup's interior (every third pixel of every
-/// other row, at least 3 px inside the box; at most 64 samples).
+/// Median grey level of the cup's interior from a 4 × 4 grid of samples at least 3 px
+/// inside the box (robust to a particle covering fewer than half of them).
 fn sample_median(f: &FrameRef, b: &Blob) -> u8 {
-    let mut buf = [0u8; 64];
-    let mut n = 0usize;
-    let (ya, yb) = (b.y0 as usize + 3, (b.y1 as usize).saturating_sub(3));
-    let (xa, xb) = (b.x0 as usize + 3, (b.x1 as usize).saturating_sub(3));
-    let mut y = ya;
-    while y <= yb && n < buf.len() {
-        let row = &f.px[y * f.width..(y + 1) * f.width];
-        for &p in row[xa..=xb.max(xa)].iter().step_by(3) {
-            if n == buf.len() {
-                break;
-            }
-            buf[n] = p;
-            n += 1;
-        }
-        y += 2;
+    let (ya, yb) = (
+        b.y0 as usize + 3,
+        (b.y1 as usize).saturating_sub(3).max(b.y0 as usize + 3),
+    );
+    let (xa, xb) = (
+        b.x0 as usize + 3,
+        (b.x1 as usize).saturating_sub(3).max(b.x0 as usize + 3),
+    );
+    let (ya, yb) = (ya.min(f.height - 1), yb.min(f.height - 1));
+    let (xa, xb) = (xa.min(f.width - 1), xb.min(f.width - 1));
+    let mut v = [0u8; 16];
+    for (i, s) in v.iter_mut().enumerate() {
+        let y = ya + (yb - ya) * (i / 4) / 3;
+        let x = xa + (xb - xa) * (i % 4) / 3;
+        *s = f.px[y * f.width + x];
     }
-    if n == 0 {
-        return f.px[((b.y0 as usize + b.y1 as usize) / 2) * f.width + (b.x0 as usize + b.x1 as usize) / 2];
-    }
-    let (_, m, _) = buf[..n].select_nth_unstable(n / 2);
-    *m
+    v.sort_unstable();
+    v[8]
 }
 
 /// Robust noise scale of the frame, grey levels: the median absolute second difference

@@ -241,18 +241,20 @@ impl Profile<'_> {
         Some(PeakSample::new::<R>((c + kk as isize - 3) as f32, gk, ln))
     }
 
-    /// The paper's ruler step: the gradient norm |l(i+1) − l(i−1)| (samples beyond the
-    /// frame repeat the border pixel) at the two samples `start − 1` and `start` (the
-    /// bounding box's edge and the pixel before it), the larger refined by the parabola.
+    /// The paper's ruler step: from the bounding box's edge pixel `start`, the maximum of
+    /// the gradient norm |l(i+1) − l(i−1)| (samples beyond the frame repeat the border
+    /// pixel) among `start − 2 ..= start + 1`, refined by the 3-point parabola (eq. 4–7).
     pub fn ruler_step(&self, start: usize) -> Option<f32> {
         let len = self.len as isize;
         let at = |i: isize| self.at(i.clamp(0, len - 1) as usize);
         let g = |i: isize| (at(i + 1) - at(i - 1)).abs();
         let s = start as isize;
-        if s < 1 || s > len - 1 {
-            return None;
+        let mut j = (s - 2).max(0);
+        for i in (s - 1).max(0)..=(s + 1).min(len - 1) {
+            if g(i) > g(j) {
+                j = i;
+            }
         }
-        let j = if g(s - 1) > g(s) { s - 1 } else { s };
         let d = peak_offset(g(j - 1), g(j), g(j + 1), PeakFit::Parabola)?;
         Some(j as f32 + d)
     }

@@ -42,8 +42,11 @@ pub fn fill_centre_set(d: &Detection, algorithm: Algorithm, out: &mut CentreSet)
         _ => 0,
     };
     out.angle_rad = d.angle_rad as f32;
-    out.flags = if d.angle_measured { centre_flags::ANGLE_MEASURED } else { 0 }
-        | if d.overflow { centre_flags::WORK_CAP_HIT } else { 0 };
+    out.flags = if d.angle_measured {
+        centre_flags::ANGLE_MEASURED
+    } else {
+        0
+    } | if d.overflow { centre_flags::WORK_CAP_HIT } else { 0 };
     for status in [CupStatus::Measured, CupStatus::Filled, CupStatus::Rejected] {
         for c in d.cups.iter().filter(|c| c.status == status) {
             let (col, row) = c.cell.unwrap_or((NO_CELL, NO_CELL));

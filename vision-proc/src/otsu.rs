@@ -61,21 +61,25 @@ pub fn otsu(hist: &[u32]) -> Option<OtsuSplit> {
     let mean = sumf / nf;
     let var_total = sum_sq as f64 / nf - mean * mean;
     // Between-class variance × n²: (n·s₀ − S·w₀)² / (w₀·w₁).
-    let (mut best_t, mut best_v, mut best_w0, mut best_s0) = (lo, -1.0f64, 0u64, 0u64);
-    let (mut w0, mut s0) = (0u64, 0u64);
+    // Compared as fractions (d²·w₀'w₁' > d'²·w₀w₁) so the scan has no division.
+    let (mut best_t, mut best_num, mut best_den, mut best_w0, mut best_s0) = (lo, -1.0f64, 1.0f64, 0.0f64, 0.0f64);
+    let (mut w0, mut s0) = (0.0f64, 0.0f64);
     for (i, &c) in occupied[..occupied.len() - 1].iter().enumerate() {
         if c == 0 {
             continue;
         }
-        let t = lo + i;
-        w0 += c as u64;
-        s0 += t as u64 * c as u64;
-        let d = nf * s0 as f64 - sumf * w0 as f64;
-        let v = d * d / (w0 as f64 * (n - w0) as f64);
-        if v > best_v {
-            (best_t, best_v, best_w0, best_s0) = (t, v, w0, s0);
+        let t = (lo + i) as f64;
+        w0 += c as f64;
+        s0 += t * c as f64;
+        let d = nf * s0 - sumf * w0;
+        let num = d * d;
+        let den = w0 * (nf - w0);
+        if num * best_den > best_num * den {
+            (best_t, best_num, best_den, best_w0, best_s0) = (lo + i, num, den, w0, s0);
         }
     }
+    let best_v = best_num / best_den;
+    let (best_w0, best_s0) = (best_w0 as u64, best_s0 as u64);
     let w1 = n - best_w0;
     Some(OtsuSplit {
         threshold: best_t as u8,

@@ -57,10 +57,16 @@ fn worst_inputs() -> Vec<(&'static str, Vec<u8>)> {
         *p = state as u8;
     }
     let checker: Vec<u8> = (0..W * H)
-        .map(|i| if (i % W + i / W) % 2 == 0 { 0 } else { 255 })
+        .map(|i| if (i % W + i / W).is_multiple_of(2) { 0 } else { 255 })
         .collect();
     let checker3: Vec<u8> = (0..W * H)
-        .map(|i| if ((i % W) / 3 + (i / W) / 3) % 2 == 0 { 0 } else { 255 })
+        .map(|i| {
+            if ((i % W) / 3 + (i / W) / 3).is_multiple_of(2) {
+                0
+            } else {
+                255
+            }
+        })
         .collect();
     let stripes: Vec<u8> = (0..W * H).map(|i| if (i / W) % 4 < 2 { 30 } else { 220 }).collect();
     vec![

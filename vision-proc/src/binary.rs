@@ -167,6 +167,71 @@ pub fn close3(img: &mut BitImage, a: &mut BitImage, b: &mut BitImage) {
     morph3(a, img, b, true);
 }
 
+/// Thresholds with a per-column threshold for each tile row: pixel (x, y) is foreground
+/// when `pixel > thr[row_tile[y]·width + x]` (`above`), else when it is ≤.
+pub fn threshold_by_column(
+    pixels: &[u8],
+    width: usize,
+    height: usize,
+    thr: &[u8],
+    row_tile: &[u8],
+    above: bool,
+    out: &mut BitImage,
+) {
+    out.reshape(width, height);
+    let wpr = out.words_per_row;
+    let mask = out.last_word_mask();
+    for y in 0..height {
+        let row = &pixels[y * width..(y + 1) * width];
+        let t = &thr[row_tile[y] as usize * width..(row_tile[y] as usize + 1) * width];
+        let dst = &mut out.bits[y * wpr..(y + 1) * wpr];
+        for (w, (chunk, tc)) in row.chunks(64).zip(t.chunks(64)).enumerate() {
+            dst[w] = pack_above_each(chunk, tc);
+        }
+        if !above {
+            for w in dst.iter_mut() {
+                *w = !*w;
+            }
+            dst[wpr - 1] &= mask;
+        }
+    }
+}
+
+/// Bits of (p[i] > t[i]) for up to 64 pixels.
+#[inline]
+fn pack_above_each(chunk: &[u8], t: &[u8]) -> u64 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if chunk.len() == 64 && t.len() == 64 {
+            // SAFETY: SSE2 is part of the x86_64 baseline; both slices have 64 bytes.
+            return unsafe { pack_above_each_sse2(chunk, t) };
+        }
+    }
+    let mut w = 0u64;
+    for (i, (&p, &q)) in chunk.iter().zip(t).enumerate() {
+        w |= ((p > q) as u64) << i;
+    }
+    w
+}
+
+#[cfg(target_arch = "x86_64")]
+#[inline]
+unsafe fn pack_above_each_sse2(chunk: &[u8], t: &[u8]) -> u64 {
+    use std::arch::x86_64::*;
+    // SAFETY: the caller guarantees 64 readable bytes in each slice; loads are unaligned.
+    unsafe {
+        let bias = _mm_set1_epi8(i8::MIN);
+        let mut w = 0u64;
+        for k in 0..4 {
+            let v = _mm_loadu_si128(chunk.as_ptr().add(16 * k) as *const __m128i);
+            let tv = _mm_loadu_si128(t.as_ptr().add(16 * k) as *const __m128i);
+            let gt = _mm_cmpgt_epi8(_mm_xor_si128(v, bias), _mm_xor_si128(tv, bias));
+            w |= (_mm_movemask_epi8(gt) as u16 as u64) << (16 * k);
+        }
+        w
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -236,70 +301,5 @@ mod tests {
         let (mut e, mut t) = (BitImage::with_capacity(1, 1), BitImage::with_capacity(1, 1));
         morph3(&img, &mut e, &mut t, true);
         assert_eq!(to_rows(&e), vec!["....", ".##.", "...."]);
-    }
-}
-
-/// Thresholds with a per-column threshold for each tile row: pixel (x, y) is foreground
-/// when `pixel > thr[row_tile[y]·width + x]` (`above`), else when it is ≤.
-pub fn threshold_by_column(
-    pixels: &[u8],
-    width: usize,
-    height: usize,
-    thr: &[u8],
-    row_tile: &[u8],
-    above: bool,
-    out: &mut BitImage,
-) {
-    out.reshape(width, height);
-    let wpr = out.words_per_row;
-    let mask = out.last_word_mask();
-    for y in 0..height {
-        let row = &pixels[y * width..(y + 1) * width];
-        let t = &thr[row_tile[y] as usize * width..(row_tile[y] as usize + 1) * width];
-        let dst = &mut out.bits[y * wpr..(y + 1) * wpr];
-        for (w, (chunk, tc)) in row.chunks(64).zip(t.chunks(64)).enumerate() {
-            dst[w] = pack_above_each(chunk, tc);
-        }
-        if !above {
-            for w in dst.iter_mut() {
-                *w = !*w;
-            }
-            dst[wpr - 1] &= mask;
-        }
-    }
-}
-
-/// Bits of (p[i] > t[i]) for up to 64 pixels.
-#[inline]
-fn pack_above_each(chunk: &[u8], t: &[u8]) -> u64 {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if chunk.len() == 64 && t.len() == 64 {
-            // SAFETY: SSE2 is part of the x86_64 baseline; both slices have 64 bytes.
-            return unsafe { pack_above_each_sse2(chunk, t) };
-        }
-    }
-    let mut w = 0u64;
-    for (i, (&p, &q)) in chunk.iter().zip(t).enumerate() {
-        w |= ((p > q) as u64) << i;
-    }
-    w
-}
-
-#[cfg(target_arch = "x86_64")]
-#[inline]
-unsafe fn pack_above_each_sse2(chunk: &[u8], t: &[u8]) -> u64 {
-    use std::arch::x86_64::*;
-    // SAFETY: the caller guarantees 64 readable bytes in each slice; loads are unaligned.
-    unsafe {
-        let bias = _mm_set1_epi8(i8::MIN);
-        let mut w = 0u64;
-        for k in 0..4 {
-            let v = _mm_loadu_si128(chunk.as_ptr().add(16 * k) as *const __m128i);
-            let tv = _mm_loadu_si128(t.as_ptr().add(16 * k) as *const __m128i);
-            let gt = _mm_cmpgt_epi8(_mm_xor_si128(v, bias), _mm_xor_si128(tv, bias));
-            w |= (_mm_movemask_epi8(gt) as u16 as u64) << (16 * k);
-        }
-        w
     }
 }

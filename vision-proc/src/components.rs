@@ -284,7 +284,7 @@ mod tests {
         assert_eq!(a.box_centre(), [0.5, 0.5]);
         let b = l.blobs[1]; // 8-connected diagonal chain
         assert_eq!((b.x0, b.y0, b.x1, b.y1, b.area), (4, 0, 6, 2, 4));
-        assert_eq!((b.sum_x, b.sum_y), (6 + 5 + 6 + 4, 0 + 1 + 1 + 2));
+        assert_eq!((b.sum_x, b.sum_y), (6 + 5 + 6 + 4, 1 + 1 + 2));
         let c = l.blobs[2];
         assert_eq!((c.x0, c.y0, c.x1, c.y1, c.area), (1, 4, 3, 4, 3));
         assert_eq!(c.sum_x, 1 + 2 + 3);

@@ -540,16 +540,15 @@ impl Detector {
             };
             let start = self.edge_obs.len();
             if rejection.is_none() && cfg.algorithm == Algorithm::EdgeFit {
-                collect_edges(
-                    &frame,
-                    &blob,
+                let ctx = EdgeContext {
                     sign,
                     contrast,
-                    &cfg,
-                    &self.ln,
-                    &mut self.edge_obs,
-                    &mut self.kappa,
-                );
+                    noise: 0.0,
+                    kappa: [0.0; 2],
+                    cfg: &cfg,
+                    ln: &self.ln,
+                };
+                collect_edges(&frame, &blob, &ctx, &mut self.edge_obs, &mut self.kappa);
             }
             self.obs_range.push((start, self.edge_obs.len()));
             let c = blob.box_centre();
@@ -594,13 +593,18 @@ impl Detector {
                 Algorithm::Cog => cog_centre(&frame, &self.bits, &blob, sign as f32, contrast, &cfg, &mut self.trace),
                 Algorithm::EdgeFit => {
                     let (a, b) = self.obs_range[ci];
+                    let ctx = EdgeContext {
+                        sign,
+                        contrast,
+                        noise,
+                        kappa,
+                        cfg: &cfg,
+                        ln: &self.ln,
+                    };
                     edgefit_centre(
                         &blob,
                         &self.edge_obs[a..b],
-                        kappa,
-                        cfg.peak_width,
-                        noise,
-                        &cfg,
+                        &ctx,
                         &mut self.points,
                         &mut self.fit_scratch,
                     )
@@ -1029,18 +1033,29 @@ fn interior_anomaly(f: &FrameRef, b: &Blob, sign: f32, contrast: f64, noise: f64
     bad >= 3
 }
 
-/// Gradient peaks along the four sides of a blob (away from the rounded corners), each
-/// tracked from line to line: columns for the top and bottom, rows for the left and right.
-fn collect_edges(
-    f: &FrameRef,
-    b: &Blob,
+/// What the edge measurement of one frame shares.
+struct EdgeContext<'a> {
+    /// +1 for bright cups, −1 for dark ones.
     sign: i32,
     contrast: f64,
-    cfg: &DetectorConfig,
-    ln: &LnTable,
-    out: &mut Vec<EdgeObs>,
-    kappa: &mut [Vec<f32>; 2],
-) {
+    /// Robust noise scale, grey levels.
+    noise: f64,
+    /// Log-gradient curvature of vertical and horizontal profiles.
+    kappa: [f32; 2],
+    cfg: &'a DetectorConfig,
+    ln: &'a LnTable,
+}
+
+/// Gradient peaks along the four sides of a blob (away from the rounded corners), each
+/// tracked from line to line: columns for the top and bottom, rows for the left and right.
+fn collect_edges(f: &FrameRef, b: &Blob, e: &EdgeContext, out: &mut Vec<EdgeObs>, kappa: &mut [Vec<f32>; 2]) {
+    let EdgeContext {
+        sign,
+        contrast,
+        cfg,
+        ln,
+        ..
+    } = *e;
     let c = b.box_centre();
     let min_g = (0.25 * contrast) as i32;
     let (x0, x1, y0, y1) = (b.x0 as i32, b.x1 as i32, b.y0 as i32, b.y1 as i32);
@@ -1098,13 +1113,11 @@ fn collect_edges(
 fn edgefit_centre(
     b: &Blob,
     obs: &[EdgeObs],
-    kappa: [f32; 2],
-    width: PeakWidth,
-    noise: f64,
-    cfg: &DetectorConfig,
+    e: &EdgeContext,
     pts: &mut SidePoints,
     scratch: &mut FitScratch,
 ) -> Result<([f64; 2], RectFit), Rejection> {
+    let (kappa, width, noise, cfg) = (e.kappa, e.cfg.peak_width, e.noise, e.cfg);
     pts.clear();
     let mut step = [0f32; 4];
     for o in obs {

@@ -200,7 +200,9 @@ impl Profile<'_> {
         min_gradient: i32,
         ln: &LnTable,
     ) -> Option<PeakSample> {
-        let c = near.round() as isize;
+        // Nearest integer without a libm call (`round` is not inlined on baseline x86-64);
+        // `near` ≥ −0.5 here.
+        let c = (near + 0.5).max(0.0) as isize;
         let len = self.len as isize;
         // Samples c − 4 ..= c + 4 give differences at c − 3 ..= c + 3 (g[0..7]); near the
         // frame's border the missing ones are marked and their differences dropped.

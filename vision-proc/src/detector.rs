@@ -902,10 +902,23 @@ fn cog_centre(
     let m = 2usize;
     let (xa, ya) = ((x0 as usize).saturating_sub(m), (y0 as usize).saturating_sub(m));
     let (xb, yb) = ((x1 as usize + m).min(f.width - 1), (y1 as usize + m).min(f.height - 1));
-    // Bank level: the darker (brighter, for dark cups) of the box's corners' neighbourhood
-    // is not needed; the bank is the cup level minus the contrast, from the interior.
-    let interior = sample_median(f, b);
-    let bank = interior as f64 - sign as f64 * contrast;
+    // Bank level: the mean of the window's outer ring, which lies on the bank around the
+    // cup; falls back to the cup level minus the contrast when the ring is cut by the frame.
+    let (mut ring, mut nr) = (0.0, 0usize);
+    for y in ya..=yb {
+        for x in xa..=xb {
+            if y == ya || y == yb || x == xa || x == xb {
+                ring += f.px[y * f.width + x] as f64;
+                nr += 1;
+            }
+        }
+    }
+    let cut = xa + m > x0 as usize || ya + m > y0 as usize || xb < x1 as usize + m || yb < y1 as usize + m;
+    let bank = if cut || nr == 0 {
+        sample_median(f, b) as f64 - sign as f64 * contrast
+    } else {
+        ring / nr as f64
+    };
     let (mut sw, mut sx, mut sy) = (0.0, 0.0, 0.0);
     for y in ya..=yb {
         let row = &f.px[y * f.width..(y + 1) * f.width];

@@ -1025,14 +1025,23 @@ fn interior_anomaly(f: &FrameRef, b: &Blob, sign: f32, contrast: f64, noise: f64
         let (up, down) = if vertical { (row(y - 2), row(y + 2)) } else { (r, r) };
         // The rows next to the long sides are dimmed by their blur: no level test there.
         let patch_here = if y > ya && y < yb { patch } else { i32::MAX };
-        // Branch-free over the row so that it vectorises.
-        for x in 0..n {
-            let p = r[x + 2] as i32;
-            let dh = 2 * p - r[x] as i32 - r[x + 4] as i32;
-            let dv = 2 * p - up[x + 2] as i32 - down[x + 2] as i32;
-            let hit = (dh.abs() > dip) | (dv.abs() > dip) | (s * (med - p) > patch_here);
-            bad += hit as u32;
-        }
+        // Branch-free over equal-length slices, in i16, so that it vectorises.
+        let (dip16, patch16) = (dip.min(i16::MAX as i32) as i16, patch_here.min(i16::MAX as i32) as i16);
+        let (s16, med16) = (s as i16, med as i16);
+        let row_bad: u16 = r[..n]
+            .iter()
+            .zip(&r[2..n + 2])
+            .zip(&r[4..n + 4])
+            .zip(&up[2..n + 2])
+            .zip(&down[2..n + 2])
+            .map(|((((&a, &p), &e), &u), &dn)| {
+                let p = p as i16;
+                let dh = 2 * p - a as i16 - e as i16;
+                let dv = 2 * p - u as i16 - dn as i16;
+                ((dh.abs() > dip16) | (dv.abs() > dip16) | (s16 * (med16 - p) > patch16)) as u16
+            })
+            .sum();
+        bad += row_bad as u32;
         if y == ya || y == yb {
             continue; // the ends of these rows are in the rounded corners
         }
@@ -1059,8 +1068,8 @@ struct EdgeContext<'a> {
     ln: &'a LnTable,
 }
 
-/// Gradient peaks along the four sides of a blob (away from the rounded corners), each
-/// tracked from line to line: columns for the top and bottom, rows for the left and right.
+/// Gradient peaks along the four sides of a blob (away from the rounded corners): columns
+/// for the top and bottom, rows for the left and right.
 fn collect_edges(f: &FrameRef, b: &Blob, e: &EdgeContext, out: &mut Vec<EdgeObs>, kappa: &mut [Vec<f32>; 2]) {
     let EdgeContext {
         sign,
@@ -1087,7 +1096,10 @@ fn collect_edges(f: &FrameRef, b: &Blob, e: &EdgeContext, out: &mut Vec<EdgeObs>
         (RIGHT, x1 as f32 + 0.5, -sign, false),
     ];
     for (side, start, s, vertical) in sides {
-        let mut near = start;
+        // Every profile searches ±2 px around the box edge (enough for the drift of a side
+        // rotated by a few degrees): the profiles do not depend on each other, so the
+        // processor overlaps them instead of waiting for one to finish before the next.
+        let near = start;
         let (from, to) = if vertical {
             (x0 + mx, x1 - mx)
         } else {
@@ -1106,7 +1118,6 @@ fn collect_edges(f: &FrameRef, b: &Blob, e: &EdgeContext, out: &mut Vec<EdgeObs>
             if (p.k - start).abs() > max_drift {
                 continue;
             }
-            near = p.k;
             // Every fourth profile is plenty for the frame's median curvature.
             if t % 4 == 0 && p.curvature.is_finite() {
                 kappa[usize::from(!vertical)].push(p.curvature);

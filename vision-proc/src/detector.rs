@@ -4,7 +4,10 @@
 
 use crate::binary::{close3, open3, BitImage};
 use crate::components::{trace_boundary, Blob, Labeler};
-use crate::edges::{fit_rect, FitScratch, LnTable, PeakSample, Profile, RectFit, SidePoints, BOTTOM, LEFT, RIGHT, TOP};
+use crate::edges::{
+    fit_rect, long_side_peaks, FitScratch, LnTable, PeakSample, Profile, RectFit, SidePoints, BOTTOM, LEFT, RIGHT,
+    SIDE_CHUNK, TOP,
+};
 use crate::grid::{complete, GridInput, GridLayout, GridSpec};
 use crate::otsu::{otsu, OtsuSplit};
 
@@ -1095,10 +1098,10 @@ fn collect_edges(f: &FrameRef, b: &Blob, e: &EdgeContext, out: &mut Vec<EdgeObs>
         (LEFT, x0 as f32 - 0.5, sign, false),
         (RIGHT, x1 as f32 + 0.5, -sign, false),
     ];
+    let mut batch = [None; SIDE_CHUNK];
     for (side, start, s, vertical) in sides {
         // Every profile searches ±2 px around the box edge (enough for the drift of a side
-        // rotated by a few degrees): the profiles do not depend on each other, so the
-        // processor overlaps them instead of waiting for one to finish before the next.
+        // rotated by a few degrees), so profiles do not depend on each other.
         let near = start;
         let (from, to) = if vertical {
             (x0 + mx, x1 - mx)
@@ -1106,17 +1109,10 @@ fn collect_edges(f: &FrameRef, b: &Blob, e: &EdgeContext, out: &mut Vec<EdgeObs>
             (y0 + my, y1 - my)
         };
         let (along0, across0) = if vertical { (c[0], c[1]) } else { (c[1], c[0]) };
-        for t in from..=to {
-            let profile = if vertical {
-                f.column(t as usize)
-            } else {
-                f.row(t as usize)
-            };
-            let Some(mut p) = profile.peak_sample(near, s, min_g, reach[usize::from(!vertical)] as usize, ln) else {
-                continue;
-            };
+        let r = reach[usize::from(!vertical)] as usize;
+        let mut push = |t: i32, mut p: PeakSample, out: &mut Vec<EdgeObs>| {
             if (p.k - start).abs() > max_drift {
-                continue;
+                return;
             }
             // Every fourth profile is plenty for the frame's median curvature.
             if t % 4 == 0 && p.curvature.is_finite() {
@@ -1128,6 +1124,32 @@ fn collect_edges(f: &FrameRef, b: &Blob, e: &EdgeContext, out: &mut Vec<EdgeObs>
                 along: (t as f64 - along0) as f32,
                 peak: p,
             });
+        };
+        if vertical && r == 1 && from >= 0 && to >= from {
+            // Whole row segments at a time.
+            let mut t0 = from;
+            while t0 <= to {
+                let n = ((to - t0 + 1) as usize).min(SIDE_CHUNK);
+                let c0 = (near + 0.5).max(0.0) as isize;
+                long_side_peaks(f.px, f.width, f.height, t0 as usize, n, c0, s, min_g, ln, &mut batch);
+                for (i, p) in batch[..n].iter().enumerate() {
+                    if let Some(p) = *p {
+                        push(t0 + i as i32, p, out);
+                    }
+                }
+                t0 += n as i32;
+            }
+            continue;
+        }
+        for t in from..=to {
+            let profile = if vertical {
+                f.column(t as usize)
+            } else {
+                f.row(t as usize)
+            };
+            if let Some(p) = profile.peak_sample(near, s, min_g, r, ln) {
+                push(t, p, out);
+            }
         }
     }
 }

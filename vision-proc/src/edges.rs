@@ -87,12 +87,10 @@ pub struct PeakSample {
     /// ln g(k−1) − 2 ln g(k) + ln g(k+1): −1/s² for a Gaussian peak of width s (px); NaN
     /// when a neighbour is missing.
     pub curvature: f32,
-    sw: f32,
-    si: f32,
-    sii: f32,
-    siii: f32,
-    swl: f32,
-    swil: f32,
+    /// The weighted fit reduced to the two terms of its offset: δ = −p/κ + q (NaN when the
+    /// samples do not determine it).
+    p: f32,
+    q: f32,
 }
 
 impl PeakSample {
@@ -110,24 +108,35 @@ impl PeakSample {
         let sii = 4.0 * (w[4] + w[0]) + (w[3] + w[1]);
         let siii = 8.0 * (w[4] - w[0]) + (w[3] - w[1]);
         let wl = [w[0] * l[0], w[1] * l[1], w[2] * l[2], w[3] * l[3], w[4] * l[4]];
-        let swl = wl[0] + wl[1] + wl[2] + wl[3] + wl[4];
+        let swl = (wl[0] + wl[4]) + (wl[1] + wl[3]) + wl[2];
         let swil = 2.0 * (wl[4] - wl[0]) + (wl[3] - wl[1]);
         let curvature = if g[1] > 0 && g[3] > 0 {
             l[1] - 2.0 * l[2] + l[3]
         } else {
             f32::NAN
         };
+        Self::from_sums(k, g[2] as f32, l[2], curvature, [sw, si, sii, siii, swl, swil])
+    }
+
+    /// From the weighted sums Σw, Σwi, Σwi², Σwi³, Σw·ln g, Σwi·ln g of a fit of
+    /// ln g = α + β·i + κ·i²/2: β = (Σw·Σwiy − Σwi·Σwy)/(Σw·Σwi² − (Σwi)²) with
+    /// y = ln g − κi²/2, and the vertex δ = −β/κ = −p/κ + q.
+    #[inline(always)]
+    fn from_sums(k: f32, g: f32, lb: f32, curvature: f32, s: [f32; 6]) -> Self {
+        let [sw, si, sii, siii, swl, swil] = s;
+        let den = sw * sii - si * si;
+        let (p, q) = if den > 1e-6 * sw * sw {
+            ((sw * swil - si * swl) / den, 0.5 * (sw * siii - si * sii) / den)
+        } else {
+            (f32::NAN, f32::NAN)
+        };
         Self {
             k,
-            g: g[2] as f32,
-            lb: l[2],
+            g,
+            lb,
             curvature,
-            sw,
-            si,
-            sii,
-            siii,
-            swl,
-            swil,
+            p,
+            q,
         }
     }
 
@@ -140,14 +149,83 @@ impl PeakSample {
     /// free three-point fit and works with samples missing at the frame's border.
     #[inline]
     pub fn position(&self, kappa: f32) -> Option<f32> {
-        let sy = self.swl - 0.5 * kappa * self.sii;
-        let siy = self.swil - 0.5 * kappa * self.siii;
-        let den = self.sw * self.sii - self.si * self.si;
-        if den <= 1e-6 * self.sw * self.sw {
-            return None;
-        }
-        let d = -(self.sw * siy - self.si * sy) / (den * kappa);
+        let d = -self.p / kappa + self.q;
         (d.abs() <= 0.75).then_some(self.k + d)
+    }
+}
+
+/// Most columns one call of [`long_side_peaks`] handles at once.
+pub const SIDE_CHUNK: usize = 64;
+
+/// The gradient peaks of a horizontal side (the top or bottom of a cup) for the columns
+/// `x0 .. x0 + n` (n ≤ [`SIDE_CHUNK`]) of a `width × height` frame, each searched within
+/// ±2 rows of row `c`, with the ±1 neighbours of the peak (as [`Profile::peak_sample`] with
+/// reach 1, and the same results). The symmetric differences of whole row segments are
+/// computed first, then the peak row of every column is picked without branches, so the
+/// work vectorises across columns instead of walking one column at a time. `out[i]` is
+/// `None` where column x0 + i has no valid peak.
+#[allow(clippy::too_many_arguments)]
+pub fn long_side_peaks(
+    px: &[u8],
+    width: usize,
+    height: usize,
+    x0: usize,
+    n: usize,
+    c: isize,
+    sign: i32,
+    min_gradient: i32,
+    ln: &LnTable,
+    out: &mut [Option<PeakSample>],
+) {
+    const NONE: i16 = i16::MIN;
+    let n = n.min(SIDE_CHUNK).min(width.saturating_sub(x0)).min(out.len());
+    // g[j][i]: difference at row c − 3 + j, from rows c − 4 + j and c − 2 + j.
+    let mut g = [[NONE; SIDE_CHUNK]; 7];
+    for (j, gj) in g.iter_mut().enumerate() {
+        let (lo, hi) = (c + j as isize - 4, c + j as isize - 2);
+        if lo < 0 || hi >= height as isize {
+            continue;
+        }
+        let a = &px[lo as usize * width + x0..][..n];
+        let b = &px[hi as usize * width + x0..][..n];
+        let s = sign as i16;
+        for ((d, &u), &v) in gj[..n].iter_mut().zip(a).zip(b) {
+            *d = s * (v as i16 - u as i16);
+        }
+    }
+    // Peak among rows c − 2 ..= c + 2 (g[1..=5]) and its neighbours, branch-free.
+    let mut best = [NONE; SIDE_CHUNK];
+    let mut kk = [1u8; SIDE_CHUNK];
+    let mut below = [NONE; SIDE_CHUNK];
+    let mut above = [NONE; SIDE_CHUNK];
+    best[..n].copy_from_slice(&g[1][..n]);
+    below[..n].copy_from_slice(&g[0][..n]);
+    above[..n].copy_from_slice(&g[2][..n]);
+    for j in 2..=5 {
+        for i in 0..n {
+            let take = g[j][i] > best[i];
+            best[i] = if take { g[j][i] } else { best[i] };
+            kk[i] = if take { j as u8 } else { kk[i] };
+            below[i] = if take { g[j - 1][i] } else { below[i] };
+            above[i] = if take { g[j + 1][i] } else { above[i] };
+        }
+    }
+    let min_g = min_gradient.max(1) as i16;
+    for i in 0..n {
+        let b = best[i];
+        if b < min_g || below[i] > b || above[i] > b {
+            out[i] = None;
+            continue;
+        }
+        let k = (c + kk[i] as isize - 3) as f32;
+        let gv = [
+            0u16,
+            below[i].clamp(0, 510) as u16,
+            b as u16,
+            above[i].clamp(0, 510) as u16,
+            0u16,
+        ];
+        out[i] = Some(PeakSample::new::<1>(k, gv, ln));
     }
 }
 

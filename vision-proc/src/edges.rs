@@ -544,6 +544,53 @@ pub fn fit_rect(p: &SidePoints, min_points: [usize; 4], min_tol: f64, scratch: &
 mod tests {
     use super::*;
 
+    /// A `w × h` frame with a blurred horizontal step at row `edge` plus deterministic noise.
+    fn step_frame(w: usize, h: usize, edge: f32, noise: u32) -> Vec<u8> {
+        let mut state = 0x1234_5678u32;
+        (0..w * h)
+            .map(|i| {
+                let (x, y) = ((i % w) as f32, (i / w) as f32);
+                let e = edge + 0.02 * x;
+                let v = 50.0 + 150.0 / (1.0 + (-(y - e) * 1.7).exp());
+                state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                let n = (state >> 16) % (2 * noise + 1);
+                (v + n as f32 - noise as f32).clamp(0.0, 255.0) as u8
+            })
+            .collect()
+    }
+
+    #[test]
+    fn batched_side_equals_profile_by_profile() {
+        let ln = LnTable::default();
+        let (w, h) = (70usize, 20usize);
+        for (edge, c) in [(8.3f32, 8isize), (8.3, 9), (1.4, 1), (1.4, 2), (17.8, 18), (0.6, 0)] {
+            for sign in [1, -1] {
+                let px = step_frame(w, h, edge, 6);
+                let mut batch = [None; SIDE_CHUNK];
+                long_side_peaks(&px, w, h, 3, 60, c, sign, 20, &ln, &mut batch);
+                for (i, got) in batch[..60].iter().enumerate() {
+                    let col = Profile {
+                        px: &px,
+                        base: 3 + i,
+                        step: w,
+                        len: h,
+                    };
+                    let want = col.peak_sample(c as f32, sign, 20, 1, &ln);
+                    // Debug form, so that a NaN curvature compares equal to itself.
+                    assert_eq!(
+                        format!("{got:?}"),
+                        format!("{want:?}"),
+                        "edge {edge} c {c} sign {sign} column {}",
+                        3 + i
+                    );
+                }
+                if sign == 1 && c >= 2 {
+                    assert!(batch[..60].iter().any(Option::is_some), "edge {edge}: peaks found");
+                }
+            }
+        }
+    }
+
     #[test]
     fn fast_ln_is_accurate() {
         for &x in &[1e-3f32, 0.1, 0.5, 0.9, 1.0, 1.5, 2.0, 7.3, 250.0, 1e4] {

@@ -9,7 +9,7 @@
 //! the radiance; shot and read noise are Gaussian with variance read² + shot·I; the sensor
 //! quantises to 8 bits.
 
-use crate::erf_lut::{normal_cdf, GaussLut};
+use crate::erf_lut::GaussLut;
 use crate::rng::Rng;
 use crate::substrate::{Blemish, DefectKind, Substrate};
 use serde::{Deserialize, Serialize};
@@ -192,7 +192,17 @@ impl Renderer {
         };
         let contrast = scene.lighting.cup_level - scene.lighting.bank_level;
         let corner_px = scene.substrate.config.geometry.corner_radius_um / k;
-        let steps = ((view.motion_px[0].hypot(view.motion_px[1]) / 0.25).ceil() as usize).clamp(1, 32);
+        // Motion blur: the part along the cups' long axis u is integrated in closed form
+        // (a box along u, see `GaussLut::moving_pixel_box`); the part across (v, small in a
+        // scan along a row) by sub-exposures at most 0.25 px apart.
+        let motion_u = ca * view.motion_px[0] + sa * view.motion_px[1];
+        let motion_v = -sa * view.motion_px[0] + ca * view.motion_px[1];
+        let motion_u = if motion_u.abs() >= 0.05 { motion_u.abs() } else { 0.0 };
+        let steps = if motion_v.abs() >= 0.05 {
+            ((motion_v.abs() / 0.25).ceil() as usize).clamp(1, 32)
+        } else {
+            1
+        };
         let mut truths = Vec::new();
         for cup in &scene.substrate.cups {
             let c = to_image(cup.centre_um);
@@ -223,13 +233,18 @@ impl Renderer {
                 continue;
             }
             for s in 0..steps {
-                let t = (s as f64 + 0.5) / steps as f64 - 0.5;
-                let cc = [c[0] + t * view.motion_px[0], c[1] + t * view.motion_px[1]];
+                let t = if steps > 1 {
+                    (s as f64 + 0.5) / steps as f64 - 0.5
+                } else {
+                    0.0
+                };
+                let cc = [c[0] - t * sa * motion_v, c[1] + t * ca * motion_v];
                 self.add_cup(
                     cup,
                     cc,
                     [ca, sa],
                     corner_px,
+                    motion_u,
                     k,
                     sigma,
                     contrast / steps as f64,
@@ -257,14 +272,15 @@ impl Renderer {
                 let (x, y) = (i as f64, j as f64);
                 let mut radiance = scene.lighting.bank_level + self.acc[idx];
                 for (p, q, b) in &blemishes {
-                    radiance *= 1.0 - blemish_cover(b, *p, *q, x, y, k, sd);
+                    radiance *= 1.0 - blemish_cover(&self.lut, b, *p, *q, x, y, k, sd);
                 }
                 let (xn, yn) = ((x - cx) / nx, (y - cy) / ny);
                 let shade = 1.0 + shading[0] * xn + shading[1] * yn + shading[2] * (xn * xn + yn * yn);
                 let signal = (radiance * shade).max(0.0);
                 let sd_noise = (scene.noise.read * scene.noise.read + scene.noise.shot * signal).sqrt();
                 let v = signal + sd_noise * noise_rng.normal();
-                out[idx] = v.round().clamp(0.0, 255.0) as u8;
+                // Round to nearest (the clamp makes the value non-negative).
+                out[idx] = (v.clamp(0.0, 255.0) + 0.5) as u8;
             }
         }
         FrameTruth {
@@ -287,6 +303,7 @@ impl Renderer {
         c: [f64; 2],
         axes: [f64; 2],
         corner_px: f64,
+        motion_u: f64,
         k: f64,
         sigma: f64,
         amp: f64,
@@ -297,8 +314,8 @@ impl Renderer {
         let (hw, hh) = (cup.size_um[0] / (2.0 * k), cup.size_um[1] / (2.0 * k));
         let r = corner_px.min(hw).min(hh);
         let reach = REACH_SIGMAS * sigma + 1.0;
-        let ext_x = hw * ca.abs() + hh * sa.abs() + reach;
-        let ext_y = hw * sa.abs() + hh * ca.abs() + reach;
+        let ext_x = (hw + 0.5 * motion_u) * ca.abs() + hh * sa.abs() + reach;
+        let ext_y = (hw + 0.5 * motion_u) * sa.abs() + hh * ca.abs() + reach;
         let i0 = (c[0] - ext_x).floor().max(0.0) as usize;
         let i1 = ((c[0] + ext_x).ceil().max(0.0) as usize).min(width);
         let j0 = (c[1] - ext_y).floor().max(0.0) as usize;
@@ -330,17 +347,60 @@ impl Renderer {
         let refl = &cup.reflectance;
         let s2 = sigma * sigma;
         let lut = &self.lut;
+        let inner_u = hw - 0.5 - 0.5 * motion_u - 5.5 * sigma;
+        let inner_v = hh - 0.5 - 5.5 * sigma;
+        // Bumps along a row: the exponent is a quadratic in the column, so exp(−q) follows
+        // from the previous column by two multiplications (E ← E·R, R ← R·Q).
+        const MAX_BUMPS: usize = 4;
+        let nb = refl.bumps.len().min(MAX_BUMPS);
+        let (alpha, beta) = (k * ca, -k * sa);
+        let bump_q: [f64; MAX_BUMPS] = std::array::from_fn(|b| {
+            if b < nb {
+                let inv = 1.0 / (refl.bumps[b].sigma_um * refl.bumps[b].sigma_um);
+                (-inv * (alpha * alpha + beta * beta)).exp()
+            } else {
+                0.0
+            }
+        });
         for j in j0..j1 {
             let dy = j as f64 - c[1];
+            let dx0 = i0 as f64 - c[0];
+            let (u0, v0) = (ca * dx0 + sa * dy, -sa * dx0 + ca * dy);
+            let mut bump_e = [0f64; MAX_BUMPS];
+            let mut bump_r = [0f64; MAX_BUMPS];
+            for b in 0..nb {
+                let bp = &refl.bumps[b];
+                let inv = 1.0 / (bp.sigma_um * bp.sigma_um);
+                let (du0, dv0) = (u0 * k - bp.at_um[0], v0 * k - bp.at_um[1]);
+                bump_e[b] = bp.amplitude * (-0.5 * inv * (du0 * du0 + dv0 * dv0)).exp();
+                bump_r[b] = (-0.5 * inv * (2.0 * (du0 * alpha + dv0 * beta) + alpha * alpha + beta * beta)).exp();
+            }
             for i in i0..i1 {
                 let dx = i as f64 - c[0];
                 let u = ca * dx + sa * dy;
                 let v = -sa * dx + ca * dy;
-                let (pu, dpu) = lut.pixel_box(u, hw, sigma);
+                // This column's bump values; advance the recurrence for the next one.
+                let e_here = bump_e;
+                for b in 0..nb {
+                    bump_e[b] *= bump_r[b];
+                    bump_r[b] *= bump_q[b];
+                }
+                // Deep inside the cup the blurred box is 1 with zero slope (to 1e-7).
+                let (pu, dpu) = if u.abs() < inner_u {
+                    (1.0, 0.0)
+                } else if motion_u > 0.0 {
+                    lut.moving_pixel_box(u, hw, sigma, motion_u)
+                } else {
+                    lut.pixel_box(u, hw, sigma)
+                };
                 if pu < 1e-9 {
                     continue;
                 }
-                let (pv, dpv) = lut.pixel_box(v, hh, sigma);
+                let (pv, dpv) = if v.abs() < inner_v {
+                    (1.0, 0.0)
+                } else {
+                    lut.pixel_box(v, hh, sigma)
+                };
                 if pv < 1e-9 {
                     continue;
                 }
@@ -351,10 +411,9 @@ impl Renderer {
                 let mut cval = 1.0 + refl.gradient_per_um[0] * uu + refl.gradient_per_um[1] * vu;
                 let mut gu = refl.gradient_per_um[0] * k;
                 let mut gv = refl.gradient_per_um[1] * k;
-                for b in &refl.bumps {
+                for (b, &e) in refl.bumps.iter().zip(&e_here) {
                     let (du, dv) = (uu - b.at_um[0], vu - b.at_um[1]);
                     let inv = 1.0 / (b.sigma_um * b.sigma_um);
-                    let e = b.amplitude * (-0.5 * (du * du + dv * dv) * inv).exp();
                     cval += e;
                     gu -= e * du * inv * k;
                     gv -= e * dv * inv * k;
@@ -368,7 +427,11 @@ impl Renderer {
                     }
                 }
                 if let Some((nc, nh)) = notch {
-                    let (nu, _) = lut.pixel_box(u - nc[0], nh[0], sigma);
+                    let (nu, _) = if motion_u > 0.0 {
+                        lut.moving_pixel_box(u - nc[0], nh[0], sigma, motion_u)
+                    } else {
+                        lut.pixel_box(u - nc[0], nh[0], sigma)
+                    };
                     let (nv, _) = lut.pixel_box(v - nc[1], nh[1], sigma);
                     m -= nu * nv;
                 }
@@ -380,7 +443,9 @@ impl Renderer {
 }
 
 /// Fraction of light a blemish takes away at image point (x, y).
-fn blemish_cover(b: &Blemish, p: [f64; 2], q: [f64; 2], x: f64, y: f64, k: f64, sd: f64) -> f64 {
+#[allow(clippy::too_many_arguments)]
+fn blemish_cover(lut: &GaussLut, b: &Blemish, p: [f64; 2], q: [f64; 2], x: f64, y: f64, k: f64, sd: f64) -> f64 {
+    let normal_cdf = |t: f64| lut.eval(t).1;
     match *b {
         Blemish::Dust { radius_um, opacity, .. } => {
             let r = (x - p[0]).hypot(y - p[1]);

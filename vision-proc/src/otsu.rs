@@ -61,21 +61,22 @@ pub fn otsu(hist: &[u32]) -> Option<OtsuSplit> {
     let mean = sumf / nf;
     let var_total = sum_sq as f64 / nf - mean * mean;
     // Between-class variance × n²: (n·s₀ − S·w₀)² / (w₀·w₁).
-    // Compared as fractions (d²·w₀'w₁' > d'²·w₀w₁) so the scan has no division.
+    // Compared as fractions (d²·w₀'w₁' > d'²·w₀w₁) so the scan has no division; the class
+    // sums run in integers, so the only chain from bin to bin is an integer add.
     let (mut best_t, mut best_num, mut best_den, mut best_w0, mut best_s0) = (lo, -1.0f64, 1.0f64, 0.0f64, 0.0f64);
-    let (mut w0, mut s0) = (0.0f64, 0.0f64);
+    let (mut w0, mut s0) = (0u64, 0u64);
     for (i, &c) in occupied[..occupied.len() - 1].iter().enumerate() {
+        w0 += c as u64;
+        s0 += (lo + i) as u64 * c as u64;
         if c == 0 {
             continue;
         }
-        let t = (lo + i) as f64;
-        w0 += c as f64;
-        s0 += t * c as f64;
-        let d = nf * s0 - sumf * w0;
+        let (w0f, s0f) = (w0 as i64 as f64, s0 as i64 as f64);
+        let d = nf * s0f - sumf * w0f;
         let num = d * d;
-        let den = w0 * (nf - w0);
+        let den = w0f * (nf - w0f);
         if num * best_den > best_num * den {
-            (best_t, best_num, best_den, best_w0, best_s0) = (lo + i, num, den, w0, s0);
+            (best_t, best_num, best_den, best_w0, best_s0) = (lo + i, num, den, w0f, s0f);
         }
     }
     let best_v = best_num / best_den;

@@ -274,6 +274,7 @@ pub struct Detector {
     kappa: [Vec<f32>; 2],
     ln: LnTable,
     blob_scratch: Vec<Blob>,
+    spare_cups: Vec<CupResult>,
     last_polarity: Polarity,
     detection: Detection,
 }
@@ -298,7 +299,7 @@ impl Detector {
             tmp_b: BitImage::with_capacity(w, h),
             labeler: Labeler::new(MAX_RUNS, MAX_BLOBS),
             points: SidePoints::with_capacity(side),
-            fit_scratch: FitScratch::default(),
+            fit_scratch: FitScratch::with_capacity(4 * side),
             trace: Vec::with_capacity(MAX_TRACE),
             hist: vec![[0; 64]; MAX_TILES * MAX_TILES],
             col_threshold: vec![0; w * MAX_TILES],
@@ -320,6 +321,7 @@ impl Detector {
             ],
             ln: LnTable::default(),
             blob_scratch: Vec::with_capacity(MAX_CUPS),
+            spare_cups: Vec::with_capacity(MAX_CUPS * 2),
             last_polarity: Polarity::Bright,
             detection: Detection {
                 cups: Vec::with_capacity(MAX_CUPS * 2),
@@ -381,7 +383,9 @@ impl Detector {
                 } else {
                     Polarity::Bright
                 };
-                let kept = std::mem::take(&mut self.detection.cups);
+                // Keep the first attempt in the spare buffer (no allocation: both buffers
+                // keep their capacity).
+                std::mem::swap(&mut self.detection.cups, &mut self.spare_cups);
                 let kept_meta = (
                     self.detection.angle_rad,
                     self.detection.angle_measured,
@@ -390,12 +394,8 @@ impl Detector {
                 let n_other = self.run_polarity(pixels, width, height, other, contrast);
                 if n_other > n_first {
                     self.last_polarity = other;
-                    // Reuse the first attempt's buffer next time.
-                    let mut spare = kept;
-                    spare.clear();
-                    let _ = spare;
                 } else {
-                    self.detection.cups = kept;
+                    std::mem::swap(&mut self.detection.cups, &mut self.spare_cups);
                     (
                         self.detection.angle_rad,
                         self.detection.angle_measured,

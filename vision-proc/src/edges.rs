@@ -474,6 +474,16 @@ pub struct FitScratch {
     residual_of: Vec<f32>,
 }
 
+impl FitScratch {
+    /// Scratch for up to `n` points in all.
+    pub fn with_capacity(n: usize) -> Self {
+        Self {
+            abs_res: Vec::with_capacity(n),
+            residual_of: Vec::with_capacity(n),
+        }
+    }
+}
+
 /// Robust rectangle fit: least squares, then points farther than
 /// max(`min_tol`, 3.5 × the robust residual spread) from their line are dropped and the fit
 /// repeated. Outliers are counted per side against the final fit.

@@ -5,12 +5,17 @@
 //! morphology, components, a centre per cup, grid completion); see each module.
 
 pub mod binary;
+mod centres;
 pub mod components;
+mod defects;
 pub mod detector;
+mod edgefit;
 pub mod edges;
+mod frame;
 pub mod grid;
 pub mod message;
 pub mod otsu;
+mod types;
 
 pub use detector::{
     Algorithm, CupResult, CupStatus, DetectError, Detection, Detector, DetectorConfig, PeakWidth, Polarity, Rejection,

@@ -199,58 +199,84 @@ impl Detector {
         for y in 0..height {
             let ty = (y * nty / height).min(nty - 1);
             self.row_tile[y] = ty as u8;
-            // Every other row is a fair sample of a tile's two populations.
             if y % 2 == 1 && height > 1 {
                 continue;
             }
             let row = &pixels[y * width..(y + 1) * width];
             for tx in 0..ntx {
                 let seg = &row[col_bounds[tx]..col_bounds[tx + 1]];
+                // Every other pixel of every other row: a quarter of the tile is plenty for
+                // a threshold between two populations. Two interleaved counts, because runs
+                // of equal bins (a flat cup) would otherwise wait on each other's store.
+                let mut pair = [[0u16; BINS]; 2];
+                let mut it = seg.chunks_exact(4);
+                for c in &mut it {
+                    pair[0][(c[0] >> SHIFT) as usize] += 1;
+                    pair[1][(c[2] >> SHIFT) as usize] += 1;
+                }
+                for &p in it.remainder().iter().step_by(2) {
+                    pair[0][(p >> SHIFT) as usize] += 1;
+                }
                 let hist = &mut self.hist[ty * ntx + tx];
-                for &p in seg {
-                    hist[(p >> SHIFT) as usize] += 1;
+                for (h, (a, b)) in hist.iter_mut().zip(pair[0].iter().zip(&pair[1])) {
+                    *h += *a as u32 + *b as u32;
                 }
             }
         }
-        let mut global = [0u32; BINS];
-        for h in &self.hist[..tiles] {
-            for (g, &c) in global.iter_mut().zip(h.iter()) {
-                *g += c;
-            }
-        }
-        let g = otsu(&global)?;
         for t in 0..tiles {
-            let s = otsu(&self.hist[t]);
-            // A tile without two populations (all bank, all cup) takes the global split.
-            self.tile_split[t] = match s {
-                Some(s) if s.separability > 0.5 && s.mean_high - s.mean_low > 0.4 * (g.mean_high - g.mean_low) => {
-                    Some(s)
-                }
-                _ => None,
-            };
+            self.tile_split[t] = otsu(&self.hist[t]).filter(|s| s.separability > 0.5);
         }
+        // A tile without two populations (all bank, all cup, a defect) takes the frame's
+        // split; so does one whose populations are much closer than the typical tile's.
+        let mut spread = [0f32; MAX_TILES * MAX_TILES];
+        let mut n_valid = 0;
+        for s in self.tile_split[..tiles].iter().flatten() {
+            spread[n_valid] = (s.mean_high - s.mean_low) as f32;
+            n_valid += 1;
+        }
+        let typical = median_or(&mut spread[..n_valid], 0.0) as f64;
+        let mut any_invalid = n_valid < tiles;
+        for s in &mut self.tile_split[..tiles] {
+            if s.is_some_and(|s| s.mean_high - s.mean_low <= 0.4 * typical) {
+                *s = None;
+                any_invalid = true;
+            }
+        }
+        let global = if any_invalid {
+            let mut sum = [0u32; BINS];
+            for h in &self.hist[..tiles] {
+                for (g, &c) in sum.iter_mut().zip(h.iter()) {
+                    *g += c;
+                }
+            }
+            Some(otsu(&sum)?)
+        } else {
+            None
+        };
         let level = |bin: u8| ((bin as u32) << SHIFT | ((1 << SHIFT) - 1)) as u8;
         for ty in 0..nty {
             for tx in 0..ntx {
-                let t = level(self.tile_split[ty * ntx + tx].map_or(g.threshold, |s| s.threshold));
+                let split = self.tile_split[ty * ntx + tx].or(global);
+                let Some(split) = split else { continue };
+                let t = level(split.threshold);
                 self.col_threshold[ty * width + col_bounds[tx]..ty * width + col_bounds[tx + 1]].fill(t);
             }
         }
-        let (mut low, mut high, mut n) = (0.0, 0.0, 0.0);
+        let (mut low, mut high, mut sep, mut n) = (0.0, 0.0, 0.0, 0.0);
         for s in self.tile_split[..tiles].iter().flatten() {
             low += s.mean_low;
             high += s.mean_high;
+            sep += s.separability;
             n += 1.0;
         }
-        let (low, high) = if n > 0.0 {
-            (low / n, high / n)
-        } else {
-            (g.mean_low, g.mean_high)
+        let (low, high, separability) = match global {
+            Some(g) if n == 0.0 => (g.mean_low, g.mean_high, g.separability),
+            _ => (low / n, high / n, sep / n),
         };
         Some(Levels {
             low: to_level(low),
             high: to_level(high),
-            separability: g.separability,
+            separability,
         })
     }
 
@@ -267,7 +293,11 @@ impl Detector {
             &mut self.bits,
         );
         open3(&mut self.bits, &mut self.tmp_a, &mut self.tmp_b);
-        close3(&mut self.bits, &mut self.tmp_a, &mut self.tmp_b);
+        // Pin-holes matter to the methods that judge the binary shape; edgefit judges the
+        // outline from the grey values and only needs the blobs.
+        if self.config.algorithm != Algorithm::EdgeFit {
+            close3(&mut self.bits, &mut self.tmp_a, &mut self.tmp_b);
+        }
         self.labeler.label(&self.bits);
         self.detection.cups.clear();
         self.detection.overflow = self.labeler.overflow;
@@ -346,15 +376,20 @@ impl Detector {
             histogram_median(&self.kappa[0], -1.0),
             histogram_median(&self.kappa[1], -1.0),
         ];
-        self.blob_scratch.clear();
-        self.blob_scratch.extend(
-            self.candidates
-                .iter()
-                .zip(&self.candidate_blob)
-                .filter(|(c, _)| c.rejection.is_none())
-                .map(|(_, &bi)| self.labeler.blobs[bi]),
-        );
-        let noise = noise_scale(&frame, &self.blob_scratch);
+        // The noise scale feeds the defect checks, which the bounding-box method skips.
+        let noise = if cfg.algorithm == Algorithm::BBox {
+            0.0
+        } else {
+            self.blob_scratch.clear();
+            self.blob_scratch.extend(
+                self.candidates
+                    .iter()
+                    .zip(&self.candidate_blob)
+                    .filter(|(c, _)| c.rejection.is_none())
+                    .map(|(_, &bi)| self.labeler.blobs[bi]),
+            );
+            noise_scale(&frame, &self.blob_scratch)
+        };
         // Pass 2: a centre per candidate.
         let mut slope_sum = 0.0;
         let mut slope_weight = 0.0;

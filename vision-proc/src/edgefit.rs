@@ -157,19 +157,21 @@ pub(crate) fn edgefit_centre(
     if (step[TOP] - step[BOTTOM]).abs() > MAX_SIDE_STEP_LN || (step[LEFT] - step[RIGHT]).abs() > MAX_SIDE_STEP_LN {
         return Err(Rejection::EdgeContrast);
     }
-    // A scratch or a particle crossing a side dims the step over a few profiles: two or
-    // more profiles fainter than the side's mean by 26 % (ln 0.3) and four noise widths.
+    // A scratch or a particle crossing a side dims the step over a few adjacent profiles:
+    // two neighbouring profiles fainter than the side's mean by 26 % (ln 0.3) and four
+    // noise widths. (Isolated faint profiles, such as the last ones before a rounded
+    // corner at each end, do not count.)
     let sigma_g = (noise * std::f64::consts::SQRT_2) as f32;
-    let mut dips = [0u32; 4];
+    let mut last_dip = [f32::NAN; 4];
     for o in obs {
         let s = o.side as usize;
         let tol = (4.0 * sigma_g / o.peak.g).max(0.3);
         if o.peak.lb < step[s] - tol {
-            dips[s] += 1;
+            if (o.along - last_dip[s]).abs() < 1.5 {
+                return Err(Rejection::EdgeContrast);
+            }
+            last_dip[s] = o.along;
         }
-    }
-    if dips.iter().any(|&n| n >= 2) {
-        return Err(Rejection::EdgeContrast);
     }
     let c = b.box_centre();
     let (mx, my) = (3i32, 1i32);

@@ -196,6 +196,7 @@ impl Detector {
             *h = [0; BINS];
         }
         let col_bounds: [usize; MAX_TILES + 1] = std::array::from_fn(|t| (t * width).div_ceil(ntx).min(width));
+        let quarter = self.config.algorithm == Algorithm::EdgeFit;
         for y in 0..height {
             let ty = (y * nty / height).min(nty - 1);
             self.row_tile[y] = ty as u8;
@@ -205,17 +206,28 @@ impl Detector {
             let row = &pixels[y * width..(y + 1) * width];
             for tx in 0..ntx {
                 let seg = &row[col_bounds[tx]..col_bounds[tx + 1]];
-                // Every other pixel of every other row: a quarter of the tile is plenty for
-                // a threshold between two populations. Two interleaved counts, because runs
-                // of equal bins (a flat cup) would otherwise wait on each other's store.
+                // Every other row; for edgefit, whose positions do not depend on the
+                // threshold, also every other pixel. Two interleaved counts, because runs of
+                // equal bins (a flat cup) would otherwise wait on each other's store.
                 let mut pair = [[0u16; BINS]; 2];
-                let mut it = seg.chunks_exact(4);
-                for c in &mut it {
-                    pair[0][(c[0] >> SHIFT) as usize] += 1;
-                    pair[1][(c[2] >> SHIFT) as usize] += 1;
-                }
-                for &p in it.remainder().iter().step_by(2) {
-                    pair[0][(p >> SHIFT) as usize] += 1;
+                if quarter {
+                    let mut it = seg.chunks_exact(4);
+                    for c in &mut it {
+                        pair[0][(c[0] >> SHIFT) as usize] += 1;
+                        pair[1][(c[2] >> SHIFT) as usize] += 1;
+                    }
+                    for &p in it.remainder().iter().step_by(2) {
+                        pair[0][(p >> SHIFT) as usize] += 1;
+                    }
+                } else {
+                    let mut it = seg.chunks_exact(2);
+                    for c in &mut it {
+                        pair[0][(c[0] >> SHIFT) as usize] += 1;
+                        pair[1][(c[1] >> SHIFT) as usize] += 1;
+                    }
+                    for &p in it.remainder() {
+                        pair[0][(p >> SHIFT) as usize] += 1;
+                    }
                 }
                 let hist = &mut self.hist[ty * ntx + tx];
                 for (h, (a, b)) in hist.iter_mut().zip(pair[0].iter().zip(&pair[1])) {

@@ -1,45 +1,12 @@
 //! Sub-pixel edge location along a line of pixels, and straight-line fits to edge points.
 
-/// How the sub-pixel maximum of the gradient is interpolated from three samples.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum PeakFit {
-    /// The paper's eq. (4)–(7): the vertex of the parabola through the three gradient
-    /// samples.
-    Parabola,
-    /// The vertex of the parabola through the logarithms of the samples, i.e. the centre
-    /// of a Gaussian through them. A blurred step's derivative is the PSF, which is close
-    /// to Gaussian, so this has a much smaller phase-dependent bias than the plain
-    /// parabola; falls back to the parabola when a flank is not positive.
-    Gaussian,
-}
-
-/// Fast natural logarithm for positive finite `x`, accurate to about 1e-5 absolute:
-/// exponent from the bits, mantissa m ∈ [1, 2) through ln(m) = 2·atanh((m−1)/(m+1)).
+/// The paper's eq. (4)–(7): the offset in (−0.5, 0.5) of the vertex of the parabola
+/// through three equally spaced samples a, b, c with b the largest; `None` when they have
+/// no interior maximum.
 #[inline]
-pub fn fast_ln(x: f32) -> f32 {
-    let bits = x.to_bits();
-    let e = ((bits >> 23) & 0xff) as i32 - 127;
-    let m = f32::from_bits((bits & 0x007f_ffff) | 0x3f80_0000);
-    let t = (m - 1.0) / (m + 1.0);
-    let t2 = t * t;
-    let atanh = t * (1.0 + t2 * (1.0 / 3.0 + t2 * (1.0 / 5.0 + t2 * (1.0 / 7.0))));
-    e as f32 * std::f32::consts::LN_2 + 2.0 * atanh
-}
-
-/// Offset in (−0.5, 0.5) of the maximum of three equally spaced gradient samples a, b, c
-/// with b the largest; `None` when they have no interior maximum.
-#[inline]
-pub fn peak_offset(a: f32, b: f32, c: f32, fit: PeakFit) -> Option<f32> {
+pub fn parabola_peak(a: f32, b: f32, c: f32) -> Option<f32> {
     if !(b > 0.0 && b >= a && b >= c) {
         return None;
-    }
-    if fit == PeakFit::Gaussian && a > 0.0 && c > 0.0 {
-        let la = fast_ln(a / b);
-        let lc = fast_ln(c / b);
-        let den = la + lc;
-        if den < -1e-6 {
-            return Some((0.5 * (la - lc) / den).clamp(-0.5, 0.5));
-        }
     }
     let den = a - 2.0 * b + c;
     if den >= -1e-6 {
@@ -335,7 +302,7 @@ impl Profile<'_> {
                 j = i;
             }
         }
-        let d = peak_offset(g(j - 1), g(j), g(j + 1), PeakFit::Parabola)?;
+        let d = parabola_peak(g(j - 1), g(j), g(j + 1))?;
         Some(j as f32 + d)
     }
 }
@@ -602,22 +569,14 @@ mod tests {
     }
 
     #[test]
-    fn fast_ln_is_accurate() {
-        for &x in &[1e-3f32, 0.1, 0.5, 0.9, 1.0, 1.5, 2.0, 7.3, 250.0, 1e4] {
-            assert!((fast_ln(x) - x.ln()).abs() < 2e-5, "{x}");
-        }
-    }
-
-    #[test]
-    fn peaks_of_symmetric_and_shifted_samples() {
-        assert_eq!(peak_offset(1.0, 2.0, 1.0, PeakFit::Parabola), Some(0.0));
-        // A Gaussian centred at +0.3 is recovered exactly by the Gaussian fit.
-        let g = |x: f32| (-(x - 0.3) * (x - 0.3) / 2.0).exp();
-        let d = peak_offset(g(-1.0), g(0.0), g(1.0), PeakFit::Gaussian).expect("peak");
-        assert!((d - 0.3).abs() < 1e-4, "{d}");
-        let d = peak_offset(g(-1.0), g(0.0), g(1.0), PeakFit::Parabola).expect("peak");
-        assert!((d - 0.3).abs() > 0.01, "the parabola is biased: {d}");
-        assert_eq!(peak_offset(3.0, 2.0, 1.0, PeakFit::Parabola), None);
+    fn parabola_peaks() {
+        assert_eq!(parabola_peak(1.0, 2.0, 1.0), Some(0.0));
+        // The parabola through samples of itself is exact.
+        let p = |x: f32| 5.0 - (x - 0.3) * (x - 0.3);
+        let d = parabola_peak(p(-1.0), p(0.0), p(1.0)).expect("peak");
+        assert!((d - 0.3).abs() < 1e-5, "{d}");
+        assert_eq!(parabola_peak(3.0, 2.0, 1.0), None);
+        assert_eq!(parabola_peak(2.0, 2.0, 2.0), None);
     }
 
     #[test]

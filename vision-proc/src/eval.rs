@@ -5,7 +5,7 @@ use anyhow::{bail, Result};
 use serde::Serialize;
 use sim::{render_preset, CupTruth, Preset, Renderer};
 use std::path::PathBuf;
-use vision_proc::{Algorithm, CupStatus, Detection, Detector, DetectorConfig, PeakWidth};
+use vision_proc::{Algorithm, Detection, Detector, DetectorConfig, PeakWidth};
 
 #[derive(clap::Args, Debug)]
 pub struct EvalArgs {
@@ -328,14 +328,5 @@ fn print_table(all: &[SetFigures], args: &EvalArgs) {
         if args.verbose && !f.defective_measured.is_empty() {
             println!("|   measured although | {:?} |", f.defective_measured);
         }
-    }
-}
-
-#[allow(dead_code)]
-fn status_name(s: CupStatus) -> &'static str {
-    match s {
-        CupStatus::Measured => "measured",
-        CupStatus::Filled => "filled",
-        CupStatus::Rejected => "rejected",
     }
 }

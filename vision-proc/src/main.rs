@@ -38,6 +38,22 @@ enum Command {
     },
     /// Accuracy report of every method on seeded rendered frames with exact ground truth.
     Eval(eval::EvalArgs),
+    /// Draw the detection onto each image, enlarged: measured centres green, filled
+    /// positions red, rejected blobs yellow; writes `<name>.annotated.png` into OUT.
+    Annotate {
+        #[arg(long, default_value = "edgefit")]
+        algo: String,
+        #[arg(long, default_value = "auto")]
+        polarity: String,
+        /// Enlargement factor.
+        #[arg(long, default_value_t = 6)]
+        scale: u32,
+        /// Output folder (created if missing).
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(required = true)]
+        images: Vec<PathBuf>,
+    },
 }
 
 /// Largest image `detect` accepts (bounds memory and time on any input).
@@ -207,5 +223,69 @@ fn main() -> Result<()> {
             images,
         } => detect(&algo, &polarity, repeat, json, images),
         Command::Eval(args) => eval::run(&args),
+        Command::Annotate {
+            algo,
+            polarity,
+            scale,
+            out,
+            images,
+        } => annotate(&algo, &polarity, scale, &out, &images),
     }
+}
+
+fn annotate(algo: &str, polarity: &str, scale: u32, out: &std::path::Path, images: &[PathBuf]) -> Result<()> {
+    let Some(algorithm) = Algorithm::parse(algo) else {
+        bail!("unknown --algo {algo:?}: expected bbox, ruler, cog or edgefit");
+    };
+    let Some(polarity) = Polarity::parse(polarity) else {
+        bail!("unknown --polarity {polarity:?}: expected auto, bright or dark");
+    };
+    if !(1..=32).contains(&scale) {
+        bail!("--scale must be between 1 and 32");
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let loaded = images.iter().map(load_grey).collect::<Result<Vec<_>>>()?;
+    let mut detector = Detector::new(DetectorConfig {
+        algorithm,
+        polarity,
+        max_width: loaded.iter().map(|l| l.width).max().unwrap_or(1),
+        max_height: loaded.iter().map(|l| l.height).max().unwrap_or(1),
+        ..Default::default()
+    });
+    for l in &loaded {
+        let d = detector
+            .detect(&l.pixels, l.width, l.height)
+            .with_context(|| format!("cannot process {}", l.name))?;
+        let (w, h) = (l.width as u32 * scale, l.height as u32 * scale);
+        let mut img = image::RgbImage::from_fn(w, h, |x, y| {
+            let p = l.pixels[(y / scale) as usize * l.width + (x / scale) as usize];
+            image::Rgb([p, p, p])
+        });
+        for c in &d.cups {
+            let (colour, arm) = match c.status {
+                vision_proc::CupStatus::Measured => ([0, 230, 0], 2 * scale as i64),
+                vision_proc::CupStatus::Filled => ([255, 40, 40], 2 * scale as i64),
+                vision_proc::CupStatus::Rejected => ([255, 200, 0], scale as i64),
+            };
+            // Image coordinates have their origin at the centre of the top-left pixel.
+            let px = ((c.x + 0.5) * scale as f64).floor() as i64;
+            let py = ((c.y + 0.5) * scale as f64).floor() as i64;
+            for t in -arm..=arm {
+                for (x, y) in [(px + t, py), (px, py + t)] {
+                    if x >= 0 && y >= 0 && x < w as i64 && y < h as i64 {
+                        img.put_pixel(x as u32, y as u32, image::Rgb(colour));
+                    }
+                }
+            }
+        }
+        let stem = std::path::Path::new(&l.name)
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| l.name.clone());
+        let path = out.join(format!("{stem}.annotated.png"));
+        img.save(&path)
+            .with_context(|| format!("cannot write {}", path.display()))?;
+        println!("{}", path.display());
+    }
+    Ok(())
 }

@@ -480,3 +480,34 @@ fn repeat_zero_is_an_error() {
     );
     assert!(!out.exists(), "no --json file after an error");
 }
+
+#[test]
+fn annotate_draws_the_detection_enlarged() {
+    let dir = TempDir::new("annotate");
+    let (png, truth) = render(dir.path(), "clean.png", Preset::Clean, 21);
+    let out = run(
+        dir.path(),
+        &[
+            "annotate",
+            "--scale",
+            "4",
+            "--out",
+            "marked",
+            png.to_str().expect("path"),
+        ],
+    );
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let marked = dir.join("marked").join("clean.annotated.png");
+    let img = image::open(&marked).expect("annotated image").to_rgb8();
+    assert_eq!((img.width(), img.height()), (132 * 4, 45 * 4));
+    // A green mark at every intact, fully visible cup's centre.
+    for t in truth.cups.iter().filter(|t| t.inside(1.0) && t.defect.is_none()) {
+        let (x, y) = (((t.x + 0.5) * 4.0) as u32, ((t.y + 0.5) * 4.0) as u32);
+        let near_green = (x.saturating_sub(2)..=x + 2)
+            .flat_map(|x| (y.saturating_sub(2)..=y + 2).map(move |y| (x, y)))
+            .any(|(x, y)| img.get_pixel(x, y).0 == [0, 230, 0]);
+        assert!(near_green, "no measured mark at ({}, {})", t.x, t.y);
+    }
+    let err = run_failing(dir.path(), &["annotate", "--out", "marked", "missing.png"]);
+    assert!(err.contains("missing.png"), "{err}");
+}

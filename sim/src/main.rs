@@ -17,7 +17,7 @@ struct Cli {
 enum Command {
     /// Render seeded ROI frames as PNG, each with a JSON ground-truth file beside it.
     Render {
-        /// clean, low-contrast, dark or defects.
+        /// clean, low-contrast, dark, defects or scan.
         #[arg(long, default_value = "clean")]
         preset: String,
         /// First scene seed; frame n uses seed + n.
@@ -41,7 +41,7 @@ fn main() -> Result<()> {
             out,
         } => {
             let Some(preset) = Preset::parse(&preset) else {
-                bail!("unknown preset {preset:?}: expected clean, low-contrast, dark or defects");
+                bail!("unknown preset {preset:?}: expected clean, low-contrast, dark, defects or scan");
             };
             std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
             let mut renderer = Renderer::new();

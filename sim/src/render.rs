@@ -142,7 +142,8 @@ pub struct FrameTruth {
     pub cups: Vec<CupTruth>,
 }
 
-/// Renders frames; owns its tables and scratch so rendering does not allocate.
+/// Renders frames; owns its tables and its accumulation buffer, which it reuses (the
+/// ground truth it returns is allocated per frame).
 #[derive(Debug, Clone)]
 pub struct Renderer {
     lut: GaussLut,

@@ -22,10 +22,20 @@ pub enum Preset {
     Dark,
     /// As clean, plus missing and broken cups, dust and scratches.
     Defects,
+    /// As clean, but seen anywhere along the grid (the view anywhere within a pitch, so
+    /// cups are cut by the frame's edges) and moving along the row during the exposure
+    /// (0–2 px of motion blur), as when printing on the fly.
+    Scan,
 }
 
 impl Preset {
-    pub const ALL: [Preset; 4] = [Preset::Clean, Preset::LowContrast, Preset::Dark, Preset::Defects];
+    pub const ALL: [Preset; 5] = [
+        Preset::Clean,
+        Preset::LowContrast,
+        Preset::Dark,
+        Preset::Defects,
+        Preset::Scan,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -33,6 +43,7 @@ impl Preset {
             Preset::LowContrast => "low-contrast",
             Preset::Dark => "dark",
             Preset::Defects => "defects",
+            Preset::Scan => "scan",
         }
     }
 
@@ -41,9 +52,10 @@ impl Preset {
     }
 }
 
-/// Draws a scene and a view of the default ROI from a preset and seed. The view keeps the
-/// nominal nine cups inside the frame (grid offset within ±1.5 px across, ±0.5 px down,
-/// rotation within ±1°), so each visible, intact cup should be measured.
+/// Draws a scene and a view of the default ROI from a preset and seed. Except for `Scan`,
+/// the view keeps the nominal nine cups inside the frame (grid offset within ±1.5 px
+/// across, ±0.5 px down, rotation within ±1°), so each visible, intact cup should be
+/// measured.
 pub fn scenario(preset: Preset, seed: u64) -> (Scene, View) {
     let root = Rng::new(seed ^ 0x5ce9_e000);
     let mut rng = root.fork(2);
@@ -51,7 +63,7 @@ pub fn scenario(preset: Preset, seed: u64) -> (Scene, View) {
     let angle_rad = rng.range(-1.0, 1.0).to_radians();
     let g = Geometry::default();
     let (bank, cup, noise) = match preset {
-        Preset::Clean | Preset::Defects => (
+        Preset::Clean | Preset::Defects | Preset::Scan => (
             rng.range(40.0, 70.0),
             rng.range(180.0, 220.0),
             Noise { read: 1.0, shot: 0.02 },
@@ -80,10 +92,20 @@ pub fn scenario(preset: Preset, seed: u64) -> (Scene, View) {
     let mut substrate = Substrate::random(&sub_cfg, rng.next_u64());
     let centre = Substrate::nominal_centre_um(&g, 2, 2);
     let k = Optics::default().um_per_px;
+    let (half_x, half_y) = if preset == Preset::Scan {
+        (g.pitch_x_um / 2.0, g.pitch_y_um / 2.0)
+    } else {
+        (1.5 * k, 0.5 * k)
+    };
     let view_centre = [
-        centre[0] + rng.range(-1.5, 1.5) * k,
-        centre[1] + rng.range(-0.5, 0.5) * k,
+        centre[0] + rng.range(-half_x, half_x),
+        centre[1] + rng.range(-half_y, half_y),
     ];
+    let motion_px = if preset == Preset::Scan {
+        [rng.range(0.0, 2.0), 0.0]
+    } else {
+        [0.0; 2]
+    };
     if preset == Preset::Defects {
         add_blemishes(&mut rng, &mut substrate, view_centre, k);
     }
@@ -101,7 +123,7 @@ pub fn scenario(preset: Preset, seed: u64) -> (Scene, View) {
         centre_um: view_centre,
         at_px: None,
         angle_rad,
-        motion_px: [0.0; 2],
+        motion_px,
     };
     (scene, view)
 }

@@ -120,35 +120,48 @@ unsafe fn pack_above_sse2(chunk: &[u8], t: u8) -> u64 {
 /// 3 × 3 erosion (`erode`) or dilation of `src` into `dst`, using `tmp` as scratch: the
 /// horizontal pass (the pixel and its left and right neighbours, with carries between
 /// words) into `tmp`, then the vertical pass (rows above and below) into `dst`.
+///
+/// Pixels outside the frame are background, so erosion eats into a blob at the border (and
+/// closing takes its border row away): whether a blob touches the frame's edge is judged on
+/// the thresholded image, before morphology (see the detector).
 pub fn morph3(src: &BitImage, dst: &mut BitImage, tmp: &mut BitImage, erode: bool) {
     let (w, h, wpr) = (src.width, src.height, src.words_per_row);
     dst.reshape(w, h);
     tmp.reshape(w, h);
     let n = wpr * h;
     let last = src.last_word_mask();
-    // The right neighbour of the last pixel lies outside the frame (background).
-    let last_h = if erode { last >> 1 } else { last };
+    let outside = 0u64;
     {
         let s = &src.bits[..n];
         let t = &mut tmp.bits[..n];
         for (srow, trow) in s.chunks_exact(wpr).zip(t.chunks_exact_mut(wpr)) {
-            let mut prev = 0u64;
+            // Bits beyond the width count as outside.
+            let word = |k: usize| -> u64 {
+                if k >= wpr {
+                    outside
+                } else if k + 1 == wpr {
+                    (srow[k] & last) | (outside & !last)
+                } else {
+                    srow[k]
+                }
+            };
+            let mut prev = outside;
             for k in 0..wpr {
-                let cur = srow[k];
-                let next = if k + 1 < wpr { srow[k + 1] } else { 0 };
+                let cur = word(k);
+                let next = word(k + 1);
                 let left = (cur << 1) | (prev >> 63); // bit x holds pixel x−1
                 let right = (cur >> 1) | (next << 63); // bit x holds pixel x+1
                 trow[k] = if erode { cur & left & right } else { cur | left | right };
                 prev = cur;
             }
-            trow[wpr - 1] &= last_h;
+            trow[wpr - 1] &= last;
         }
     }
     let t = &tmp.bits[..n];
     let d = &mut dst.bits[..n];
     for i in 0..n {
-        let up = if i >= wpr { t[i - wpr] } else { 0 };
-        let down = if i + wpr < n { t[i + wpr] } else { 0 };
+        let up = if i >= wpr { t[i - wpr] } else { outside };
+        let down = if i + wpr < n { t[i + wpr] } else { outside };
         d[i] = if erode { t[i] & up & down } else { t[i] | up | down };
     }
 }
@@ -296,10 +309,40 @@ mod tests {
     }
 
     #[test]
-    fn erosion_treats_outside_as_background() {
-        let img = from_rows(&["####", "####", "####"]);
+    fn outside_the_frame_is_background() {
+        let full = from_rows(&["####", "####", "####"]);
+        let (mut e, mut t) = (BitImage::with_capacity(1, 1), BitImage::with_capacity(1, 1));
+        morph3(&full, &mut e, &mut t, true);
+        assert_eq!(to_rows(&e), vec!["....", ".##.", "...."]);
+        // Opening keeps a thick blob at the border; closing does not grow one into it.
+        let rows = ["######....", "######....", "######....", "..........", ".........."];
+        let (mut a, mut b) = (BitImage::with_capacity(1, 1), BitImage::with_capacity(1, 1));
+        let mut img = from_rows(&rows);
+        open3(&mut img, &mut a, &mut b);
+        assert_eq!(to_rows(&img), rows.map(String::from).to_vec());
+        let mut img = from_rows(&["..........", ".######...", ".######...", ".######...", ".........."]);
+        close3(&mut img, &mut a, &mut b);
+        assert_eq!(to_rows(&img)[0], "..........");
+    }
+
+    #[test]
+    fn erosion_at_word_boundaries() {
+        // 70 px wide: the second word holds 6 pixels; a gap at x = 64 erodes its neighbours,
+        // and the frame's edges erode the first and last pixel and the outer rows.
+        let row: String = (0..70).map(|x| if x == 64 { '.' } else { '#' }).collect();
+        let img = from_rows(&[&row, &row, &row]);
         let (mut e, mut t) = (BitImage::with_capacity(1, 1), BitImage::with_capacity(1, 1));
         morph3(&img, &mut e, &mut t, true);
-        assert_eq!(to_rows(&e), vec!["....", ".##.", "...."]);
+        let want: String = (0..70)
+            .map(|x| {
+                if (63..=65).contains(&x) || x == 0 || x == 69 {
+                    '.'
+                } else {
+                    '#'
+                }
+            })
+            .collect();
+        let none = ".".repeat(70);
+        assert_eq!(to_rows(&e), vec![none.clone(), want, none]);
     }
 }

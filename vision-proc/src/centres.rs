@@ -59,7 +59,7 @@ pub(crate) fn cog_centre(
     trace: &mut Vec<(u16, u16)>,
 ) -> Result<([f64; 2], f64), Rejection> {
     trace.clear();
-    let start = (b.x0_of_first_run(bits), b.y0 as usize);
+    let start = (b.first_x as usize, b.y0 as usize);
     if !trace_boundary(bits, start, trace, MAX_TRACE) {
         return Err(Rejection::Shape);
     }
@@ -110,13 +110,4 @@ pub(crate) fn cog_centre(
         return Err(Rejection::Shape);
     }
     Ok(([sx / sw, sy / sw], 0.0))
-}
-
-impl Blob {
-    fn x0_of_first_run(&self, bits: &BitImage) -> usize {
-        // The first run starts at the left-most set pixel of the top row within the box.
-        (self.x0 as usize..=self.x1 as usize)
-            .find(|&x| bits.get(x, self.y0 as usize))
-            .unwrap_or(self.x0 as usize)
-    }
 }

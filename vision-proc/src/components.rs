@@ -32,6 +32,9 @@ pub struct Blob {
     pub sum_y: u64,
     /// Index into the run list of the component's first (top-left) run.
     pub first_run: u32,
+    /// Left end of that run: with `y0`, the component's top-most, left-most pixel, where
+    /// boundary following starts.
+    pub first_x: u16,
 }
 
 impl Blob {
@@ -165,6 +168,7 @@ impl Labeler {
                     x1: r.x1 - 1,
                     y1: r.y,
                     first_run: k as u32,
+                    first_x: r.x0,
                     ..Default::default()
                 });
                 self.blobs.len() - 1
@@ -210,7 +214,9 @@ fn next_bit(row: &[u64], from: usize, set: bool, width: usize) -> Option<usize> 
 /// foreground pixel `start`, which must be its top-most, left-most pixel (as a component's
 /// first run gives). Boundary pixels are appended to `out` in clockwise order, at most
 /// `max_len` of them; returns false when the cap was hit. Jacob's stopping criterion
-/// (re-entering the start pixel from the first direction) makes it terminate on any shape.
+/// (re-entering the start pixel from the first direction) makes it terminate on any shape,
+/// given that start pixel (a component's [`Blob::first_x`], [`Blob::y0`]); the cap bounds it
+/// regardless.
 pub fn trace_boundary(img: &BitImage, start: (usize, usize), out: &mut Vec<(u16, u16)>, max_len: usize) -> bool {
     // Neighbours clockwise starting west: W, NW, N, NE, E, SE, S, SW.
     const DX: [i32; 8] = [-1, -1, 0, 1, 1, 1, 0, -1];

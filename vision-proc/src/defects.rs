@@ -61,7 +61,8 @@ pub(crate) fn noise_scale(f: &FrameRef, blobs: &[Blob]) -> f64 {
 /// of the contrast and five noise widths), or further than 35 % of the contrast plus three
 /// noise widths from the interior's median toward the bank (a large dark patch).
 pub(crate) fn interior_anomaly(f: &FrameRef, b: &Blob, sign: f32, contrast: f64, noise: f64) -> bool {
-    if b.height() < 7 || b.width() < 9 {
+    // The ±2 px support 5 px inside both short sides needs at least 11 columns.
+    if b.height() < 7 || b.width() < 11 {
         return false;
     }
     let med = sample_median(f, b) as i32;

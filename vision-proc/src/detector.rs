@@ -62,7 +62,13 @@ struct Levels {
 }
 
 impl Detector {
-    pub fn new(config: DetectorConfig) -> Self {
+    /// Sizes are clamped to what the detector represents: frames up to 65535 px a side
+    /// (coordinates are u16) and grid windows up to 8 × 8.
+    pub fn new(mut config: DetectorConfig) -> Self {
+        config.max_width = config.max_width.clamp(1, u16::MAX as usize);
+        config.max_height = config.max_height.clamp(1, u16::MAX as usize);
+        config.grid_cols = config.grid_cols.clamp(1, 8);
+        config.grid_rows = config.grid_rows.clamp(1, 8);
         let (w, h) = (config.max_width.max(1), config.max_height.max(1));
         let side = (config.cup_w_px.max(config.cup_h_px) * 1.5) as usize + 8;
         Self {
@@ -343,7 +349,15 @@ impl Detector {
             let (bw, bh) = (blob.width() as f64, blob.height() as f64);
             let size_ok = (bw - cfg.cup_w_px).abs() <= (0.12 * cfg.cup_w_px).max(3.0)
                 && (bh - cfg.cup_h_px).abs() <= (0.2 * cfg.cup_h_px).max(2.0);
-            let border = blob.touches_border(width, height);
+            let border = touches_frame_edge(
+                &blob,
+                pixels,
+                width,
+                height,
+                &self.col_threshold,
+                &self.row_tile,
+                bright,
+            );
             let fill = blob.area as f64 / (bw * bh);
             let rejection = if border && (cfg.algorithm != Algorithm::EdgeFit || !size_ok) {
                 Some(Rejection::TouchesBorder)
@@ -381,6 +395,7 @@ impl Detector {
                 area_px: blob.area,
                 size_px: [0.0; 2],
                 size_sigma_px: [0.0; 2],
+                angle_rad: 0.0,
             });
             self.candidate_blob.push(bi);
         }
@@ -403,8 +418,6 @@ impl Detector {
             noise_scale(&frame, &self.blob_scratch)
         };
         // Pass 2: a centre per candidate.
-        let mut slope_sum = 0.0;
-        let mut slope_weight = 0.0;
         for ci in 0..self.candidates.len() {
             if self.candidates[ci].rejection.is_some() {
                 continue;
@@ -432,12 +445,10 @@ impl Detector {
                         &mut self.fit_scratch,
                     )
                     .map(|(c, fit)| {
-                        let w = (fit.inliers[TOP] + fit.inliers[BOTTOM]) as f64;
-                        slope_sum += fit.slope.atan() * w;
-                        slope_weight += w;
                         let size = fit.size();
                         let n = fit.inliers.map(|k| k.max(1) as f64);
                         let cand = &mut self.candidates[ci];
+                        cand.angle_rad = fit.slope.atan() as f32;
                         cand.size_px = [size[0] as f32, size[1] as f32];
                         cand.size_sigma_px = [
                             (fit.rms * (1.0 / n[LEFT] + 1.0 / n[RIGHT]).sqrt()) as f32,
@@ -523,11 +534,16 @@ impl Detector {
             cols: cfg.grid_cols,
             rows: cfg.grid_rows,
         };
-        let angle_guess = if slope_weight > 0.0 {
-            slope_sum / slope_weight
-        } else {
-            0.0
+        // The grid angle from the cups still measured after every check (edgefit).
+        let mean_angle = |cups: &[CupResult]| -> Option<f64> {
+            let (mut sum, mut n) = (0.0, 0usize);
+            for c in cups.iter().filter(|c| c.status == CupStatus::Measured) {
+                sum += c.angle_rad as f64;
+                n += 1;
+            }
+            (cfg.algorithm == Algorithm::EdgeFit && n > 0).then(|| sum / n as f64)
         };
+        let angle_guess = mean_angle(&self.candidates).unwrap_or(0.0);
         let centre = [(width as f64 - 1.0) / 2.0, (height as f64 - 1.0) / 2.0];
         complete(&self.grid_in, &spec, angle_guess, centre, &mut self.grid_out);
         let det = &mut self.detection;
@@ -571,10 +587,11 @@ impl Detector {
                 area_px: 0,
                 size_px: [0.0; 2],
                 size_sigma_px: [0.0; 2],
+                angle_rad: 0.0,
             });
         }
-        if slope_weight > 0.0 {
-            det.angle_rad = angle_guess;
+        if let Some(a) = mean_angle(&det.cups) {
+            det.angle_rad = a;
             det.angle_measured = true;
         } else if self.grid_out.fitted {
             let a = self.grid_out.along_row;
@@ -583,6 +600,30 @@ impl Detector {
         }
         n_measured
     }
+}
+
+/// Whether a blob is cut by the frame: a pixel of the frame's outermost rows or columns,
+/// next to the blob, is foreground in the thresholded image. Judged before morphology,
+/// because erosion takes the border row or column off a blob that reaches it.
+fn touches_frame_edge(
+    b: &Blob,
+    pixels: &[u8],
+    width: usize,
+    height: usize,
+    thr: &[u8],
+    row_tile: &[u8],
+    bright: bool,
+) -> bool {
+    let fg = |x: usize, y: usize| {
+        let t = thr[row_tile[y] as usize * width + x];
+        (pixels[y * width + x] > t) == bright
+    };
+    let (x0, x1) = ((b.x0 as usize).saturating_sub(1), (b.x1 as usize + 1).min(width - 1));
+    let (y0, y1) = ((b.y0 as usize).saturating_sub(1), (b.y1 as usize + 1).min(height - 1));
+    (y0 == 0 && (x0..=x1).any(|x| fg(x, 0)))
+        || (y1 + 1 == height && (x0..=x1).any(|x| fg(x, height - 1)))
+        || (x0 == 0 && (y0..=y1).any(|y| fg(0, y)))
+        || (x1 + 1 == width && (y0..=y1).any(|y| fg(width - 1, y)))
 }
 
 /// Median of curvatures in [−4, 0) from a 512-bin histogram (resolution 1/128), or

@@ -123,7 +123,7 @@ pub enum Rejection {
     Shape,
     /// The edges were not found where the blob says they are.
     EdgeFit,
-    /// A side seen along less than three quarters of its length.
+    /// A side seen along less than three fifths of its length.
     FewEdgePoints,
     /// A side with edge points off its line (a bite, dust or a scratch on the edge).
     EdgeOutliers,
@@ -176,6 +176,8 @@ pub struct CupResult {
     pub size_px: [f32; 2],
     /// Their standard error from the edge points' scatter, px.
     pub size_sigma_px: [f32; 2],
+    /// The cup's own angle from its fitted sides (edgefit), radians; zero otherwise.
+    pub angle_rad: f32,
 }
 
 /// The detector's answer for one frame.
@@ -186,7 +188,8 @@ pub struct Detection {
     pub angle_rad: f64,
     /// Whether `angle_rad` was measured (else 0).
     pub angle_measured: bool,
-    /// The polarity used, `Bright` or `Dark`; `Auto` when no cups were found.
+    /// The polarity used, `Bright` or `Dark`; `None` when the frame had no two grey-level
+    /// populations to threshold.
     pub polarity: Option<Polarity>,
     /// Mean grey-level difference between the cup and bank classes.
     pub contrast: f64,

@@ -461,3 +461,54 @@ fn a_one_pixel_shift_is_caught() {
     check_measured(d, &f.truth, 1.2, true, "shifted", &mut r);
     assert!(r.max > 0.9, "errors of about 1 px: max {}", r.max);
 }
+
+/// Seen anywhere along the grid while moving (the scan preset), cups cut by the frame's
+/// edge are never measured by any method (up to 3 px wrong if they were), and edgefit stays
+/// accurate under the motion blur.
+#[test]
+fn cups_cut_by_the_frame_are_never_measured() {
+    let mut renderer = Renderer::new();
+    let mut edgefit = Report::default();
+    for algorithm in Algorithm::ALL {
+        let mut d = detector(algorithm);
+        let mut cut_measured = Vec::new();
+        let mut cut_seen = 0;
+        for seed in 1..=60 {
+            let f = frame(&mut renderer, Preset::Scan, 7_000 + seed);
+            let det = d.detect(&f.pixels, f.width, f.height).expect("detect");
+            cut_seen += f
+                .truth
+                .cups
+                .iter()
+                .filter(|t| t.margin_px < -0.5 && t.margin_px > -10.0)
+                .count();
+            for c in det.measured() {
+                match nearest(&f.truth, c.x, c.y) {
+                    Some((t, e)) if t.margin_px < 0.0 => cut_measured.push(format!(
+                        "seed {seed}: ({:.2}, {:.2}) margin {:.2} error {e:.2}",
+                        c.x, c.y, t.margin_px
+                    )),
+                    Some((t, e)) if algorithm == Algorithm::EdgeFit && t.defect.is_none() => {
+                        edgefit.n += 1;
+                        edgefit.sq += e * e;
+                        edgefit.max = edgefit.max.max(e);
+                        if e > 0.1 {
+                            edgefit.failures.push(format!("seed {seed}: error {e:.3} px"));
+                        }
+                    }
+                    _ => {}
+                }
+            }
+        }
+        assert!(cut_seen > 100, "the scan frames cut cups ({cut_seen})");
+        assert!(
+            cut_measured.is_empty(),
+            "{}: {} cut cups measured:\n{}",
+            algorithm.name(),
+            cut_measured.len(),
+            cut_measured.join("\n")
+        );
+    }
+    edgefit.assert_ok("edgefit scan");
+    assert!(edgefit.n > 200, "edgefit measured {} cups", edgefit.n);
+}

@@ -22,8 +22,7 @@ pub(crate) fn sample_median(f: &FrameRef, b: &Blob) -> u8 {
         let x = xa + (xb - xa) * (i % 4) / 3;
         *s = f.px[y * f.width + x];
     }
-    v.sort_unstable();
-    v[8]
+    *v.select_nth_unstable(8).1
 }
 
 /// Robust noise scale of the frame, grey levels: the median absolute second difference

@@ -93,7 +93,8 @@ impl PeakSample {
         let [sw, si, sii, siii, swl, swil] = s;
         let den = sw * sii - si * si;
         let (p, q) = if den > 1e-6 * sw * sw {
-            ((sw * swil - si * swl) / den, 0.5 * (sw * siii - si * sii) / den)
+            let inv = 1.0 / den;
+            ((sw * swil - si * swl) * inv, 0.5 * (sw * siii - si * sii) * inv)
         } else {
             (f32::NAN, f32::NAN)
         };

@@ -3,8 +3,7 @@
 
 use crate::components::Blob;
 use crate::edges::{
-    fit_rect, long_side_peaks, FitScratch, LnTable, PeakSample, RectFit, SidePoints, BOTTOM, LEFT, RIGHT, SIDE_CHUNK,
-    TOP,
+    fit_rect, long_side_peaks_each, FitScratch, LnTable, PeakSample, RectFit, SidePoints, BOTTOM, LEFT, RIGHT, TOP,
 };
 use crate::frame::FrameRef;
 use crate::types::{DetectorConfig, PeakWidth, Rejection};
@@ -67,7 +66,6 @@ pub(crate) fn collect_edges(
         (LEFT, x0 as f32 - 0.5, sign, false),
         (RIGHT, x1 as f32 + 0.5, -sign, false),
     ];
-    let mut batch = [None; SIDE_CHUNK];
     for (side, start, s, vertical) in sides {
         // Every profile searches ±2 px around the box edge (enough for the drift of a side
         // rotated by a few degrees), so profiles do not depend on each other.
@@ -96,17 +94,36 @@ pub(crate) fn collect_edges(
         };
         if vertical && r == 1 && from >= 0 && to >= from {
             // Whole row segments at a time.
-            let mut t0 = from;
-            while t0 <= to {
-                let n = ((to - t0 + 1) as usize).min(SIDE_CHUNK);
-                let c0 = (near + 0.5).max(0.0) as isize;
-                long_side_peaks(f.px, f.width, f.height, t0 as usize, n, c0, s, min_g, ln, &mut batch);
-                for (i, p) in batch[..n].iter().enumerate() {
-                    if let Some(p) = *p {
-                        push(t0 + i as i32, p, out);
+            let c0 = (near + 0.5).max(0.0) as isize;
+            let n = (to - from + 1) as usize;
+            long_side_peaks_each(f.px, f.width, f.height, from as usize, n, c0, s, min_g, ln, |i, p| {
+                push(from + i as i32, p, out)
+            });
+            continue;
+        }
+        if !vertical && r == 2 {
+            // Rows: the peak search one row at a time, the samples four at a time.
+            let mut pend = [(0i32, 0f32, [0u16; 5]); 4];
+            let mut np = 0;
+            let mut t = from;
+            while t <= to || np > 0 {
+                if t <= to {
+                    if let Some((k, g)) = f.row(t as usize).peak_candidate2(near, s, min_g) {
+                        pend[np] = (t, k, g);
+                        np += 1;
+                    }
+                    t += 1;
+                    if np < 4 && t <= to {
+                        continue;
                     }
                 }
-                t0 += n as i32;
+                if np > 0 {
+                    let ps = PeakSample::batch4_reach2(pend.map(|q| q.1), pend.map(|q| q.2), ln);
+                    for (q, p) in pend[..np].iter().zip(ps) {
+                        push(q.0, p, out);
+                    }
+                    np = 0;
+                }
             }
             continue;
         }
@@ -135,19 +152,24 @@ pub(crate) fn edgefit_centre(
     let (kappa, width, noise, cfg) = (e.kappa, e.cfg.peak_width, e.noise, e.cfg);
     pts.clear();
     let mut step = [0f32; 4];
-    for o in obs {
-        let side = o.side as usize;
+    // Observations come in runs of one side: the sum of each run is kept in a register.
+    for run in obs.chunk_by(|a, b| a.side == b.side) {
+        let side = run[0].side as usize;
         let k = kappa[usize::from(side >= LEFT)];
-        let own = o.peak.curvature;
-        let k = if width == PeakWidth::PerProfile && own < -1e-3 {
-            own
-        } else {
-            k
-        };
-        if let Some(e) = o.peak.position(k) {
-            pts.sides[side].push([o.along, e]);
-            step[side] += o.peak.lb;
+        let (pts, mut sum) = (&mut pts.sides[side], step[side]);
+        for o in run {
+            let own = o.peak.curvature;
+            let k = if width == PeakWidth::PerProfile && own < -1e-3 {
+                own
+            } else {
+                k
+            };
+            if let Some(e) = o.peak.position(k) {
+                pts.push([o.along, e]);
+                sum += o.peak.lb;
+            }
         }
+        step[side] = sum;
     }
     // Opposite sides of a cup see the same step (shading and reflectance change little
     // across one cup); a side whose step is much fainter has something lying along it.

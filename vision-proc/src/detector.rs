@@ -7,10 +7,11 @@ use crate::centres::{cog_centre, ruler_centre, MAX_TRACE};
 use crate::components::{Blob, Labeler};
 use crate::defects::{interior_anomaly, noise_scale};
 use crate::edgefit::{collect_edges, edgefit_centre, EdgeContext, EdgeObs};
-use crate::edges::{FitScratch, LnTable, SidePoints, BOTTOM, LEFT, RIGHT, TOP};
+use crate::edges::LnTable;
 use crate::frame::FrameRef;
 use crate::grid::{complete, GridInput, GridLayout, GridSpec};
 use crate::otsu::{otsu, OtsuSplit};
+use crate::rectfit::{FitScratch, SidePoints, BOTTOM, LEFT, RIGHT, TOP};
 pub use crate::types::{
     Algorithm, CupResult, CupStatus, DetectError, Detection, DetectorConfig, PeakWidth, Polarity, Rejection,
 };

@@ -2,10 +2,9 @@
 //! centre where the mid-lines cross (see ARCHITECTURE.md, "edgefit").
 
 use crate::components::Blob;
-use crate::edges::{
-    fit_rect, long_side_peaks_each, FitScratch, LnTable, PeakSample, RectFit, SidePoints, BOTTOM, LEFT, RIGHT, TOP,
-};
+use crate::edges::{long_side_peaks_each, LnTable, PeakSample};
 use crate::frame::FrameRef;
+use crate::rectfit::{fit_rect, FitScratch, RectFit, SidePoints, BOTTOM, LEFT, RIGHT, TOP};
 use crate::types::{DetectorConfig, PeakWidth, Rejection};
 
 /// Largest |ln| ratio of the mean gradient steps of opposite sides of a cup (a factor 1.5).

@@ -15,6 +15,7 @@ mod frame;
 pub mod grid;
 pub mod message;
 pub mod otsu;
+pub mod rectfit;
 mod types;
 
 pub use detector::{

@@ -1,0 +1,392 @@
+//! Sub-pixel edge location along a line of pixels, and straight-line fits to edge points.
+
+/// The paper's eq. (4)–(7): the offset in (−0.5, 0.5) of the vertex of the parabola
+/// through three equally spaced samples a, b, c with b the largest; `None` when they have
+/// no interior maximum.
+#[inline]
+pub fn parabola_peak(a: f32, b: f32, c: f32) -> Option<f32> {
+    if !(b > 0.0 && b >= a && b >= c) {
+        return None;
+    }
+    let den = a - 2.0 * b + c;
+    if den >= -1e-6 {
+        return None;
+    }
+    Some((0.5 * (a - c) / den).clamp(-0.5, 0.5))
+}
+
+/// ln(g) for the integer gradients g = 1 ..= 510 a pair of 8-bit pixels can give (entry 0
+/// is 0: such samples carry no weight).
+#[derive(Debug, Clone)]
+pub struct LnTable(Box<[f32; 512]>);
+
+impl Default for LnTable {
+    fn default() -> Self {
+        Self(Box::new(std::array::from_fn(|g| {
+            if g == 0 {
+                0.0
+            } else {
+                (g as f32).ln()
+            }
+        })))
+    }
+}
+
+impl LnTable {
+    /// ln(g) for 0 < g ≤ 510; 0 for g = 0.
+    #[inline]
+    pub fn ln(&self, g: u16) -> f32 {
+        self.0[(g & 511) as usize]
+    }
+}
+
+/// The gradient peak of one profile: index `k` of the largest symmetric difference
+/// g(i) = sign·(l(i+1) − l(i−1)), and the weighted sums that fit a parabola of known
+/// curvature to ln g over the differences kept around it (offsets i = −2 ..= 2; weights g²,
+/// the inverse variance of the logarithm of a noisy sample; weight 0 where a difference is
+/// outside the frame, beyond the reach or not positive).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PeakSample {
+    pub k: f32,
+    /// The peak difference, grey levels, and its logarithm.
+    pub g: f32,
+    pub lb: f32,
+    /// ln g(k−1) − 2 ln g(k) + ln g(k+1): −1/s² for a Gaussian peak of width s (px); NaN
+    /// when a neighbour is missing.
+    pub curvature: f32,
+    /// The weighted fit reduced to the two terms of its offset: δ = −p/κ + q (NaN when the
+    /// samples do not determine it).
+    p: f32,
+    q: f32,
+}
+
+impl PeakSample {
+    #[inline(always)]
+    fn new<const R: usize>(k: f32, g: [u16; 5], ln: &LnTable) -> Self {
+        let l = g.map(|v| ln.ln(v));
+        let mut w = g.map(|v| v as f32 * v as f32);
+        if R < 2 {
+            w[0] = 0.0;
+            w[4] = 0.0;
+        }
+        // Offsets −2, −1, 0, 1, 2.
+        let sw = w[0] + w[1] + w[2] + w[3] + w[4];
+        let si = 2.0 * (w[4] - w[0]) + (w[3] - w[1]);
+        let sii = 4.0 * (w[4] + w[0]) + (w[3] + w[1]);
+        let siii = 8.0 * (w[4] - w[0]) + (w[3] - w[1]);
+        let wl = [w[0] * l[0], w[1] * l[1], w[2] * l[2], w[3] * l[3], w[4] * l[4]];
+        let swl = (wl[0] + wl[4]) + (wl[1] + wl[3]) + wl[2];
+        let swil = 2.0 * (wl[4] - wl[0]) + (wl[3] - wl[1]);
+        let curvature = if g[1] > 0 && g[3] > 0 {
+            l[1] - 2.0 * l[2] + l[3]
+        } else {
+            f32::NAN
+        };
+        Self::from_sums(k, g[2] as f32, l[2], curvature, [sw, si, sii, siii, swl, swil])
+    }
+
+    /// [`Self::new`] with reach 1 for the differences `g1, g2, g3` at offsets −1, 0, 1 (the
+    /// outer two carry no weight), with the same operations on the terms that can be
+    /// nonzero, so the same results bit for bit.
+    #[inline(always)]
+    fn new1(k: f32, g2: u16, g1: u16, g3: u16, ln: &LnTable) -> Self {
+        let (l1, l2, l3) = (ln.ln(g1), ln.ln(g2), ln.ln(g3));
+        let (w1, w2, w3) = (g1 as f32 * g1 as f32, g2 as f32 * g2 as f32, g3 as f32 * g3 as f32);
+        // Every w and w·ln g is ≥ +0, so the zero terms of the reach-2 sums drop out exactly.
+        let sw = w1 + w2 + w3;
+        let si = w3 - w1;
+        let sii = w3 + w1;
+        let (wl1, wl2, wl3) = (w1 * l1, w2 * l2, w3 * l3);
+        let swl = (wl1 + wl3) + wl2;
+        let swil = wl3 - wl1;
+        let curvature = if g1 > 0 && g3 > 0 { l1 - 2.0 * l2 + l3 } else { f32::NAN };
+        Self::from_sums(k, g2 as f32, l2, curvature, [sw, si, sii, si, swl, swil])
+    }
+
+    /// [`Self::new`] with reach 2 for four peaks at once (SSE2 on x86_64, the same IEEE
+    /// operations, so the same results bit for bit).
+    #[inline]
+    pub fn batch4_reach2(k: [f32; 4], g: [[u16; 5]; 4], ln: &LnTable) -> [Self; 4] {
+        #[cfg(target_arch = "x86_64")]
+        {
+            // SAFETY: SSE2 is part of the x86_64 baseline, so the target feature is always
+            // present.
+            let [gv, lb, curvature, p, q] = unsafe { peak_parts4_reach2_sse2(g, ln) };
+            std::array::from_fn(|i| Self {
+                k: k[i],
+                g: gv[i],
+                lb: lb[i],
+                curvature: curvature[i],
+                p: p[i],
+                q: q[i],
+            })
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            std::array::from_fn(|i| Self::new::<2>(k[i], g[i], ln))
+        }
+    }
+
+    /// From the weighted sums Σw, Σwi, Σwi², Σwi³, Σw·ln g, Σwi·ln g of a fit of
+    /// ln g = α + β·i + κ·i²/2: β = (Σw·Σwiy − Σwi·Σwy)/(Σw·Σwi² − (Σwi)²) with
+    /// y = ln g − κi²/2, and the vertex δ = −β/κ = −p/κ + q.
+    #[inline(always)]
+    fn from_sums(k: f32, g: f32, lb: f32, curvature: f32, s: [f32; 6]) -> Self {
+        let [sw, si, sii, siii, swl, swil] = s;
+        let den = sw * sii - si * si;
+        let (p, q) = if den > 1e-6 * sw * sw {
+            let inv = 1.0 / den;
+            ((sw * swil - si * swl) * inv, 0.5 * (sw * siii - si * sii) * inv)
+        } else {
+            (f32::NAN, f32::NAN)
+        };
+        Self {
+            k,
+            g,
+            lb,
+            curvature,
+            p,
+            q,
+        }
+    }
+
+    /// Sub-pixel peak position, given the curvature `kappa` (< 0) of the log-gradient.
+    ///
+    /// The derivative of a blurred step is the line-spread function, close to a Gaussian,
+    /// whose logarithm is a parabola of curvature −1/s². With s known for the frame (all
+    /// edges share the optics), only the parabola's offset and slope are fitted, by
+    /// weighted least squares over the samples near the peak. That is less noisy than a
+    /// free three-point fit and works with samples missing at the frame's border.
+    #[inline]
+    pub fn position(&self, kappa: f32) -> Option<f32> {
+        let d = -self.p / kappa + self.q;
+        (d.abs() <= 0.75).then_some(self.k + d)
+    }
+}
+
+mod side;
+#[cfg(target_arch = "x86_64")]
+use side::peak_parts4_reach2_sse2;
+pub use side::{long_side_peaks, long_side_peaks_each, SIDE_CHUNK};
+
+/// A line of pixels: `px[base + i·step]` for integer i in [0, len).
+#[derive(Debug, Clone, Copy)]
+pub struct Profile<'a> {
+    pub px: &'a [u8],
+    pub base: usize,
+    pub step: usize,
+    pub len: usize,
+}
+
+impl Profile<'_> {
+    #[inline]
+    fn at(&self, i: usize) -> f32 {
+        self.px[self.base + i * self.step] as f32
+    }
+
+    #[inline]
+    fn at_i(&self, i: isize) -> i32 {
+        self.px[self.base + i as usize * self.step] as i32
+    }
+
+    /// The gradient peak of a step of sign `sign` (+1 rising, −1 falling) near `near`:
+    /// the largest symmetric difference g(i) = sign·(l(i+1) − l(i−1)) for i within ±2 of
+    /// `near`, at least `min_gradient`, and a local maximum. `reach` (1 or 2) is how many
+    /// differences on each side of the peak are kept: the samples stay within `reach + 1`
+    /// px of the peak, so that they do not see the neighbouring cup.
+    #[inline]
+    pub fn peak_sample(
+        &self,
+        near: f32,
+        sign: i32,
+        min_gradient: i32,
+        reach: usize,
+        ln: &LnTable,
+    ) -> Option<PeakSample> {
+        if reach >= 2 {
+            self.peak_sample_r::<2>(near, sign, min_gradient, ln)
+        } else {
+            self.peak_sample_r::<1>(near, sign, min_gradient, ln)
+        }
+    }
+
+    #[inline(always)]
+    fn peak_sample_r<const R: usize>(
+        &self,
+        near: f32,
+        sign: i32,
+        min_gradient: i32,
+        ln: &LnTable,
+    ) -> Option<PeakSample> {
+        let (k, gk) = self.peak_candidate(near, sign, min_gradient)?;
+        Some(if R < 2 {
+            PeakSample::new1(k, gk[2], gk[1], gk[3], ln)
+        } else {
+            PeakSample::new::<R>(k, gk, ln)
+        })
+    }
+
+    #[inline(always)]
+    fn peak_candidate(&self, near: f32, sign: i32, min_gradient: i32) -> Option<(f32, [u16; 5])> {
+        // Nearest integer without a libm call (`round` is not inlined on baseline x86-64);
+        // `near` ≥ −0.5 here.
+        let c = (near + 0.5).max(0.0) as isize;
+        let len = self.len as isize;
+        // Samples c − 4 ..= c + 4 give differences at c − 3 ..= c + 3 (g[0..7]); near the
+        // frame's border the missing ones are marked and their differences dropped.
+        let g: [i32; 7] = if c >= 4 && c + 4 < len {
+            let st = self.step;
+            let b = self.base + (c as usize - 4) * st;
+            let px = &self.px[b..=b + 8 * st];
+            let s: [i32; 9] = std::array::from_fn(|j| px[j * st] as i32);
+            std::array::from_fn(|j| sign * (s[j + 2] - s[j]))
+        } else {
+            let s: [Option<i32>; 9] = std::array::from_fn(|j| {
+                let i = c + j as isize - 4;
+                (0..len).contains(&i).then(|| self.at_i(i))
+            });
+            std::array::from_fn(|j| match (s[j], s[j + 2]) {
+                (Some(a), Some(b)) => sign * (b - a),
+                _ => i32::MIN,
+            })
+        };
+        // Candidates c − 2 ..= c + 2 are g[1..=5]: the binarised edge may be a pixel off.
+        // The first largest, tracked with the differences around it (none beyond g[0..7]),
+        // without branches.
+        let gp = |i: usize| if (1..8).contains(&i) { g[i - 1] } else { i32::MIN };
+        let (mut kk, mut v) = (1, [gp(0), gp(1), gp(2), gp(3), gp(4)]);
+        for j in 2..=5 {
+            let take = g[j] > v[2];
+            kk = if take { j } else { kk };
+            let cand = [gp(j - 1), gp(j), gp(j + 1), gp(j + 2), gp(j + 3)];
+            v = std::array::from_fn(|i| if take { cand[i] } else { v[i] });
+        }
+        if v[2] < min_gradient.max(1) || v[1] > v[2] || v[3] > v[2] {
+            return None;
+        }
+        let gk = v.map(|x| x.clamp(0, 510) as u16);
+        Some(((c + kk as isize - 3) as f32, gk))
+    }
+
+    /// The peak index and the differences at offsets −2 ..= 2 from it that
+    /// [`Self::peak_sample`] with reach 2 builds its sample from;
+    /// [`PeakSample::batch4_reach2`] turns them into samples.
+    #[inline]
+    pub fn peak_candidate2(&self, near: f32, sign: i32, min_gradient: i32) -> Option<(f32, [u16; 5])> {
+        self.peak_candidate(near, sign, min_gradient)
+    }
+
+    /// The paper's ruler step: from the bounding box's edge pixel `start`, the maximum of
+    /// the gradient norm |l(i+1) − l(i−1)| (samples beyond the frame repeat the border
+    /// pixel) among `start − 2 ..= start + 1`, refined by the 3-point parabola (eq. 4–7).
+    pub fn ruler_step(&self, start: usize) -> Option<f32> {
+        let len = self.len as isize;
+        let at = |i: isize| self.at(i.clamp(0, len - 1) as usize);
+        let g = |i: isize| (at(i + 1) - at(i - 1)).abs();
+        let s = start as isize;
+        let mut j = (s - 2).max(0);
+        for i in (s - 1).max(0)..=(s + 1).min(len - 1) {
+            if g(i) > g(j) {
+                j = i;
+            }
+        }
+        let d = parabola_peak(g(j - 1), g(j), g(j + 1))?;
+        Some(j as f32 + d)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A `w × h` frame with a blurred horizontal step at row `edge` plus deterministic noise.
+    fn step_frame(w: usize, h: usize, edge: f32, noise: u32) -> Vec<u8> {
+        let mut state = 0x1234_5678u32;
+        (0..w * h)
+            .map(|i| {
+                let (x, y) = ((i % w) as f32, (i / w) as f32);
+                let e = edge + 0.02 * x;
+                let v = 50.0 + 150.0 / (1.0 + (-(y - e) * 1.7).exp());
+                state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                let n = (state >> 16) % (2 * noise + 1);
+                (v + n as f32 - noise as f32).clamp(0.0, 255.0) as u8
+            })
+            .collect()
+    }
+
+    #[test]
+    fn batched_side_equals_profile_by_profile() {
+        let ln = LnTable::default();
+        let (w, h) = (70usize, 20usize);
+        for (edge, c) in [(8.3f32, 8isize), (8.3, 9), (1.4, 1), (1.4, 2), (17.8, 18), (0.6, 0)] {
+            for sign in [1, -1] {
+                let px = step_frame(w, h, edge, 6);
+                let mut batch = [None; SIDE_CHUNK];
+                long_side_peaks(&px, w, h, 3, 60, c, sign, 20, &ln, &mut batch);
+                for (i, got) in batch[..60].iter().enumerate() {
+                    let col = Profile {
+                        px: &px,
+                        base: 3 + i,
+                        step: w,
+                        len: h,
+                    };
+                    let want = col.peak_sample(c as f32, sign, 20, 1, &ln);
+                    // Debug form, so that a NaN curvature compares equal to itself.
+                    assert_eq!(
+                        format!("{got:?}"),
+                        format!("{want:?}"),
+                        "edge {edge} c {c} sign {sign} column {}",
+                        3 + i
+                    );
+                }
+                if sign == 1 && c >= 2 {
+                    assert!(batch[..60].iter().any(Option::is_some), "edge {edge}: peaks found");
+                }
+            }
+        }
+    }
+
+    /// Bits of a sample, so that NaNs compare equal.
+    fn bits(p: &PeakSample) -> [u32; 6] {
+        [p.k, p.g, p.lb, p.curvature, p.p, p.q].map(f32::to_bits)
+    }
+
+    #[test]
+    fn fast_samples_equal_the_reference_bit_for_bit() {
+        let ln = LnTable::default();
+        let mut state = 0x9e37_79b9u32;
+        let mut next = |m: u32| {
+            state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            (state >> 8) % m
+        };
+        for round in 0..20_000 {
+            // Small values and zeros often, the whole range sometimes.
+            let m = if round % 3 == 0 { 4 } else { 511 };
+            let gs: [[u16; 5]; 4] = std::array::from_fn(|_| std::array::from_fn(|_| next(m) as u16));
+            let ks: [f32; 4] = std::array::from_fn(|_| next(40) as f32);
+            let batch = PeakSample::batch4_reach2(ks, gs, &ln);
+            for i in 0..4 {
+                let want = PeakSample::new::<2>(ks[i], gs[i], &ln);
+                assert_eq!(bits(&batch[i]), bits(&want), "reach 2, {:?}", gs[i]);
+                let g = gs[i];
+                let want = PeakSample::new::<1>(ks[i], g, &ln);
+                assert_eq!(
+                    bits(&PeakSample::new1(ks[i], g[2], g[1], g[3], &ln)),
+                    bits(&want),
+                    "reach 1, {g:?}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn parabola_peaks() {
+        assert_eq!(parabola_peak(1.0, 2.0, 1.0), Some(0.0));
+        // The parabola through samples of itself is exact.
+        let p = |x: f32| 5.0 - (x - 0.3) * (x - 0.3);
+        let d = parabola_peak(p(-1.0), p(0.0), p(1.0)).expect("peak");
+        assert!((d - 0.3).abs() < 1e-5, "{d}");
+        assert_eq!(parabola_peak(3.0, 2.0, 1.0), None);
+        assert_eq!(parabola_peak(2.0, 2.0, 2.0), None);
+    }
+}

@@ -125,44 +125,77 @@ unsafe fn pack_above_sse2(chunk: &[u8], t: u8) -> u64 {
 /// closing takes its border row away): whether a blob touches the frame's edge is judged on
 /// the thresholded image, before morphology (see the detector).
 pub fn morph3(src: &BitImage, dst: &mut BitImage, tmp: &mut BitImage, erode: bool) {
+    if erode {
+        morph3_impl::<true>(src, dst, tmp);
+    } else {
+        morph3_impl::<false>(src, dst, tmp);
+    }
+}
+
+#[inline(always)]
+fn op3<const ERODE: bool>(a: u64, b: u64, c: u64) -> u64 {
+    if ERODE {
+        a & b & c
+    } else {
+        a | b | c
+    }
+}
+
+fn morph3_impl<const ERODE: bool>(src: &BitImage, dst: &mut BitImage, tmp: &mut BitImage) {
     let (w, h, wpr) = (src.width, src.height, src.words_per_row);
     dst.reshape(w, h);
     tmp.reshape(w, h);
     let n = wpr * h;
+    if n == 0 {
+        return;
+    }
     let last = src.last_word_mask();
-    let outside = 0u64;
     {
         let s = &src.bits[..n];
         let t = &mut tmp.bits[..n];
-        for (srow, trow) in s.chunks_exact(wpr).zip(t.chunks_exact_mut(wpr)) {
-            // Bits beyond the width count as outside.
-            let word = |k: usize| -> u64 {
-                if k >= wpr {
-                    outside
-                } else if k + 1 == wpr {
-                    (srow[k] & last) | (outside & !last)
-                } else {
-                    srow[k]
-                }
-            };
-            let mut prev = outside;
-            for k in 0..wpr {
-                let cur = word(k);
-                let next = word(k + 1);
-                let left = (cur << 1) | (prev >> 63); // bit x holds pixel x−1
-                let right = (cur >> 1) | (next << 63); // bit x holds pixel x+1
-                trow[k] = if erode { cur & left & right } else { cur | left | right };
-                prev = cur;
-            }
-            trow[wpr - 1] &= last;
-        }
+        horizontal::<ERODE>(s, t, wpr, last);
     }
     let t = &tmp.bits[..n];
     let d = &mut dst.bits[..n];
-    for i in 0..n {
-        let up = if i >= wpr { t[i - wpr] } else { outside };
-        let down = if i + wpr < n { t[i + wpr] } else { outside };
-        d[i] = if erode { t[i] & up & down } else { t[i] | up | down };
+    if h == 1 {
+        for (d, &c) in d.iter_mut().zip(t) {
+            *d = op3::<ERODE>(c, 0, 0);
+        }
+        return;
+    }
+    for i in 0..wpr {
+        d[i] = op3::<ERODE>(t[i], 0, t[i + wpr]);
+    }
+    for i in wpr..n - wpr {
+        d[i] = op3::<ERODE>(t[i], t[i - wpr], t[i + wpr]);
+    }
+    for i in n - wpr..n {
+        d[i] = op3::<ERODE>(t[i], t[i - wpr], 0);
+    }
+}
+
+/// The horizontal pass of [`morph3`] over rows of `wpr` words.
+#[inline(always)]
+fn horizontal<const ERODE: bool>(s: &[u64], t: &mut [u64], wpr: usize, last: u64) {
+    for (srow, trow) in s.chunks_exact(wpr).zip(t.chunks_exact_mut(wpr)) {
+        // Bits beyond the width count as outside (background).
+        let mut prev = 0u64;
+        let mut cur = if wpr == 1 { srow[0] & last } else { srow[0] };
+        for k in 0..wpr {
+            let next = if k + 1 >= wpr {
+                0
+            } else if k + 2 == wpr {
+                srow[k + 1] & last
+            } else {
+                srow[k + 1]
+            };
+            let left = (cur << 1) | (prev >> 63); // bit x holds pixel x−1
+            let right = (cur >> 1) | (next << 63); // bit x holds pixel x+1
+            trow[k] = op3::<ERODE>(cur, left, right);
+            prev = cur;
+            cur = next;
+        }
+        trow[wpr - 1] &= last;
     }
 }
 
@@ -323,6 +356,50 @@ mod tests {
         let mut img = from_rows(&["..........", ".######...", ".######...", ".######...", ".........."]);
         close3(&mut img, &mut a, &mut b);
         assert_eq!(to_rows(&img)[0], "..........");
+    }
+
+    #[test]
+    fn morphology_matches_a_pixel_by_pixel_reference() {
+        let mut state = 0x853c_49e6_748f_ea9bu64;
+        for &w in &[1usize, 5, 63, 64, 65, 70, 127, 128, 129, 132, 150, 192, 193, 260] {
+            for h in [1usize, 2, 7] {
+                let px: Vec<u8> = (0..w * h)
+                    .map(|_| {
+                        state ^= state << 13;
+                        state ^= state >> 7;
+                        state ^= state << 17;
+                        if state % 5 < 3 {
+                            255
+                        } else {
+                            0
+                        }
+                    })
+                    .collect();
+                let mut img = BitImage::with_capacity(w, h);
+                threshold(&px, w, h, 127, true, &mut img);
+                for erode in [true, false] {
+                    let (mut d, mut t) = (BitImage::with_capacity(1, 1), BitImage::with_capacity(1, 1));
+                    morph3(&img, &mut d, &mut t, erode);
+                    for y in 0..h {
+                        for x in 0..w {
+                            let mut all = true;
+                            let mut any = false;
+                            for dy in -1i64..=1 {
+                                for dx in -1i64..=1 {
+                                    let (xx, yy) = (x as i64 + dx, y as i64 + dy);
+                                    let v = xx >= 0 && yy >= 0 && img.get(xx as usize, yy as usize);
+                                    all &= v;
+                                    any |= v;
+                                }
+                            }
+                            assert_eq!(d.get(x, y), if erode { all } else { any }, "w {w} h {h} x {x} y {y}");
+                        }
+                    }
+                    let ones: usize = (0..h).map(|y| (0..w).filter(|&x| d.get(x, y)).count()).sum();
+                    assert_eq!(d.count_ones(), ones, "bits beyond the width stay clear");
+                }
+            }
+        }
     }
 
     #[test]

@@ -148,20 +148,25 @@ impl Labeler {
             }
             prev = cur;
         }
-        // Second pass: statistics per root.
-        self.root_blob.clear();
-        self.root_blob.resize(self.runs.len(), u32::MAX);
+        // Second pass: statistics per root. Parents never point forward (a union links the
+        // later root under the earlier one; path halving only shortens), so once every run
+        // before k points straight at its root, k's root is its parent's parent; and a
+        // component's root is its first run, whose blob is made before any other run's.
+        if self.root_blob.len() < self.runs.len() {
+            self.root_blob.resize(self.runs.len(), u32::MAX);
+        }
         for k in 0..self.runs.len() {
-            let root = self.find(k as u32);
+            let root = self.parent[self.parent[k] as usize];
+            self.parent[k] = root;
             let r = self.runs[k];
             self.runs[k].label = root;
-            let slot = self.root_blob[root as usize];
-            let bi = if slot == u32::MAX {
+            let bi = if root as usize == k {
                 if self.blobs.len() >= self.max_blobs {
                     self.overflow = true;
+                    self.root_blob[k] = u32::MAX;
                     continue;
                 }
-                self.root_blob[root as usize] = self.blobs.len() as u32;
+                self.root_blob[k] = self.blobs.len() as u32;
                 self.blobs.push(Blob {
                     x0: r.x0,
                     y0: r.y,
@@ -173,6 +178,11 @@ impl Labeler {
                 });
                 self.blobs.len() - 1
             } else {
+                let slot = self.root_blob[root as usize];
+                if slot == u32::MAX {
+                    // The component's blob did not fit (the overflow is already flagged).
+                    continue;
+                }
                 slot as usize
             };
             let b = &mut self.blobs[bi];
@@ -295,6 +305,47 @@ mod tests {
         assert_eq!((c.x0, c.y0, c.x1, c.y1, c.area), (1, 4, 3, 4, 3));
         assert_eq!(c.sum_x, 1 + 2 + 3);
         assert_eq!(c.first_run, l.runs.iter().position(|r| r.y == 4).expect("run") as u32);
+    }
+
+    #[test]
+    fn runs_match_a_bit_by_bit_scan() {
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        for &w in &[1usize, 5, 63, 64, 65, 70, 127, 128, 132, 200] {
+            for density in [1u64, 4, 7] {
+                let h = 9;
+                let px: Vec<u8> = (0..w * h)
+                    .map(|_| {
+                        state ^= state << 13;
+                        state ^= state >> 7;
+                        state ^= state << 17;
+                        if state % 8 < density {
+                            255
+                        } else {
+                            0
+                        }
+                    })
+                    .collect();
+                for above in [true, false] {
+                    let mut img = BitImage::with_capacity(w, h);
+                    threshold(&px, w, h, 127, above, &mut img);
+                    let mut want = Vec::new();
+                    for y in 0..h {
+                        let mut x = 0;
+                        while let Some(s) = next_bit(img.row(y), x, true, w) {
+                            let e = next_bit(img.row(y), s, false, w).unwrap_or(w);
+                            want.push((y as u16, s as u16, e as u16));
+                            x = e;
+                        }
+                    }
+                    let mut l = Labeler::new(8192, 8192);
+                    l.label(&img);
+                    let got: Vec<_> = l.runs.iter().map(|r| (r.y, r.x0, r.x1)).collect();
+                    assert_eq!(got, want, "w {w} density {density} above {above}");
+                    let area: u32 = l.blobs.iter().map(|b| b.area).sum();
+                    assert_eq!(area as usize, img.count_ones());
+                }
+            }
+        }
     }
 
     #[test]

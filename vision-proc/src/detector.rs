@@ -205,42 +205,57 @@ impl Detector {
         let col_bounds: [usize; MAX_TILES + 1] = std::array::from_fn(|t| (t * width).div_ceil(ntx).min(width));
         let quarter = self.config.algorithm == Algorithm::EdgeFit;
         for y in 0..height {
-            let ty = (y * nty / height).min(nty - 1);
-            self.row_tile[y] = ty as u8;
-            if y % 2 == 1 && height > 1 {
-                continue;
+            self.row_tile[y] = (y * nty / height).min(nty - 1) as u8;
+        }
+        // Rows of a tile row form a contiguous band (the tile index is monotone in y).
+        let step = if height > 1 { 2 } else { 1 };
+        let mut band_start = 0usize;
+        for ty in 0..nty {
+            let mut band_end = band_start;
+            while band_end < height && self.row_tile[band_end] as usize == ty {
+                band_end += 1;
             }
-            let row = &pixels[y * width..(y + 1) * width];
+            // Sampled rows (even y) of the band.
+            let first = band_start.next_multiple_of(step);
             for tx in 0..ntx {
-                let seg = &row[col_bounds[tx]..col_bounds[tx + 1]];
+                let (c0, c1) = (col_bounds[tx], col_bounds[tx + 1]);
                 // Every other row; for edgefit, whose positions do not depend on the
-                // threshold, also every other pixel. Two interleaved counts, because runs of
-                // equal bins (a flat cup) would otherwise wait on each other's store.
-                let mut pair = [[0u16; BINS]; 2];
-                if quarter {
-                    let mut it = seg.chunks_exact(4);
-                    for c in &mut it {
-                        pair[0][(c[0] >> SHIFT) as usize] += 1;
-                        pair[1][(c[2] >> SHIFT) as usize] += 1;
-                    }
-                    for &p in it.remainder().iter().step_by(2) {
-                        pair[0][(p >> SHIFT) as usize] += 1;
-                    }
-                } else {
-                    let mut it = seg.chunks_exact(2);
-                    for c in &mut it {
-                        pair[0][(c[0] >> SHIFT) as usize] += 1;
-                        pair[1][(c[1] >> SHIFT) as usize] += 1;
-                    }
-                    for &p in it.remainder() {
-                        pair[0][(p >> SHIFT) as usize] += 1;
+                // threshold, also every other pixel (the even offsets in the tile). Four
+                // interleaved counts, because runs of equal bins (a flat cup) would otherwise
+                // wait on each other's store.
+                let hist = &mut self.hist[ty * ntx + tx];
+                let mut more = [[0u32; BINS]; 3];
+                for y in (first..band_end).step_by(step) {
+                    let seg = &pixels[y * width + c0..y * width + c1];
+                    if quarter {
+                        let mut it = seg.chunks_exact(8);
+                        for c in &mut it {
+                            hist[(c[0] >> SHIFT) as usize] += 1;
+                            more[0][(c[2] >> SHIFT) as usize] += 1;
+                            more[1][(c[4] >> SHIFT) as usize] += 1;
+                            more[2][(c[6] >> SHIFT) as usize] += 1;
+                        }
+                        for &p in it.remainder().iter().step_by(2) {
+                            hist[(p >> SHIFT) as usize] += 1;
+                        }
+                    } else {
+                        let mut it = seg.chunks_exact(4);
+                        for c in &mut it {
+                            hist[(c[0] >> SHIFT) as usize] += 1;
+                            more[0][(c[1] >> SHIFT) as usize] += 1;
+                            more[1][(c[2] >> SHIFT) as usize] += 1;
+                            more[2][(c[3] >> SHIFT) as usize] += 1;
+                        }
+                        for &p in it.remainder() {
+                            hist[(p >> SHIFT) as usize] += 1;
+                        }
                     }
                 }
-                let hist = &mut self.hist[ty * ntx + tx];
-                for (h, (a, b)) in hist.iter_mut().zip(pair[0].iter().zip(&pair[1])) {
-                    *h += *a as u32 + *b as u32;
+                for (i, h) in hist.iter_mut().enumerate() {
+                    *h += more[0][i] + more[1][i] + more[2][i];
                 }
             }
+            band_start = band_end;
         }
         for t in 0..tiles {
             self.tile_split[t] = otsu(&self.hist[t]).filter(|s| s.separability > 0.5);

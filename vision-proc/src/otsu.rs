@@ -44,6 +44,15 @@ pub struct OtsuSplit {
 /// Only the occupied range of grey levels is scanned, and levels with no pixels are
 /// skipped (they leave the class statistics, hence the criterion, unchanged).
 pub fn otsu(hist: &[u32]) -> Option<OtsuSplit> {
+    if hist.len() <= 64 {
+        otsu_small(hist)
+    } else {
+        otsu_any(hist)
+    }
+}
+
+/// [`otsu`] for any number of bins.
+fn otsu_any(hist: &[u32]) -> Option<OtsuSplit> {
     let lo = hist.iter().position(|&c| c > 0)?;
     let hi = hist.len() - 1 - hist.iter().rev().position(|&c| c > 0)?;
     if lo == hi {
@@ -58,8 +67,6 @@ pub fn otsu(hist: &[u32]) -> Option<OtsuSplit> {
         sum_sq += t * t * c;
     }
     let (nf, sumf) = (n as f64, sum as f64);
-    let mean = sumf / nf;
-    let var_total = sum_sq as f64 / nf - mean * mean;
     // Between-class variance × n²: (n·s₀ − S·w₀)² / (w₀·w₁).
     // Compared as fractions (d²·w₀'w₁' > d'²·w₀w₁) so the scan has no division; the class
     // sums run in integers, so the only chain from bin to bin is an integer add.
@@ -79,16 +86,76 @@ pub fn otsu(hist: &[u32]) -> Option<OtsuSplit> {
             (best_t, best_num, best_den, best_w0, best_s0) = (lo + i, num, den, w0f, s0f);
         }
     }
+    Some(split(best_t, best_num, best_den, best_w0, best_s0, n, sum, sum_sq))
+}
+
+/// [`otsu`] for up to 64 bins, with the same result. The occupied levels are compacted
+/// first, in one branch-free pass: empty levels leave (w0, s0),
+/// hence the criterion, unchanged, and the strict comparison never takes such a repeat over
+/// the best, so only the occupied levels need a look. All sums are integers below 2⁴⁵, so
+/// accumulating them in f64 is exact and gives the same values as converting integer sums.
+fn otsu_small(hist: &[u32]) -> Option<OtsuSplit> {
+    let mut level = [0u32; 64];
+    let mut count = [0u32; 64];
+    let mut m = 0usize;
+    for (i, &c) in hist.iter().enumerate().take(64) {
+        level[m] = i as u32;
+        count[m] = c;
+        m += (c != 0) as usize;
+    }
+    if m < 2 {
+        return None;
+    }
+    let (mut n, mut sum, mut sum_sq) = (0u64, 0u64, 0u64);
+    for (&t, &c) in level[..m].iter().zip(&count[..m]) {
+        let (c, t) = (c as u64, t as u64);
+        n += c;
+        sum += t * c;
+        sum_sq += t * t * c;
+    }
+    let (nf, sumf) = (n as f64, sum as f64);
+    let (mut best_t, mut best_num, mut best_den, mut best_w0, mut best_s0) =
+        (level[0] as usize, -1.0f64, 1.0f64, 0.0f64, 0.0f64);
+    let (mut w0f, mut s0f) = (0.0f64, 0.0f64);
+    // The highest occupied level is not a split.
+    for (&t, &c) in level[..m - 1].iter().zip(&count[..m - 1]) {
+        w0f += c as f64;
+        s0f += (t as u64 * c as u64) as f64;
+        let d = nf * s0f - sumf * w0f;
+        let num = d * d;
+        let den = w0f * (nf - w0f);
+        if num * best_den > best_num * den {
+            (best_t, best_num, best_den, best_w0, best_s0) = (t as usize, num, den, w0f, s0f);
+        }
+    }
+    Some(split(best_t, best_num, best_den, best_w0, best_s0, n, sum, sum_sq))
+}
+
+/// The split at the best level, from the totals and that level's class sums.
+#[allow(clippy::too_many_arguments)]
+fn split(
+    best_t: usize,
+    best_num: f64,
+    best_den: f64,
+    best_w0: f64,
+    best_s0: f64,
+    n: u64,
+    sum: u64,
+    sum_sq: u64,
+) -> OtsuSplit {
+    let (nf, sumf) = (n as f64, sum as f64);
+    let mean = sumf / nf;
+    let var_total = sum_sq as f64 / nf - mean * mean;
     let best_v = best_num / best_den;
     let (best_w0, best_s0) = (best_w0 as u64, best_s0 as u64);
     let w1 = n - best_w0;
-    Some(OtsuSplit {
+    OtsuSplit {
         threshold: best_t as u8,
         mean_low: best_s0 as f64 / best_w0 as f64,
         mean_high: (sum - best_s0) as f64 / w1 as f64,
         fraction_high: w1 as f64 / nf,
         separability: (best_v / (nf * nf)) / var_total,
-    })
+    }
 }
 
 #[cfg(test)]
@@ -109,6 +176,32 @@ mod tests {
         assert_eq!(s.mean_high, 200.0);
         assert!((s.fraction_high - 0.4).abs() < 1e-12);
         assert!(s.separability > 0.999);
+    }
+
+    #[test]
+    fn small_histograms_match_the_general_scan() {
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        for _ in 0..20_000 {
+            let len = 1 + (next() % 64) as usize;
+            let sparsity = next() % 4;
+            let scale = [3u64, 50, 1000, 1 << 31][(next() % 4) as usize];
+            let h: Vec<u32> = (0..len)
+                .map(|_| {
+                    if next() % 4 < sparsity {
+                        0
+                    } else {
+                        (next() % scale) as u32
+                    }
+                })
+                .collect();
+            assert_eq!(otsu_small(&h), otsu_any(&h), "{h:?}");
+        }
     }
 
     #[test]

@@ -193,7 +193,7 @@ impl Detector {
     fn tile_thresholds(&mut self, pixels: &[u8], width: usize, height: usize) -> Option<Levels> {
         // Tiles take 64-bin histograms (4 grey levels a bin): the threshold only has to
         // separate cups from bank; sub-pixel positions come from the grey values.
-        const SHIFT: u32 = 2;
+        const SHIFT: u32 = TILE_SHIFT;
         const BINS: usize = 256 >> SHIFT;
         let to_level = |bin: f64| bin * (1 << SHIFT) as f64 + ((1 << SHIFT) as f64 - 1.0) / 2.0;
         let ntx = ((width as f64 / self.config.pitch_x_px).round() as usize).clamp(1, MAX_TILES);
@@ -228,27 +228,9 @@ impl Detector {
                 for y in (first..band_end).step_by(step) {
                     let seg = &pixels[y * width + c0..y * width + c1];
                     if quarter {
-                        let mut it = seg.chunks_exact(8);
-                        for c in &mut it {
-                            hist[(c[0] >> SHIFT) as usize] += 1;
-                            more[0][(c[2] >> SHIFT) as usize] += 1;
-                            more[1][(c[4] >> SHIFT) as usize] += 1;
-                            more[2][(c[6] >> SHIFT) as usize] += 1;
-                        }
-                        for &p in it.remainder().iter().step_by(2) {
-                            hist[(p >> SHIFT) as usize] += 1;
-                        }
+                        count_bins::<2>(seg, hist, &mut more);
                     } else {
-                        let mut it = seg.chunks_exact(4);
-                        for c in &mut it {
-                            hist[(c[0] >> SHIFT) as usize] += 1;
-                            more[0][(c[1] >> SHIFT) as usize] += 1;
-                            more[1][(c[2] >> SHIFT) as usize] += 1;
-                            more[2][(c[3] >> SHIFT) as usize] += 1;
-                        }
-                        for &p in it.remainder() {
-                            hist[(p >> SHIFT) as usize] += 1;
-                        }
+                        count_bins::<1>(seg, hist, &mut more);
                     }
                 }
                 for (i, h) in hist.iter_mut().enumerate() {
@@ -615,6 +597,27 @@ impl Detector {
             det.angle_measured = true;
         }
         n_measured
+    }
+}
+
+/// Tile histograms have 64 bins of 4 grey levels.
+const TILE_SHIFT: u32 = 2;
+
+/// Adds every `STRIDE`-th pixel of `seg` to a 64-bin histogram, counted round-robin into
+/// `hist` and the three `more` (summed by the caller): runs of equal bins (a flat cup)
+/// would otherwise wait on each other's store.
+#[inline(always)]
+fn count_bins<const STRIDE: usize>(seg: &[u8], hist: &mut [u32; 64], more: &mut [[u32; 64]; 3]) {
+    const SHIFT: u32 = TILE_SHIFT;
+    let mut it = seg.chunks_exact(4 * STRIDE);
+    for c in &mut it {
+        hist[(c[0] >> SHIFT) as usize] += 1;
+        more[0][(c[STRIDE] >> SHIFT) as usize] += 1;
+        more[1][(c[2 * STRIDE] >> SHIFT) as usize] += 1;
+        more[2][(c[3 * STRIDE] >> SHIFT) as usize] += 1;
+    }
+    for &p in it.remainder().iter().step_by(STRIDE) {
+        hist[(p >> SHIFT) as usize] += 1;
     }
 }
 

@@ -2,7 +2,7 @@
 //! centre where the mid-lines cross (see ARCHITECTURE.md, "edgefit").
 
 use crate::components::Blob;
-use crate::edges::{long_side_peaks_each, LnTable, PeakSample};
+use crate::edges::{long_side_peaks, LnTable, PeakSample};
 use crate::frame::FrameRef;
 use crate::rectfit::{fit_rect, FitScratch, RectFit, SidePoints, BOTTOM, LEFT, RIGHT, TOP};
 use crate::types::{DetectorConfig, PeakWidth, Rejection};
@@ -95,7 +95,7 @@ pub(crate) fn collect_edges(
             // Whole row segments at a time.
             let c0 = (near + 0.5).max(0.0) as isize;
             let n = (to - from + 1) as usize;
-            long_side_peaks_each(f.px, f.width, f.height, from as usize, n, c0, s, min_g, ln, |i, p| {
+            long_side_peaks(f.px, f.width, f.height, from as usize, n, c0, s, min_g, ln, |i, p| {
                 push(from + i as i32, p, out)
             });
             continue;

@@ -165,9 +165,9 @@ impl PeakSample {
 }
 
 mod side;
+pub use side::long_side_peaks;
 #[cfg(target_arch = "x86_64")]
 use side::peak_parts4_reach2_sse2;
-pub use side::{long_side_peaks, long_side_peaks_each, SIDE_CHUNK};
 
 /// A line of pixels: `px[base + i·step]` for integer i in [0, len).
 #[derive(Debug, Clone, Copy)]
@@ -321,8 +321,8 @@ mod tests {
         for (edge, c) in [(8.3f32, 8isize), (8.3, 9), (1.4, 1), (1.4, 2), (17.8, 18), (0.6, 0)] {
             for sign in [1, -1] {
                 let px = step_frame(w, h, edge, 6);
-                let mut batch = [None; SIDE_CHUNK];
-                long_side_peaks(&px, w, h, 3, 60, c, sign, 20, &ln, &mut batch);
+                let mut batch = [None; 60];
+                long_side_peaks(&px, w, h, 3, 60, c, sign, 20, &ln, |i, p| batch[i] = Some(p));
                 for (i, got) in batch[..60].iter().enumerate() {
                     let col = Profile {
                         px: &px,

@@ -3,9 +3,6 @@
 
 use super::{LnTable, PeakSample};
 
-/// Most columns one call of [`long_side_peaks`] handles at once.
-pub const SIDE_CHUNK: usize = 64;
-
 /// Columns handled together by the peak selection of [`long_side_peaks`].
 const LANES: usize = 8;
 
@@ -297,37 +294,15 @@ fn lanes4(v: std::arch::x86_64::__m128) -> [f32; 4] {
 }
 
 /// The gradient peaks of a horizontal side (the top or bottom of a cup) for the columns
-/// `x0 .. x0 + n` (n ≤ [`SIDE_CHUNK`]) of a `width × height` frame, each searched within
-/// ±2 rows of row `c`, with the ±1 neighbours of the peak (as [`Profile::peak_sample`] with
-/// reach 1, and the same results). Eight columns at a time, the symmetric differences of
-/// the nine rows around `c` are taken and the peak row of every column is picked without
-/// branches (SSE2 on x86_64), instead of walking one column at a time. `out[i]` is `None`
-/// where column x0 + i has no valid peak.
-#[allow(clippy::too_many_arguments)]
-pub fn long_side_peaks(
-    px: &[u8],
-    width: usize,
-    height: usize,
-    x0: usize,
-    n: usize,
-    c: isize,
-    sign: i32,
-    min_gradient: i32,
-    ln: &LnTable,
-    out: &mut [Option<PeakSample>],
-) {
-    let n = n.min(SIDE_CHUNK).min(out.len());
-    out[..n].fill(None);
-    long_side_peaks_each(px, width, height, x0, n, c, sign, min_gradient, ln, |i, p| {
-        out[i] = Some(p)
-    });
-}
-
-/// [`long_side_peaks`] for any number of columns, without a buffer: `emit(i, peak)` for
-/// every column x0 + i (in increasing order) that has a valid peak.
+/// `x0 .. x0 + n` of a `width × height` frame, each searched within ±2 rows of row `c`,
+/// with the ±1 neighbours of the peak (as [`super::Profile::peak_sample`] with reach 1, and
+/// the same results): `emit(i, peak)` for every column x0 + i (in increasing order) that
+/// has a valid peak. Eight columns at a time, the symmetric differences of the nine rows
+/// around `c` are taken and the peak row of every column is picked without branches (SSE2
+/// on x86_64), instead of walking one column at a time.
 #[allow(clippy::too_many_arguments)]
 #[inline]
-pub fn long_side_peaks_each(
+pub fn long_side_peaks(
     px: &[u8],
     width: usize,
     height: usize,

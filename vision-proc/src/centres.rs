@@ -13,26 +13,39 @@ pub(crate) const MAX_TRACE: usize = 1024;
 
 /// The paper's ruler (eq. 3–7): at hx₁ = box.x + 0.2·w and hx₂ = box.x + 0.8·w, the
 /// sub-pixel top and bottom edges (parabola through the gradient norm, averaged over the
-/// columns hx − 1, hx, hx + 1); the centre is where the lines through opposite points cross.
+/// columns hx − 1, hx, hx + 1); likewise, on the rows hy₁ = box.y + 0.2·h and
+/// hy₂ = box.y + 0.8·h, the left and right edges (the paper's Fig. 4: "on horizontal lines
+/// the points are shown where the optimal vertical edges are searched"). The lines through
+/// opposite points cross at the centre: the top/bottom pair gives y, the left/right pair x.
 pub(crate) fn ruler_centre(f: &FrameRef, b: &Blob) -> Option<([f64; 2], f64)> {
     // box.x is the box's left edge, half a pixel left of its first pixel centre.
     let (bx, w) = (b.x0 as f64 - 0.5, b.width() as f64);
-    let hx = [bx + 0.2 * w, bx + 0.8 * w];
-    let mut pts = [[0f64; 2]; 4]; // top₁, top₂, bottom₁, bottom₂
-    for (k, &x) in hx.iter().enumerate() {
-        let col = x.round() as isize;
-        let (mut top, mut bottom) = (0.0, 0.0);
-        for dx in [-1isize, 0, 1] {
-            let column = f.column((col + dx).clamp(0, f.width as isize - 1) as usize);
-            top += column.ruler_step(b.y0 as usize)? as f64;
-            bottom += column.ruler_step(b.y1 as usize + 1)? as f64;
+    let (by, h) = (b.y0 as f64 - 0.5, b.height() as f64);
+    // Points (along, across) on the two edges seen from the lines at `at`: the profile of
+    // a line, and the box's first and one-past-last pixel across it.
+    let side_points = |at: [f64; 2], vertical: bool, lo: usize, hi: usize| {
+        let n = if vertical { f.width } else { f.height };
+        let mut pts = [[0f64; 2]; 4]; // near₁, near₂, far₁, far₂
+        for (k, &t) in at.iter().enumerate() {
+            let line = t.round() as isize;
+            let (mut near, mut far) = (0.0, 0.0);
+            for d in [-1isize, 0, 1] {
+                let i = (line + d).clamp(0, n as isize - 1) as usize;
+                let p = if vertical { f.column(i) } else { f.row(i) };
+                near += p.ruler_step(lo)? as f64;
+                far += p.ruler_step(hi)? as f64;
+            }
+            pts[k] = [t, near / 3.0];
+            pts[2 + k] = [t, far / 3.0];
         }
-        pts[k] = [x, top / 3.0];
-        pts[2 + k] = [x, bottom / 3.0];
-    }
-    // Lines top₁–bottom₂ and top₂–bottom₁.
-    let c = intersect(pts[0], pts[3], pts[1], pts[2])?;
-    Some((c, 0.0))
+        Some(pts)
+    };
+    let v = side_points([bx + 0.2 * w, bx + 0.8 * w], true, b.y0 as usize, b.y1 as usize + 1)?;
+    let u = side_points([by + 0.2 * h, by + 0.8 * h], false, b.x0 as usize, b.x1 as usize + 1)?;
+    // Lines top₁–bottom₂ and top₂–bottom₁ in (x, y); left₁–right₂ and left₂–right₁ in (y, x).
+    let cy = intersect(v[0], v[3], v[1], v[2])?;
+    let cx = intersect(u[0], u[3], u[1], u[2])?;
+    Some(([cx[1], cy[1]], 0.0))
 }
 
 pub(crate) fn intersect(p1: [f64; 2], p2: [f64; 2], q1: [f64; 2], q2: [f64; 2]) -> Option<[f64; 2]> {

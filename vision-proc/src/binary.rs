@@ -150,6 +150,14 @@ fn morph3_impl<const ERODE: bool>(src: &BitImage, dst: &mut BitImage, tmp: &mut 
         return;
     }
     let last = src.last_word_mask();
+    // Frames up to 256 px wide (the on-line ROI is 132): one pass with the rows in registers.
+    match wpr {
+        1 => return morph3_narrow::<ERODE, 1>(&src.bits[..n], &mut dst.bits[..n], last),
+        2 => return morph3_narrow::<ERODE, 2>(&src.bits[..n], &mut dst.bits[..n], last),
+        3 => return morph3_narrow::<ERODE, 3>(&src.bits[..n], &mut dst.bits[..n], last),
+        4 => return morph3_narrow::<ERODE, 4>(&src.bits[..n], &mut dst.bits[..n], last),
+        _ => {}
+    }
     {
         let s = &src.bits[..n];
         let t = &mut tmp.bits[..n];
@@ -171,6 +179,38 @@ fn morph3_impl<const ERODE: bool>(src: &BitImage, dst: &mut BitImage, tmp: &mut 
     }
     for i in n - wpr..n {
         d[i] = op3::<ERODE>(t[i], t[i - wpr], 0);
+    }
+}
+
+/// [`morph3`] for rows of `WPR` words in one pass: each row's horizontal result is made
+/// once and kept for the two output rows that also need it.
+#[inline(always)]
+fn morph3_narrow<const ERODE: bool, const WPR: usize>(s: &[u64], d: &mut [u64], last: u64) {
+    let h = s.len() / WPR;
+    let horizontal_row = |y: usize| -> [u64; WPR] {
+        let mut r: [u64; WPR] = s[y * WPR..(y + 1) * WPR].try_into().expect("WPR words");
+        // Bits beyond the width count as outside (background).
+        r[WPR - 1] &= last;
+        let mut out = [0u64; WPR];
+        for k in 0..WPR {
+            let prev = if k > 0 { r[k - 1] } else { 0 };
+            let next = if k + 1 < WPR { r[k + 1] } else { 0 };
+            let left = (r[k] << 1) | (prev >> 63); // bit x holds pixel x−1
+            let right = (r[k] >> 1) | (next << 63); // bit x holds pixel x+1
+            out[k] = op3::<ERODE>(r[k], left, right);
+        }
+        out[WPR - 1] &= last;
+        out
+    };
+    let mut above = [0u64; WPR];
+    let mut cur = horizontal_row(0);
+    for y in 0..h {
+        let below = if y + 1 < h { horizontal_row(y + 1) } else { [0; WPR] };
+        for k in 0..WPR {
+            d[y * WPR + k] = op3::<ERODE>(cur[k], above[k], below[k]);
+        }
+        above = cur;
+        cur = below;
     }
 }
 

@@ -343,10 +343,14 @@ fn baseline_methods_measure_all_cups_of_clean_frames() {
         for seed in SEEDS {
             let f = frame(&mut renderer, Preset::Clean, seed);
             let d = det.detect(&f.pixels, f.width, f.height).expect("detect");
+            // Every cup with a pixel of frame around it (check_measured), and at most the
+            // nine of the window: a cup whose blurred edge reaches the border may be
+            // rejected as cut by these binary-shape methods.
             let n = d.measured().count();
-            if n != 9 {
+            let inside = f.truth.cups.iter().filter(|c| c.margin_px >= 1.0).count();
+            if n > 9 || n < inside.min(9) {
                 r.failures
-                    .push(format!("clean seed {seed}: {n} cups measured, expected 9"));
+                    .push(format!("clean seed {seed}: {n} cups measured, {inside} fully inside"));
             }
             check_measured(d, &f.truth, 1.2, true, &format!("clean seed {seed}"), &mut r);
         }

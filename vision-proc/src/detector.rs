@@ -6,8 +6,8 @@ use crate::binary::{close3, open3, BitImage};
 use crate::centres::{cog_centre, ruler_centre, MAX_TRACE};
 use crate::components::{Blob, Labeler};
 use crate::defects::{interior_anomaly, noise_scale};
-use crate::edgefit::{collect_edges, edgefit_centre, EdgeContext, EdgeObs};
-use crate::edges::LnTable;
+use crate::edgefit::{collect_edges, edgefit_centre, CupSpans, EdgeContext};
+use crate::edges::{LnTable, PeakSlots};
 use crate::frame::FrameRef;
 use crate::grid::{complete, GridInput, GridLayout, GridSpec};
 use crate::otsu::{otsu, OtsuSplit};
@@ -42,8 +42,8 @@ pub struct Detector {
     grid_out: GridLayout,
     candidates: Vec<CupResult>,
     candidate_blob: Vec<usize>,
-    edge_obs: Vec<EdgeObs>,
-    obs_range: Vec<(usize, usize)>,
+    slots: PeakSlots,
+    spans: Vec<CupSpans>,
     /// Log-gradient curvatures of vertical (top, bottom) and horizontal (left, right) profiles.
     kappa: [Vec<f32>; 2],
     ln: LnTable,
@@ -93,8 +93,8 @@ impl Detector {
             },
             candidates: Vec::with_capacity(MAX_CUPS),
             candidate_blob: Vec::with_capacity(MAX_CUPS),
-            edge_obs: Vec::with_capacity(MAX_CUPS * 4 * side),
-            obs_range: Vec::with_capacity(MAX_CUPS),
+            slots: PeakSlots::with_capacity(MAX_CUPS * 4 * side),
+            spans: Vec::with_capacity(MAX_CUPS),
             kappa: [
                 Vec::with_capacity(MAX_CUPS * 2 * side),
                 Vec::with_capacity(MAX_CUPS * 2 * side),
@@ -325,8 +325,8 @@ impl Detector {
         let sign = if bright { 1i32 } else { -1 };
         // Pass 1: blobs that could be cups; for edgefit, the gradient peaks along their sides.
         self.candidates.clear();
-        self.edge_obs.clear();
-        self.obs_range.clear();
+        self.slots.clear();
+        self.spans.clear();
         self.kappa[0].clear();
         self.kappa[1].clear();
         let nominal_area = cfg.cup_w_px * cfg.cup_h_px;
@@ -363,7 +363,7 @@ impl Detector {
             } else {
                 None
             };
-            let start = self.edge_obs.len();
+            let mut spans = CupSpans::default();
             if rejection.is_none() && cfg.algorithm == Algorithm::EdgeFit {
                 let ctx = EdgeContext {
                     sign,
@@ -373,9 +373,9 @@ impl Detector {
                     cfg: &cfg,
                     ln: &self.ln,
                 };
-                collect_edges(&frame, &blob, &ctx, &mut self.edge_obs, &mut self.kappa);
+                spans = collect_edges(&frame, &blob, &ctx, &mut self.slots, &mut self.kappa);
             }
-            self.obs_range.push((start, self.edge_obs.len()));
+            self.spans.push(spans);
             let c = blob.box_centre();
             self.candidates.push(CupResult {
                 x: c[0],
@@ -421,7 +421,6 @@ impl Detector {
                 Algorithm::Ruler => ruler_centre(&frame, &blob).ok_or(Rejection::EdgeFit),
                 Algorithm::Cog => cog_centre(&frame, &self.bits, &blob, sign as f32, contrast, &cfg, &mut self.trace),
                 Algorithm::EdgeFit => {
-                    let (a, b) = self.obs_range[ci];
                     let ctx = EdgeContext {
                         sign,
                         contrast,
@@ -432,7 +431,8 @@ impl Detector {
                     };
                     edgefit_centre(
                         &blob,
-                        &self.edge_obs[a..b],
+                        &self.slots,
+                        &self.spans[ci],
                         &ctx,
                         &mut self.points,
                         &mut self.fit_scratch,

@@ -2,7 +2,7 @@
 //! centre where the mid-lines cross (see ARCHITECTURE.md, "edgefit").
 
 use crate::components::Blob;
-use crate::edges::{long_side_peaks, LnTable, PeakSample};
+use crate::edges::{long_side_peaks, short_side_peaks, LnTable, PeakSample, PeakSlots, SideFrame, MAX_DRIFT};
 use crate::frame::FrameRef;
 use crate::rectfit::{fit_rect, FitScratch, RectFit, SidePoints, BOTTOM, LEFT, RIGHT, TOP};
 use crate::types::{DetectorConfig, PeakWidth, Rejection};
@@ -10,14 +10,18 @@ use crate::types::{DetectorConfig, PeakWidth, Rejection};
 /// Largest |ln| ratio of the mean gradient steps of opposite sides of a cup (a factor 1.5).
 const MAX_SIDE_STEP_LN: f32 = 0.4;
 
-/// A gradient peak on one side of a cup, in coordinates local to the cup's box centre:
-/// `along` is the position along the side, `peak.k` across it.
-#[derive(Debug, Clone, Copy)]
-pub(crate) struct EdgeObs {
-    pub(crate) side: u8,
-    pub(crate) along: f32,
-    pub(crate) peak: PeakSample,
+/// The slots of one side of a cup in the frame's [`PeakSlots`]: `len` profiles from slot
+/// `start`, the first at column or row `from`. Peaks are across the side, local to the
+/// cup's box centre.
+#[derive(Debug, Clone, Copy, Default)]
+pub(crate) struct SideSpan {
+    pub(crate) start: usize,
+    pub(crate) len: usize,
+    pub(crate) from: i32,
 }
+
+/// The four sides of a cup (TOP, BOTTOM, LEFT, RIGHT).
+pub(crate) type CupSpans = [SideSpan; 4];
 
 /// What the edge measurement of one frame shares.
 pub(crate) struct EdgeContext<'a> {
@@ -33,14 +37,15 @@ pub(crate) struct EdgeContext<'a> {
 }
 
 /// Gradient peaks along the four sides of a blob (away from the rounded corners): columns
-/// for the top and bottom, rows for the left and right.
+/// for the top and bottom, rows for the left and right, one slot of `out` per profile.
+/// Every fourth profile's curvature goes to `kappa` (vertical, horizontal profiles).
 pub(crate) fn collect_edges(
     f: &FrameRef,
     b: &Blob,
     e: &EdgeContext,
-    out: &mut Vec<EdgeObs>,
+    out: &mut PeakSlots,
     kappa: &mut [Vec<f32>; 2],
-) {
+) -> CupSpans {
     let EdgeContext {
         sign,
         contrast,
@@ -52,7 +57,6 @@ pub(crate) fn collect_edges(
     let min_g = (0.25 * contrast) as i32;
     let (x0, x1, y0, y1) = (b.x0 as i32, b.x1 as i32, b.y0 as i32, b.y1 as i32);
     let (mx, my) = (3, 1);
-    let max_drift = 2.0f32;
     // Differences two samples from the peak reach 3 px out: only where the gap to the
     // neighbouring cup leaves 3 px on each side.
     let reach = [
@@ -65,6 +69,7 @@ pub(crate) fn collect_edges(
         (LEFT, x0 as f32 - 0.5, sign, false),
         (RIGHT, x1 as f32 + 0.5, -sign, false),
     ];
+    let mut spans = CupSpans::default();
     for (side, start, s, vertical) in sides {
         // Every profile searches ±2 px around the box edge (enough for the drift of a side
         // rotated by a few degrees), so profiles do not depend on each other.
@@ -74,98 +79,136 @@ pub(crate) fn collect_edges(
         } else {
             (y0 + my, y1 - my)
         };
-        let (along0, across0) = if vertical { (c[0], c[1]) } else { (c[1], c[0]) };
+        let across0 = if vertical { c[1] } else { c[0] } as f32;
         let r = reach[usize::from(!vertical)] as usize;
-        let mut push = |t: i32, mut p: PeakSample, out: &mut Vec<EdgeObs>| {
-            if (p.k - start).abs() > max_drift {
-                return;
-            }
-            // Every fourth profile is plenty for the frame's median curvature.
-            if t % 4 == 0 && p.curvature.is_finite() {
-                kappa[usize::from(!vertical)].push(p.curvature);
-            }
-            p.k -= across0 as f32;
-            out.push(EdgeObs {
-                side: side as u8,
-                along: (t as f64 - along0) as f32,
-                peak: p,
-            });
+        let n = (to - from + 1).max(0) as usize;
+        let base = out.extend(n);
+        let frame = SideFrame {
+            edge: start,
+            origin: across0,
         };
-        if vertical && r == 1 && from >= 0 && to >= from {
+        // Peaks too far from the box edge are not this side's; the rest are stored local
+        // to the box centre (the kernels do both; so does `keep` for the scalar paths).
+        let keep = |out: &mut PeakSlots, i: usize, mut p: PeakSample| {
+            if (p.k - start).abs() <= MAX_DRIFT {
+                p.k -= across0;
+                out.set(i, &p);
+            }
+        };
+        spans[side] = SideSpan {
+            start: base,
+            len: n,
+            from,
+        };
+        if vertical && r == 1 && from >= 0 && n > 0 {
             // Whole row segments at a time.
             let c0 = (near + 0.5).max(0.0) as isize;
-            let n = (to - from + 1) as usize;
-            long_side_peaks(f.px, f.width, f.height, from as usize, n, c0, s, min_g, ln, |i, p| {
-                push(from + i as i32, p, out)
-            });
-            continue;
-        }
-        if !vertical && r == 2 {
-            // Rows: the peak search one row at a time, the samples four at a time.
-            let mut pend = [(0i32, 0f32, [0u16; 5]); 4];
+            long_side_peaks(
+                f.px,
+                f.width,
+                f.height,
+                from as usize,
+                n,
+                c0,
+                s,
+                min_g,
+                ln,
+                out,
+                base,
+                frame,
+            );
+        } else if !vertical && r == 2 && (4..f.width as isize - 4).contains(&((near + 0.5).max(0.0) as isize)) && n > 0
+        {
+            // Row segments, eight rows at a time.
+            let c0 = (near + 0.5).max(0.0) as usize;
+            short_side_peaks(f.px, f.width, from as usize, n, c0, s, min_g, ln, out, base, frame);
+        } else if !vertical && r == 2 {
+            // Near the frame's edge: the peak search one row at a time, the samples four
+            // at a time.
+            let mut pend = [(0usize, 0f32, [0u16; 5]); 4];
             let mut np = 0;
-            let mut t = from;
-            while t <= to || np > 0 {
-                if t <= to {
-                    if let Some((k, g)) = f.row(t as usize).peak_candidate2(near, s, min_g) {
-                        pend[np] = (t, k, g);
-                        np += 1;
-                    }
-                    t += 1;
-                    if np < 4 && t <= to {
-                        continue;
-                    }
+            for i in 0..n {
+                if let Some((k, g)) = f.row((from + i as i32) as usize).peak_candidate2(near, s, min_g) {
+                    pend[np] = (i, k, g);
+                    np += 1;
                 }
-                if np > 0 {
+                if np == 4 || (i + 1 == n && np > 0) {
                     let ps = PeakSample::batch4_reach2(pend.map(|q| q.1), pend.map(|q| q.2), ln);
                     for (q, p) in pend[..np].iter().zip(ps) {
-                        push(q.0, p, out);
+                        keep(out, base + q.0, p);
                     }
                     np = 0;
                 }
             }
-            continue;
+        } else {
+            for i in 0..n {
+                let t = (from + i as i32) as usize;
+                let profile = if vertical { f.column(t) } else { f.row(t) };
+                if let Some(p) = profile.peak_sample(near, s, min_g, r, ln) {
+                    keep(out, base + i, p);
+                }
+            }
         }
-        for t in from..=to {
-            let profile = if vertical {
-                f.column(t as usize)
-            } else {
-                f.row(t as usize)
-            };
-            if let Some(p) = profile.peak_sample(near, s, min_g, r, ln) {
-                push(t, p, out);
+        // Every fourth profile is plenty for the frame's median curvature.
+        let first = (from.rem_euclid(4) != 0) as usize * (4 - from.rem_euclid(4)) as usize;
+        for i in (base + first..base + n).step_by(4) {
+            if out.valid[i] != 0 && out.curvature[i].is_finite() {
+                kappa[usize::from(!vertical)].push(out.curvature[i]);
             }
         }
     }
+    spans
 }
 
 /// Ours: sub-pixel edge points along the whole length of each side, a robust rectangle fit
 /// with one slope, the centre where the mid-lines cross.
 pub(crate) fn edgefit_centre(
     b: &Blob,
-    obs: &[EdgeObs],
+    slots: &PeakSlots,
+    spans: &CupSpans,
     e: &EdgeContext,
     pts: &mut SidePoints,
     scratch: &mut FitScratch,
 ) -> Result<([f64; 2], RectFit), Rejection> {
     let (kappa, width, noise, cfg) = (e.kappa, e.cfg.peak_width, e.noise, e.cfg);
+    let c = b.box_centre();
     pts.clear();
     let mut step = [0f32; 4];
-    // Observations come in runs of one side: the sum of each run is kept in a register.
-    for run in obs.chunk_by(|a, b| a.side == b.side) {
-        let side = run[0].side as usize;
-        let k = kappa[usize::from(side >= LEFT)];
-        let (pts, mut sum) = (&mut pts.sides[side], step[side]);
-        for o in run {
-            let own = o.peak.curvature;
-            let k = if width == PeakWidth::PerProfile && own < -1e-3 {
-                own
-            } else {
-                k
-            };
-            if let Some(e) = o.peak.position(k) {
-                pts.push([o.along, e]);
-                sum += o.peak.lb;
+    // Position along the side of the side's i-th profile.
+    let along = |side: usize, span: &SideSpan, i: usize| -> f32 {
+        let along0 = if side < LEFT { c[0] } else { c[1] };
+        ((span.from + i as i32) as f64 - along0) as f32
+    };
+    let per_profile = width == PeakWidth::PerProfile;
+    for (side, span) in spans.iter().enumerate() {
+        let kappa = kappa[usize::from(side >= LEFT)];
+        let (pts, mut sum) = (&mut pts.sides[side], 0f32);
+        // Positions of a chunk of profiles without branches (so that the divisions go four
+        // at a time), then the valid ones in order.
+        const CHUNK: usize = 64;
+        for c0 in (0..span.len).step_by(CHUNK) {
+            let r = span.start + c0..span.start + (c0 + CHUNK).min(span.len);
+            let (k, p, q, curv) = (
+                &slots.k[r.clone()],
+                &slots.p[r.clone()],
+                &slots.q[r.clone()],
+                &slots.curvature[r.clone()],
+            );
+            let (valid, lb) = (&slots.valid[r.clone()], &slots.lb[r.clone()]);
+            let mut e = [0f32; CHUNK];
+            let mut ok = [false; CHUNK];
+            for i in 0..k.len() {
+                let own = curv[i];
+                let kk = if per_profile && own < -1e-3 { own } else { kappa };
+                let d = -p[i] / kk + q[i];
+                e[i] = k[i] + d;
+                ok[i] = (valid[i] != 0) & (d.abs() <= 0.75);
+            }
+            for i in 0..k.len() {
+                if ok[i] {
+                    pts.push([along(side, span, c0 + i), e[i]]);
+                    sum += lb[i];
+                }
             }
         }
         step[side] = sum;
@@ -183,18 +226,23 @@ pub(crate) fn edgefit_centre(
     // noise widths. (Isolated faint profiles, such as the last ones before a rounded
     // corner at each end, do not count.)
     let sigma_g = (noise * std::f64::consts::SQRT_2) as f32;
-    let mut last_dip = [f32::NAN; 4];
-    for o in obs {
-        let s = o.side as usize;
-        let tol = (4.0 * sigma_g / o.peak.g).max(0.3);
-        if o.peak.lb < step[s] - tol {
-            if (o.along - last_dip[s]).abs() < 1.5 {
-                return Err(Rejection::EdgeContrast);
+    for (side, span) in spans.iter().enumerate() {
+        let mut last_dip = f32::NAN;
+        for i in 0..span.len {
+            let j = span.start + i;
+            if slots.valid[j] == 0 {
+                continue;
             }
-            last_dip[s] = o.along;
+            let tol = (4.0 * sigma_g / slots.g[j]).max(0.3);
+            if slots.lb[j] < step[side] - tol {
+                let a = along(side, span, i);
+                if (a - last_dip).abs() < 1.5 {
+                    return Err(Rejection::EdgeContrast);
+                }
+                last_dip = a;
+            }
         }
     }
-    let c = b.box_centre();
     let (mx, my) = (3i32, 1i32);
     // Every side must be seen along most of its length.
     let long = ((b.width() as i32 - 2 * mx).max(1)) as usize;

@@ -164,10 +164,108 @@ impl PeakSample {
     }
 }
 
+/// Room past the last slot of a [`PeakSlots`]: the SIMD kernels store whole groups of
+/// lanes, some past the end of the profiles they were given.
+pub const SLOT_SLACK: usize = 8;
+
+/// Gradient peaks of many profiles as columns (one slot per profile, whether it has a peak
+/// or not), the form in which the SIMD kernels store their lanes. A slot holds a
+/// [`PeakSample`] where `valid` is 1.
+#[derive(Debug, Clone, Default)]
+pub struct PeakSlots {
+    pub k: Vec<f32>,
+    pub g: Vec<f32>,
+    pub lb: Vec<f32>,
+    pub curvature: Vec<f32>,
+    /// The two terms of the peak's offset, δ = −p/κ + q (see [`PeakSample::position`]).
+    pub p: Vec<f32>,
+    pub q: Vec<f32>,
+    pub valid: Vec<u8>,
+    len: usize,
+}
+
+impl PeakSlots {
+    pub fn with_capacity(n: usize) -> Self {
+        let mut s = Self::default();
+        s.grow(n + SLOT_SLACK);
+        s
+    }
+
+    fn grow(&mut self, n: usize) {
+        for v in [
+            &mut self.k,
+            &mut self.g,
+            &mut self.lb,
+            &mut self.curvature,
+            &mut self.p,
+            &mut self.q,
+        ] {
+            v.resize(n, 0.0);
+        }
+        self.valid.resize(n, 0);
+    }
+
+    pub fn clear(&mut self) {
+        self.len = 0;
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Appends `n` slots without peaks and returns the index of the first. Allocates only
+    /// when the frame needs more slots than any before.
+    pub fn extend(&mut self, n: usize) -> usize {
+        let start = self.len;
+        let need = start + n + SLOT_SLACK;
+        if self.k.len() < need {
+            self.grow(need.max(2 * self.k.len()));
+        }
+        self.valid[start..start + n].fill(0);
+        self.len += n;
+        start
+    }
+
+    /// Stores a peak in slot `i` (< `len`).
+    #[inline]
+    pub fn set(&mut self, i: usize, s: &PeakSample) {
+        self.k[i] = s.k;
+        self.g[i] = s.g;
+        self.lb[i] = s.lb;
+        self.curvature[i] = s.curvature;
+        self.p[i] = s.p;
+        self.q[i] = s.q;
+        self.valid[i] = 1;
+    }
+
+    /// The peak of slot `i`, if it has one.
+    pub fn get(&self, i: usize) -> Option<PeakSample> {
+        (self.valid[i] != 0).then(|| PeakSample {
+            k: self.k[i],
+            g: self.g[i],
+            lb: self.lb[i],
+            curvature: self.curvature[i],
+            p: self.p[i],
+            q: self.q[i],
+        })
+    }
+
+    /// [`PeakSample::position`] of slot `i`'s peak.
+    #[inline]
+    pub fn position(&self, i: usize, kappa: f32) -> Option<f32> {
+        let d = -self.p[i] / kappa + self.q[i];
+        (d.abs() <= 0.75).then_some(self.k[i] + d)
+    }
+}
+
 mod side;
-pub use side::long_side_peaks;
 #[cfg(target_arch = "x86_64")]
 use side::peak_parts4_reach2_sse2;
+pub use side::{long_side_peaks, short_side_peaks, SideFrame, MAX_DRIFT};
 
 /// A line of pixels: `px[base + i·step]` for integer i in [0, len).
 #[derive(Debug, Clone, Copy)]
@@ -314,33 +412,106 @@ mod tests {
             .collect()
     }
 
+    /// The reference for the kernels: a profile's own peak, kept within the drift and made
+    /// local as the kernels do.
+    fn reference(
+        p: &Profile,
+        near: f32,
+        sign: i32,
+        reach: usize,
+        frame: SideFrame,
+        ln: &LnTable,
+    ) -> Option<PeakSample> {
+        let mut s = p.peak_sample(near, sign, 20, reach, ln)?;
+        if (s.k - frame.edge).abs() > MAX_DRIFT {
+            return None;
+        }
+        s.k -= frame.origin;
+        Some(s)
+    }
+
     #[test]
-    fn batched_side_equals_profile_by_profile() {
+    fn batched_sides_equal_profile_by_profile() {
         let ln = LnTable::default();
         let (w, h) = (70usize, 20usize);
-        for (edge, c) in [(8.3f32, 8isize), (8.3, 9), (1.4, 1), (1.4, 2), (17.8, 18), (0.6, 0)] {
+        for (edge, near) in [
+            (8.3f32, 7.5f32),
+            (8.3, 8.5),
+            (1.4, 0.5),
+            (1.4, 1.5),
+            (17.8, 17.5),
+            (0.6, -0.5),
+        ] {
+            let c = (near + 0.5).max(0.0) as isize;
+            let frame = SideFrame {
+                edge: near,
+                origin: 3.25,
+            };
             for sign in [1, -1] {
                 let px = step_frame(w, h, edge, 6);
-                let mut batch = [None; 60];
-                long_side_peaks(&px, w, h, 3, 60, c, sign, 20, &ln, |i, p| batch[i] = Some(p));
-                for (i, got) in batch[..60].iter().enumerate() {
+                let mut slots = PeakSlots::with_capacity(4);
+                let base = slots.extend(60);
+                long_side_peaks(&px, w, h, 3, 60, c, sign, 20, &ln, &mut slots, base, frame);
+                for i in 0..60 {
                     let col = Profile {
                         px: &px,
                         base: 3 + i,
                         step: w,
                         len: h,
                     };
-                    let want = col.peak_sample(c as f32, sign, 20, 1, &ln);
+                    let want = reference(&col, near, sign, 1, frame, &ln);
                     // Debug form, so that a NaN curvature compares equal to itself.
                     assert_eq!(
-                        format!("{got:?}"),
+                        format!("{:?}", slots.get(base + i)),
                         format!("{want:?}"),
-                        "edge {edge} c {c} sign {sign} column {}",
+                        "edge {edge} near {near} sign {sign} column {}",
                         3 + i
                     );
                 }
                 if sign == 1 && c >= 2 {
-                    assert!(batch[..60].iter().any(Option::is_some), "edge {edge}: peaks found");
+                    assert!(
+                        (0..60).any(|i| slots.get(base + i).is_some()),
+                        "edge {edge}: peaks found"
+                    );
+                }
+            }
+        }
+        // The short sides: rows of the transposed frame (a vertical step), reach 2, any
+        // count of rows (groups of eight and a remainder).
+        for (edge, near) in [(30.3f32, 29.5f32), (30.3, 30.5), (5.2, 4.5), (64.4, 64.5)] {
+            let c = (near + 0.5).max(0.0) as usize;
+            let frame = SideFrame {
+                edge: near,
+                origin: -1.5,
+            };
+            let col_major = step_frame(h, w, edge, 6);
+            let px: Vec<u8> = (0..w * h).map(|i| col_major[(i % w) * h + i / w]).collect();
+            for sign in [1, -1] {
+                for n in [1usize, 7, 8, 9, 17] {
+                    let mut slots = PeakSlots::with_capacity(4);
+                    let base = slots.extend(n);
+                    short_side_peaks(&px, w, 2, n, c, sign, 20, &ln, &mut slots, base, frame);
+                    for i in 0..n {
+                        let row = Profile {
+                            px: &px,
+                            base: (2 + i) * w,
+                            step: 1,
+                            len: w,
+                        };
+                        let want = reference(&row, near, sign, 2, frame, &ln);
+                        assert_eq!(
+                            format!("{:?}", slots.get(base + i)),
+                            format!("{want:?}"),
+                            "edge {edge} near {near} sign {sign} n {n} row {}",
+                            2 + i
+                        );
+                    }
+                    if sign == 1 {
+                        assert!(
+                            (0..n).any(|i| slots.get(base + i).is_some()),
+                            "edge {edge}: peaks found"
+                        );
+                    }
                 }
             }
         }

@@ -1,7 +1,9 @@
 //! The long sides of cups, a group of columns at a time: row differences and the peak
 //! selection in SIMD lanes (SSE2 on x86_64, the same steps in scalar code elsewhere).
 
-use super::{LnTable, PeakSample};
+#[cfg(not(target_arch = "x86_64"))]
+use super::PeakSample;
+use super::{LnTable, PeakSlots};
 
 /// Columns handled together by the peak selection of [`long_side_peaks`].
 const LANES: usize = 8;
@@ -11,6 +13,7 @@ const NONE: i16 = i16::MIN;
 
 /// The peak selection of one group of [`LANES`] columns: the largest of the differences
 /// g[1..=5] (the first on ties), its index and its two neighbours.
+#[cfg(not(target_arch = "x86_64"))]
 struct Selected {
     best: [i16; LANES],
     kk: [i16; LANES],
@@ -18,6 +21,57 @@ struct Selected {
     above: [i16; LANES],
     /// Bit i set where lane i passes the peak tests (at least `min_g`, a local maximum).
     valid: u32,
+}
+
+/// Where a side's peaks are kept: within [`MAX_DRIFT`] px of the box edge `edge`, and
+/// stored relative to `origin` (the cup's box centre across the side).
+#[derive(Debug, Clone, Copy)]
+pub struct SideFrame {
+    pub edge: f32,
+    pub origin: f32,
+}
+
+/// Largest distance of a side's gradient peak from the box edge, px.
+pub const MAX_DRIFT: f32 = 2.0;
+
+/// Stores four lanes of a group at `out[o..o + 4]`: `ok` is the lanes' peak tests (all
+/// ones where passed), `kf` the peak rows. A lane is valid when it passed, lies within
+/// [`MAX_DRIFT`] of the edge and is one of the group's first `m` (`lane0` is the first
+/// lane's index in the group).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "sse2")]
+#[inline]
+#[allow(clippy::too_many_arguments)]
+fn store4(
+    out: &mut PeakSlots,
+    o: usize,
+    ok: std::arch::x86_64::__m128,
+    kf: std::arch::x86_64::__m128,
+    [g, lb, curv, p, q]: [std::arch::x86_64::__m128; 5],
+    frame: SideFrame,
+    lane0: usize,
+    m: usize,
+) {
+    use std::arch::x86_64::*;
+    let store = |dst: &mut [f32], v: __m128| {
+        let dst: &mut [f32; 4] = dst.try_into().expect("four lanes");
+        // SAFETY: `dst` holds four f32.
+        unsafe { _mm_storeu_ps(dst.as_mut_ptr(), v) };
+    };
+    // |k − edge| ≤ MAX_DRIFT, as (k − edge).abs() > MAX_DRIFT is false (NaN-free here).
+    let dk = _mm_sub_ps(kf, _mm_set1_ps(frame.edge));
+    let near = _mm_cmple_ps(_mm_andnot_ps(_mm_set1_ps(-0.0), dk), _mm_set1_ps(MAX_DRIFT));
+    let bits = _mm_movemask_ps(_mm_and_ps(ok, near)) as u32;
+    let valid: &mut [u8; 4] = (&mut out.valid[o..o + 4]).try_into().expect("four lanes");
+    for (i, v) in valid.iter_mut().enumerate() {
+        *v = ((bits >> i) & 1) as u8 & (lane0 + i < m) as u8;
+    }
+    store(&mut out.k[o..o + 4], _mm_sub_ps(kf, _mm_set1_ps(frame.origin)));
+    store(&mut out.g[o..o + 4], g);
+    store(&mut out.lb[o..o + 4], lb);
+    store(&mut out.curvature[o..o + 4], curv);
+    store(&mut out.p[o..o + 4], p);
+    store(&mut out.q[o..o + 4], q);
 }
 
 /// Pixels `row[..m]` (m ≤ 8) as a little-endian word, zero past m.
@@ -32,21 +86,47 @@ fn load8(row: &[u8]) -> u64 {
     }
 }
 
-/// Differences at rows c − 3 ..= c + 3 for the group, 8 i16 lanes packed per row as
-/// words of the 8 bytes of rows c − 4 ..= c + 4 (`None` for rows outside the frame).
+/// One group of up to [`LANES`] columns at `out[at..at + m]`, from the words of the 8
+/// bytes of rows c − 4 ..= c + 4 (`None` for rows outside the frame): the differences at
+/// rows c − 3 ..= c + 3, the largest of g[1..=5] (the first on ties) with its neighbours,
+/// the peak tests, and the arithmetic of [`PeakSample::new1`], all in SSE2 lanes (the same
+/// IEEE operations, so the same results), stored as whole vectors.
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
-fn select_group(rows: &[Option<u64>; 9], neg: bool, min_g: i16) -> Selected {
+#[allow(clippy::too_many_arguments)]
+fn group(
+    rows: &[Option<u64>; 9],
+    neg: bool,
+    min_g: i16,
+    c: isize,
+    ln: &LnTable,
+    m: usize,
+    out: &mut PeakSlots,
+    at: usize,
+    frame: SideFrame,
+) {
     // SAFETY: SSE2 is part of the x86_64 baseline, so the target feature is always present.
-    unsafe { select_group_sse2(rows, neg, min_g) }
+    unsafe { group_sse2(rows, neg, min_g, c, ln, m, out, at, frame) }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "sse2")]
 #[inline]
-fn select_group_sse2(rows: &[Option<u64>; 9], neg: bool, min_g: i16) -> Selected {
+#[allow(clippy::too_many_arguments)]
+fn group_sse2(
+    rows: &[Option<u64>; 9],
+    neg: bool,
+    min_g: i16,
+    c: isize,
+    ln: &LnTable,
+    m: usize,
+    out: &mut PeakSlots,
+    at: usize,
+    frame: SideFrame,
+) {
     use std::arch::x86_64::*;
-    // Value-only intrinsics (no memory access): safe inside this SSE2 function.
+    // Value-only intrinsics (no memory access) are safe inside this SSE2 function; the
+    // stores are the unaligned ones into slices checked to be long enough.
     let zero = _mm_setzero_si128();
     let none = _mm_set1_epi16(NONE);
     let r: [Option<__m128i>; 9] =
@@ -78,27 +158,87 @@ fn select_group_sse2(rows: &[Option<u64>; 9], neg: bool, min_g: i16) -> Selected
         _mm_cmpgt_epi16(_mm_set1_epi16(min_g), best),
         _mm_or_si128(_mm_cmpgt_epi16(below, best), _mm_cmpgt_epi16(above, best)),
     );
-    // One bit per i16 lane: the even bytes of the byte mask.
-    let m = !_mm_movemask_epi8(bad) as u32 & 0xffff;
-    let mut valid = 0u32;
-    for i in 0..LANES {
-        valid |= ((m >> (2 * i)) & 1) << i;
-    }
-    let store = |v: __m128i| -> [i16; LANES] {
-        let lo = _mm_cvtsi128_si64(v) as u64;
-        let hi = _mm_cvtsi128_si64(_mm_unpackhi_epi64(v, v)) as u64;
-        std::array::from_fn(|i| {
-            let w = if i < 4 { lo } else { hi };
-            (w >> (16 * (i % 4))) as u16 as i16
-        })
+    // Passed: the complement of `bad`, widened to 32-bit lanes for the float halves.
+    let ok = _mm_andnot_si128(bad, _mm_set1_epi16(-1));
+    // The differences as grey levels 0 ..= 510 (a missing one, i16::MIN, becomes 0).
+    let clamp = |v: __m128i| _mm_min_epi16(_mm_max_epi16(v, zero), _mm_set1_epi16(510));
+    let (g1, g2, g3) = (clamp(below), clamp(best), clamp(above));
+    let words = |v: __m128i| -> [u16; LANES] {
+        let mut a = [0u16; LANES];
+        // SAFETY: `a` holds 16 bytes.
+        unsafe { _mm_storeu_si128(a.as_mut_ptr() as *mut __m128i, v) };
+        a
     };
-    Selected {
-        best: store(best),
-        kk: store(kk),
-        below: store(below),
-        above: store(above),
-        valid,
+    let (w1, w2, w3) = (words(g1), words(g2), words(g3));
+    let lns = |w: &[u16; LANES]| -> [f32; LANES] { std::array::from_fn(|i| ln.ln(w[i])) };
+    let (ln1, ln2, ln3) = (lns(&w1), lns(&w2), lns(&w3));
+    // Peak rows c − 3 + kk as i32 then f32 (exact: frames are below 2²⁴ px).
+    let base = _mm_set1_epi32((c - 3) as i32);
+    let halves = |v: __m128i| [_mm_unpacklo_epi16(v, zero), _mm_unpackhi_epi16(v, zero)];
+    let (kh, h1, h2, h3) = (halves(kk), halves(g1), halves(g2), halves(g3));
+    let okh = [_mm_unpacklo_epi16(ok, ok), _mm_unpackhi_epi16(ok, ok)];
+    for h in 0..2 {
+        let lv = |l: &[f32; LANES]| {
+            // SAFETY: four f32 from an array of eight.
+            unsafe { _mm_loadu_ps(l[4 * h..].as_ptr()) }
+        };
+        let (f1, f2, f3) = (_mm_cvtepi32_ps(h1[h]), _mm_cvtepi32_ps(h2[h]), _mm_cvtepi32_ps(h3[h]));
+        let (l1, l2, l3) = (lv(&ln1), lv(&ln2), lv(&ln3));
+        let [curv, p, q] = peak_terms4(f1, f2, f3, l1, l2, l3);
+        let kf = _mm_cvtepi32_ps(_mm_add_epi32(base, kh[h]));
+        store4(
+            out,
+            at + 4 * h,
+            _mm_castsi128_ps(okh[h]),
+            kf,
+            [f2, l2, curv, p, q],
+            frame,
+            4 * h,
+            m,
+        );
     }
+}
+
+/// The curvature, p and q of [`PeakSample::new1`] for four lanes of differences f1, f2, f3
+/// (offsets −1, 0, 1) and their logarithms.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "sse2")]
+#[inline]
+fn peak_terms4(
+    f1: std::arch::x86_64::__m128,
+    f2: std::arch::x86_64::__m128,
+    f3: std::arch::x86_64::__m128,
+    l1: std::arch::x86_64::__m128,
+    l2: std::arch::x86_64::__m128,
+    l3: std::arch::x86_64::__m128,
+) -> [std::arch::x86_64::__m128; 3] {
+    use std::arch::x86_64::*;
+    // Value-only intrinsics (no memory access): safe inside this SSE2 function.
+    let (w1, w2, w3) = (_mm_mul_ps(f1, f1), _mm_mul_ps(f2, f2), _mm_mul_ps(f3, f3));
+    let sw = _mm_add_ps(_mm_add_ps(w1, w2), w3);
+    let si = _mm_sub_ps(w3, w1);
+    let sii = _mm_add_ps(w3, w1);
+    let (wl1, wl2, wl3) = (_mm_mul_ps(w1, l1), _mm_mul_ps(w2, l2), _mm_mul_ps(w3, l3));
+    let swl = _mm_add_ps(_mm_add_ps(wl1, wl3), wl2);
+    let swil = _mm_sub_ps(wl3, wl1);
+    let nan = _mm_set1_ps(f32::NAN);
+    let zero = _mm_setzero_ps();
+    // g1 > 0 && g3 > 0 (as floats, exactly the same test).
+    let both = _mm_and_ps(_mm_cmpgt_ps(f1, zero), _mm_cmpgt_ps(f3, zero));
+    let curv = _mm_add_ps(_mm_sub_ps(l1, _mm_mul_ps(_mm_set1_ps(2.0), l2)), l3);
+    let curv = _mm_or_ps(_mm_and_ps(both, curv), _mm_andnot_ps(both, nan));
+    // from_sums with siii = si.
+    let den = _mm_sub_ps(_mm_mul_ps(sw, sii), _mm_mul_ps(si, si));
+    let ok = _mm_cmpgt_ps(den, _mm_mul_ps(_mm_mul_ps(_mm_set1_ps(1e-6), sw), sw));
+    let inv = _mm_div_ps(_mm_set1_ps(1.0), den);
+    let p = _mm_mul_ps(_mm_sub_ps(_mm_mul_ps(sw, swil), _mm_mul_ps(si, swl)), inv);
+    let q = _mm_mul_ps(
+        _mm_mul_ps(_mm_set1_ps(0.5), _mm_sub_ps(_mm_mul_ps(sw, si), _mm_mul_ps(si, sii))),
+        inv,
+    );
+    let p = _mm_or_ps(_mm_and_ps(ok, p), _mm_andnot_ps(ok, nan));
+    let q = _mm_or_ps(_mm_and_ps(ok, q), _mm_andnot_ps(ok, nan));
+    [curv, p, q]
 }
 
 /// Portable form of the SSE2 group selection.
@@ -143,92 +283,36 @@ fn select_group(rows: &[Option<u64>; 9], neg: bool, min_g: i16) -> Selected {
     s
 }
 
-/// The peak samples of the lanes of one group into `out` (up to [`LANES`] columns).
+/// Portable form of the SSE2 group: the selection, then [`PeakSample::new1`] per lane.
 #[cfg(not(target_arch = "x86_64"))]
 #[inline(always)]
-fn emit_group(s: &Selected, c: isize, ln: &LnTable, m: usize, emit: &mut impl FnMut(usize, PeakSample)) {
+#[allow(clippy::too_many_arguments)]
+fn group(
+    rows: &[Option<u64>; 9],
+    neg: bool,
+    min_g: i16,
+    c: isize,
+    ln: &LnTable,
+    m: usize,
+    out: &mut PeakSlots,
+    at: usize,
+    frame: SideFrame,
+) {
+    let s = select_group(rows, neg, min_g);
+    for i in 0..LANES {
+        out.valid[at + i] = 0;
+    }
     for i in 0..m {
         if s.valid >> i & 1 != 0 {
             let k = (c + s.kk[i] as isize - 3) as f32;
             let g = |v: i16| v.clamp(0, 510) as u16;
-            emit(i, PeakSample::new1(k, g(s.best[i]), g(s.below[i]), g(s.above[i]), ln));
+            if (k - frame.edge).abs() <= MAX_DRIFT {
+                let mut p = PeakSample::new1(k, g(s.best[i]), g(s.below[i]), g(s.above[i]), ln);
+                p.k -= frame.origin;
+                out.set(at + i, &p);
+            }
         }
     }
-}
-
-/// The peak samples of the lanes of one group into `out` (up to [`LANES`] columns), the
-/// arithmetic of [`PeakSample::new1`] four lanes at a time (the same IEEE operations, so
-/// the same results).
-#[cfg(target_arch = "x86_64")]
-#[inline(always)]
-fn emit_group(s: &Selected, c: isize, ln: &LnTable, m: usize, emit: &mut impl FnMut(usize, PeakSample)) {
-    let valid = s.valid & ((1u32 << m) - 1);
-    if valid == 0 {
-        return;
-    }
-    let g = |v: &[i16; LANES]| v.map(|v| v.clamp(0, 510) as u16);
-    let (g1, g2, g3) = (g(&s.below), g(&s.best), g(&s.above));
-    let mut parts = [[0f32; LANES]; 5];
-    for h in 0..2 {
-        let q = |v: &[u16; LANES]| -> [u16; 4] { std::array::from_fn(|i| v[4 * h + i]) };
-        // SAFETY: SSE2 is part of the x86_64 baseline, so the target feature is always present.
-        let r = unsafe { peak_parts4_sse2(q(&g1), q(&g2), q(&g3), ln) };
-        for (p, r) in parts.iter_mut().zip(r) {
-            p[4 * h..4 * h + 4].copy_from_slice(&r);
-        }
-    }
-    let [gv, lb, curvature, p, q] = parts;
-    for i in 0..m {
-        if valid >> i & 1 != 0 {
-            let p = PeakSample {
-                k: (c + s.kk[i] as isize - 3) as f32,
-                g: gv[i],
-                lb: lb[i],
-                curvature: curvature[i],
-                p: p[i],
-                q: q[i],
-            };
-            emit(i, p);
-        }
-    }
-}
-
-/// [`PeakSample::new1`] for four lanes: g, ln g, curvature, p and q.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "sse2")]
-#[inline]
-fn peak_parts4_sse2(g1: [u16; 4], g2: [u16; 4], g3: [u16; 4], ln: &LnTable) -> [[f32; 4]; 5] {
-    use std::arch::x86_64::*;
-    // Value-only intrinsics (no memory access): safe inside this SSE2 function.
-    let f = |g: [u16; 4]| _mm_cvtepi32_ps(_mm_setr_epi32(g[0] as i32, g[1] as i32, g[2] as i32, g[3] as i32));
-    let l = |g: [u16; 4]| _mm_setr_ps(ln.ln(g[0]), ln.ln(g[1]), ln.ln(g[2]), ln.ln(g[3]));
-    let (f1, f2, f3) = (f(g1), f(g2), f(g3));
-    let (l1, l2, l3) = (l(g1), l(g2), l(g3));
-    let (w1, w2, w3) = (_mm_mul_ps(f1, f1), _mm_mul_ps(f2, f2), _mm_mul_ps(f3, f3));
-    let sw = _mm_add_ps(_mm_add_ps(w1, w2), w3);
-    let si = _mm_sub_ps(w3, w1);
-    let sii = _mm_add_ps(w3, w1);
-    let (wl1, wl2, wl3) = (_mm_mul_ps(w1, l1), _mm_mul_ps(w2, l2), _mm_mul_ps(w3, l3));
-    let swl = _mm_add_ps(_mm_add_ps(wl1, wl3), wl2);
-    let swil = _mm_sub_ps(wl3, wl1);
-    let nan = _mm_set1_ps(f32::NAN);
-    let zero = _mm_setzero_ps();
-    // g1 > 0 && g3 > 0 (as floats, exactly the same test).
-    let both = _mm_and_ps(_mm_cmpgt_ps(f1, zero), _mm_cmpgt_ps(f3, zero));
-    let curv = _mm_add_ps(_mm_sub_ps(l1, _mm_mul_ps(_mm_set1_ps(2.0), l2)), l3);
-    let curv = _mm_or_ps(_mm_and_ps(both, curv), _mm_andnot_ps(both, nan));
-    // from_sums with siii = si.
-    let den = _mm_sub_ps(_mm_mul_ps(sw, sii), _mm_mul_ps(si, si));
-    let ok = _mm_cmpgt_ps(den, _mm_mul_ps(_mm_mul_ps(_mm_set1_ps(1e-6), sw), sw));
-    let inv = _mm_div_ps(_mm_set1_ps(1.0), den);
-    let p = _mm_mul_ps(_mm_sub_ps(_mm_mul_ps(sw, swil), _mm_mul_ps(si, swl)), inv);
-    let q = _mm_mul_ps(
-        _mm_mul_ps(_mm_set1_ps(0.5), _mm_sub_ps(_mm_mul_ps(sw, si), _mm_mul_ps(si, sii))),
-        inv,
-    );
-    let p = _mm_or_ps(_mm_and_ps(ok, p), _mm_andnot_ps(ok, nan));
-    let q = _mm_or_ps(_mm_and_ps(ok, q), _mm_andnot_ps(ok, nan));
-    [lanes4(f2), lanes4(l2), lanes4(curv), lanes4(p), lanes4(q)]
 }
 
 /// [`PeakSample::new`] with reach 2 for four peaks: g, ln g, curvature, p and q.
@@ -248,6 +332,21 @@ pub(super) fn peak_parts4_reach2_sse2(g: [[u16; 5]; 4], ln: &LnTable) -> [[f32; 
     });
     let l: [__m128; 5] =
         std::array::from_fn(|j| _mm_setr_ps(ln.ln(g[0][j]), ln.ln(g[1][j]), ln.ln(g[2][j]), ln.ln(g[3][j])));
+    let [curv, p, q] = reach2_terms4(f, l);
+    [lanes4(f[2]), lanes4(l[2]), lanes4(curv), lanes4(p), lanes4(q)]
+}
+
+/// The curvature, p and q of [`PeakSample::new`] with reach 2 for four lanes of
+/// differences `f` (offsets −2 ..= 2) and their logarithms `l`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "sse2")]
+#[inline]
+fn reach2_terms4(
+    f: [std::arch::x86_64::__m128; 5],
+    l: [std::arch::x86_64::__m128; 5],
+) -> [std::arch::x86_64::__m128; 3] {
+    use std::arch::x86_64::*;
+    // Value-only intrinsics (no memory access): safe inside this SSE2 function.
     let w: [__m128; 5] = std::array::from_fn(|j| _mm_mul_ps(f[j], f[j]));
     let c = _mm_set1_ps;
     let (add, sub, mul) = (
@@ -273,7 +372,7 @@ pub(super) fn peak_parts4_reach2_sse2(g: [[u16; 5]; 4], ln: &LnTable) -> [[f32; 
     let inv = _mm_div_ps(c(1.0), den);
     let p = blend(ok, mul(sub(mul(sw, swil), mul(si, swl)), inv), nan);
     let q = blend(ok, mul(mul(c(0.5), sub(mul(sw, siii), mul(si, sii))), inv), nan);
-    [lanes4(f[2]), lanes4(l[2]), lanes4(curv), lanes4(p), lanes4(q)]
+    [curv, p, q]
 }
 
 /// The four lanes of a vector.
@@ -296,10 +395,10 @@ fn lanes4(v: std::arch::x86_64::__m128) -> [f32; 4] {
 /// The gradient peaks of a horizontal side (the top or bottom of a cup) for the columns
 /// `x0 .. x0 + n` of a `width × height` frame, each searched within ±2 rows of row `c`,
 /// with the ±1 neighbours of the peak (as [`super::Profile::peak_sample`] with reach 1, and
-/// the same results): `emit(i, peak)` for every column x0 + i (in increasing order) that
-/// has a valid peak. Eight columns at a time, the symmetric differences of the nine rows
-/// around `c` are taken and the peak row of every column is picked without branches (SSE2
-/// on x86_64), instead of walking one column at a time.
+/// the same results), into slots `base .. base + n` of `out` (which [`PeakSlots::extend`]
+/// made). Eight columns at a time, the symmetric differences of the nine rows around `c`
+/// are taken, the peak row of every column is picked and its sample computed without
+/// branches (SSE2 on x86_64), instead of walking one column at a time.
 #[allow(clippy::too_many_arguments)]
 #[inline]
 pub fn long_side_peaks(
@@ -312,7 +411,9 @@ pub fn long_side_peaks(
     sign: i32,
     min_gradient: i32,
     ln: &LnTable,
-    mut emit: impl FnMut(usize, PeakSample),
+    out: &mut PeakSlots,
+    base: usize,
+    frame: SideFrame,
 ) {
     let n = n.min(width.saturating_sub(x0));
     let min_g = min_gradient.max(1) as i16;
@@ -328,8 +429,191 @@ pub fn long_side_peaks(
                 load8(&px[start..(start + LANES).min(px.len())])
             })
         });
-        let s = select_group(&rows, neg, min_g);
-        emit_group(&s, c, ln, m, &mut |i, p| emit(x + i, p));
+        group(&rows, neg, min_g, c, ln, m, out, base + x, frame);
         x += m;
+    }
+}
+
+/// The gradient peaks of a vertical side (the left or right of a cup) for the rows
+/// `y0 .. y0 + n` of a frame `width` px wide, each searched within ±2 columns of column
+/// `c`, with the ±2 neighbours of the peak (as [`super::Profile::peak_sample`] with reach 2,
+/// and the same results), into slots `base .. base + n` of `out`. Eight rows at a time:
+/// the nine pixels c − 4 ..= c + 4 of each row are gathered into lanes, then the
+/// selection and the sample are computed as for the long sides (SSE2 on x86_64). Needs
+/// 4 ≤ c and c + 4 < width; other profiles take [`super::Profile::peak_sample`].
+#[allow(clippy::too_many_arguments)]
+#[inline]
+pub fn short_side_peaks(
+    px: &[u8],
+    width: usize,
+    y0: usize,
+    n: usize,
+    c: usize,
+    sign: i32,
+    min_gradient: i32,
+    ln: &LnTable,
+    out: &mut PeakSlots,
+    base: usize,
+    frame: SideFrame,
+) {
+    debug_assert!(c >= 4 && c + 4 < width);
+    let min_g = min_gradient.max(1) as i16;
+    let neg = sign < 0;
+    let mut y = 0;
+    while y < n {
+        let m = (n - y).min(LANES);
+        // Word j holds pixel c − 4 + j of rows y0 + y + i in byte i.
+        let mut cols = [0u64; 9];
+        for i in 0..m {
+            let start = (y0 + y + i) * width + c - 4;
+            let row: &[u8; 9] = px[start..start + 9].try_into().expect("nine pixels");
+            for (w, &p) in cols.iter_mut().zip(row) {
+                *w |= (p as u64) << (8 * i);
+            }
+        }
+        short_group(&cols, neg, min_g, c as isize, ln, m, out, base + y, frame);
+        y += m;
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn short_group(
+    cols: &[u64; 9],
+    neg: bool,
+    min_g: i16,
+    c: isize,
+    ln: &LnTable,
+    m: usize,
+    out: &mut PeakSlots,
+    at: usize,
+    frame: SideFrame,
+) {
+    // SAFETY: SSE2 is part of the x86_64 baseline, so the target feature is always present.
+    unsafe { short_group_sse2(cols, neg, min_g, c, ln, m, out, at, frame) }
+}
+
+/// One group of [`short_side_peaks`]: the differences g[0..7] at c − 3 ..= c + 3, the first
+/// largest of g[1..=5] with the four differences around it (missing ones past g[0..7]),
+/// the peak tests and [`PeakSample::new`]'s arithmetic with reach 2, in SSE2 lanes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "sse2")]
+#[inline]
+#[allow(clippy::too_many_arguments)]
+fn short_group_sse2(
+    cols: &[u64; 9],
+    neg: bool,
+    min_g: i16,
+    c: isize,
+    ln: &LnTable,
+    m: usize,
+    out: &mut PeakSlots,
+    at: usize,
+    frame: SideFrame,
+) {
+    use std::arch::x86_64::*;
+    // Value-only intrinsics (no memory access) are safe inside this SSE2 function; the
+    // stores are the unaligned ones into arrays and slices checked to be long enough.
+    let zero = _mm_setzero_si128();
+    let none = _mm_set1_epi16(NONE);
+    let r: [__m128i; 9] = std::array::from_fn(|j| _mm_unpacklo_epi8(_mm_cvtsi64_si128(cols[j] as i64), zero));
+    let g: [__m128i; 7] = std::array::from_fn(|j| {
+        if neg {
+            _mm_sub_epi16(r[j], r[j + 2])
+        } else {
+            _mm_sub_epi16(r[j + 2], r[j])
+        }
+    });
+    // Difference at index −1 ..= 7 (outside 0..7: missing).
+    let at_g = |i: isize| if (0..7).contains(&i) { g[i as usize] } else { none };
+    let mut best = g[1];
+    let mut kk = _mm_set1_epi16(1);
+    let mut nb: [__m128i; 5] = std::array::from_fn(|i| at_g(i as isize - 1));
+    for j in 2..=5isize {
+        let take = _mm_cmpgt_epi16(g[j as usize], best);
+        let blend = |t: __m128i, f: __m128i| _mm_or_si128(_mm_and_si128(take, t), _mm_andnot_si128(take, f));
+        best = blend(g[j as usize], best);
+        kk = blend(_mm_set1_epi16(j as i16), kk);
+        for (i, v) in nb.iter_mut().enumerate() {
+            *v = blend(at_g(j - 2 + i as isize), *v);
+        }
+    }
+    let bad = _mm_or_si128(
+        _mm_cmpgt_epi16(_mm_set1_epi16(min_g), best),
+        _mm_or_si128(_mm_cmpgt_epi16(nb[1], best), _mm_cmpgt_epi16(nb[3], best)),
+    );
+    let ok = _mm_andnot_si128(bad, _mm_set1_epi16(-1));
+    let okh = [_mm_unpacklo_epi16(ok, ok), _mm_unpackhi_epi16(ok, ok)];
+    let clamp = |v: __m128i| _mm_min_epi16(_mm_max_epi16(v, zero), _mm_set1_epi16(510));
+    let gv: [__m128i; 5] = nb.map(clamp);
+    let words: [[u16; LANES]; 5] = gv.map(|v| {
+        let mut a = [0u16; LANES];
+        // SAFETY: `a` holds 16 bytes.
+        unsafe { _mm_storeu_si128(a.as_mut_ptr() as *mut __m128i, v) };
+        a
+    });
+    let lns: [[f32; LANES]; 5] = words.map(|w| std::array::from_fn(|i| ln.ln(w[i])));
+    let base = _mm_set1_epi32((c - 3) as i32);
+    for h in 0..2 {
+        let half = |v: __m128i| {
+            if h == 0 {
+                _mm_unpacklo_epi16(v, zero)
+            } else {
+                _mm_unpackhi_epi16(v, zero)
+            }
+        };
+        let f: [__m128; 5] = gv.map(|v| _mm_cvtepi32_ps(half(v)));
+        // SAFETY: four f32 from arrays of eight.
+        let l: [__m128; 5] = std::array::from_fn(|j| unsafe { _mm_loadu_ps(lns[j][4 * h..].as_ptr()) });
+        let [curv, p, q] = reach2_terms4(f, l);
+        let kf = _mm_cvtepi32_ps(_mm_add_epi32(base, half(kk)));
+        store4(
+            out,
+            at + 4 * h,
+            _mm_castsi128_ps(okh[h]),
+            kf,
+            [f[2], l[2], curv, p, q],
+            frame,
+            4 * h,
+            m,
+        );
+    }
+}
+
+/// Portable form of [`short_group`]: per lane, the scalar profile search.
+#[cfg(not(target_arch = "x86_64"))]
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn short_group(
+    cols: &[u64; 9],
+    neg: bool,
+    min_g: i16,
+    c: isize,
+    ln: &LnTable,
+    m: usize,
+    out: &mut PeakSlots,
+    at: usize,
+    frame: SideFrame,
+) {
+    for i in 0..LANES {
+        out.valid[at + i] = 0;
+    }
+    for i in 0..m {
+        let px: [u8; 9] = std::array::from_fn(|j| (cols[j] >> (8 * i)) as u8);
+        let profile = super::Profile {
+            px: &px,
+            base: 0,
+            step: 1,
+            len: 9,
+        };
+        let sign = if neg { -1 } else { 1 };
+        if let Some(mut p) = profile.peak_sample(4.0, sign, min_g as i32, 2, ln) {
+            p.k += (c - 4) as f32;
+            if (p.k - frame.edge).abs() <= MAX_DRIFT {
+                p.k -= frame.origin;
+                out.set(at + i, &p);
+            }
+        }
     }
 }

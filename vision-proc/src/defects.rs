@@ -16,13 +16,63 @@ pub(crate) fn sample_median(f: &FrameRef, b: &Blob) -> u8 {
     );
     let (ya, yb) = (ya.min(f.height - 1), yb.min(f.height - 1));
     let (xa, xb) = (xa.min(f.width - 1), xb.min(f.width - 1));
-    let mut v = [0u8; 16];
-    for (i, s) in v.iter_mut().enumerate() {
-        let y = ya + (yb - ya) * (i / 4) / 3;
-        let x = xa + (xb - xa) * (i % 4) / 3;
-        *s = f.px[y * f.width + x];
+    let ys: [usize; 4] = std::array::from_fn(|r| ya + (yb - ya) * r / 3);
+    let xs: [usize; 4] = std::array::from_fn(|c| xa + (xb - xa) * c / 3);
+    let v: [u8; 16] = std::array::from_fn(|i| f.px[ys[i / 4] * f.width + xs[i % 4]]);
+    nth_of_16(&v, 8)
+}
+
+/// The `k`-th smallest (from 0) of 16 values, as `select_nth_unstable` gives it: the value
+/// whose rank (values below it, plus equal ones before it) is `k`.
+fn nth_of_16(v: &[u8; 16], k: usize) -> u8 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        // SAFETY: SSE2 is part of the x86_64 baseline.
+        unsafe { nth_of_16_sse2(v, k) }
     }
-    *v.select_nth_unstable(8).1
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let mut out = 0u8;
+        for i in 0..16 {
+            let rank: usize = (0..16)
+                .map(|j| ((v[j] < v[i]) | ((v[j] == v[i]) & (j < i))) as usize)
+                .sum();
+            if rank == k {
+                out = v[i];
+            }
+        }
+        out
+    }
+}
+
+/// [`nth_of_16`]: the ranks of all 16 values, each from one compare of the whole vector.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "sse2")]
+fn nth_of_16_sse2(v: &[u8; 16], k: usize) -> u8 {
+    use std::arch::x86_64::*;
+    let bytes = u128::from_le_bytes(*v);
+    let all = _mm_set_epi64x((bytes >> 64) as i64, bytes as i64);
+    // Unsigned order as signed order of the values with the top bit flipped.
+    let bias = _mm_set1_epi8(i8::MIN);
+    let flipped = _mm_xor_si128(all, bias);
+    let index = _mm_setr_epi8(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+    let one = _mm_set1_epi8(1);
+    let mut out = 0u8;
+    for (i, &x) in v.iter().enumerate() {
+        let xi = _mm_set1_epi8((x ^ 0x80) as i8);
+        let below = _mm_cmpgt_epi8(xi, flipped);
+        let before = _mm_and_si128(
+            _mm_cmpeq_epi8(xi, flipped),
+            _mm_cmpgt_epi8(_mm_set1_epi8(i as i8), index),
+        );
+        let counted = _mm_and_si128(_mm_or_si128(below, before), one);
+        let sums = _mm_sad_epu8(counted, _mm_setzero_si128());
+        let rank = (_mm_cvtsi128_si32(sums) + _mm_cvtsi128_si32(_mm_unpackhi_epi64(sums, sums))) as usize;
+        if rank == k {
+            out = x;
+        }
+    }
+    out
 }
 
 /// Robust noise scale of the frame, grey levels: the median absolute second difference
@@ -78,38 +128,125 @@ pub(crate) fn interior_anomaly(f: &FrameRef, b: &Blob, sign: f32, contrast: f64,
     let n = xb + 1 - xa;
     let mut bad = 0u32;
     for y in ya..=yb {
-        let row = |yy: usize| &f.px[yy * w + xa - 2..yy * w + xb + 3];
-        let r = row(y);
         let vertical = y + 1 >= mid && y <= mid + 1 && y >= b.y0 as usize + 5 && y + 5 <= b.y1 as usize;
-        let (up, down) = if vertical { (row(y - 2), row(y + 2)) } else { (r, r) };
         // The rows next to the long sides are dimmed by their blur: no level test there.
         let patch_here = if y > ya && y < yb { patch } else { i32::MAX };
-        // Branch-free over equal-length slices, in i16, so that it vectorises.
-        let (dip16, patch16) = (dip.min(i16::MAX as i32) as i16, patch_here.min(i16::MAX as i32) as i16);
-        let (s16, med16) = (s as i16, med as i16);
-        let row_bad: u16 = r[..n]
-            .iter()
-            .zip(&r[2..n + 2])
-            .zip(&r[4..n + 4])
-            .zip(&up[2..n + 2])
-            .zip(&down[2..n + 2])
-            .map(|((((&a, &p), &e), &u), &dn)| {
-                let p = p as i16;
-                let dh = 2 * p - a as i16 - e as i16;
-                let dv = 2 * p - u as i16 - dn as i16;
-                ((dh.abs() > dip16) | (dv.abs() > dip16) | (s16 * (med16 - p) > patch16)) as u16
-            })
-            .sum();
-        bad += row_bad as u32;
+        let row_bad = count_anomalies(
+            f.px,
+            [
+                y * w + xa,
+                (y - 2 * vertical as usize) * w + xa,
+                (y + 2 * vertical as usize) * w + xa,
+            ],
+            n,
+            [dip, patch_here, med, s],
+        );
+        bad += row_bad;
         if y == ya || y == yb {
             continue; // the ends of these rows are in the rounded corners
         }
+        // The two pixels at each end: x0 + 3, x0 + 4 and x1 − 4, x1 − 3.
         let full = &f.px[y * w..(y + 1) * w];
-        for x in (b.x0 as usize + 3..xa).chain(xb + 1..=b.x1 as usize - 3) {
+        for x in [xa - 2, xa - 1, xb + 1, xb + 2] {
             let p = full[x] as i32;
             let d1 = 2 * p - full[x - 1] as i32 - full[x + 1] as i32;
             bad += ((d1.abs() > dip) | (s * (med - p) > patch_here)) as u32;
         }
     }
     bad >= 3
+}
+
+/// Pixels `px[at + i]`, i < n, that are anomalous: |2·p − p(−2) − p(+2)| along the row, or
+/// |2·p − u − d| with u, d at `up + i`, `down + i` (the same row for no vertical test), beyond
+/// `dip`, or s·(med − p) > `patch`. `[dip, patch, med, s]`; every index from `at − 2` to
+/// `at + n + 1` (and `up`, `down` up to `+ n − 1`) is in the frame.
+fn count_anomalies(px: &[u8], [at, up, down]: [usize; 3], n: usize, [dip, patch, med, s]: [i32; 4]) -> u32 {
+    let (dip, patch) = (dip.min(i16::MAX as i32) as i16, patch.min(i16::MAX as i32) as i16);
+    let one = |i: usize| -> u32 {
+        let p = px[at + i] as i16;
+        let dh = 2 * p - px[at + i - 2] as i16 - px[at + i + 2] as i16;
+        let dv = 2 * p - px[up + i] as i16 - px[down + i] as i16;
+        ((dh.abs() > dip) | (dv.abs() > dip) | (s as i16 * (med as i16 - p) > patch)) as u32
+    };
+    #[cfg(target_arch = "x86_64")]
+    {
+        // Eight pixels at a time while all loads stay inside the frame.
+        // Eight pixels at a time; the last group ends at the segment's end and skips the
+        // lanes the one before it counted. Short segments and segments whose loads would
+        // leave the frame go one pixel at a time.
+        if n < 8 || at + n + 10 > px.len() + 8 {
+            return (0..n).map(one).sum();
+        }
+        let groups = n.div_ceil(8);
+        // SAFETY: SSE2 is part of the x86_64 baseline; the loads are the 8 bytes from
+        // at + i − 2, at + i, at + i + 2, up + i and down + i for i ≤ n − 8, all inside
+        // `px` (checked by the slicing).
+        unsafe { anomalies_sse2(px, [at, up, down], n, groups, [dip, patch, med as i16, s as i16]) }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        (0..n).map(one).sum()
+    }
+}
+
+/// [`count_anomalies`] for n ≥ 8 pixels from `at` in `groups` = ⌈n/8⌉ groups of eight, the
+/// last one shifted back to end at n (lane counts summed in a vector: the baseline x86_64
+/// has no popcount instruction).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "sse2")]
+fn anomalies_sse2(
+    px: &[u8],
+    [at, up, down]: [usize; 3],
+    n: usize,
+    groups: usize,
+    [dip, patch, med, s]: [i16; 4],
+) -> u32 {
+    use std::arch::x86_64::*;
+    // The segment with its ±2 px margins, and the rows above and below: bounds are checked
+    // here once, so that the loads in the loop need none.
+    let (row, upr, dnr) = (&px[at - 2..at + n + 2], &px[up..up + n], &px[down..down + n]);
+    let load = |r: &[u8], i: usize| -> __m128i {
+        debug_assert!(i + 8 <= r.len());
+        // SAFETY: i + 8 ≤ r.len() for every offset below (o ≤ n − 8).
+        let w = unsafe { std::ptr::read_unaligned(r.as_ptr().add(i) as *const u64) };
+        _mm_unpacklo_epi8(_mm_cvtsi64_si128(w as i64), _mm_setzero_si128())
+    };
+    let abs = |v: __m128i| _mm_max_epi16(v, _mm_sub_epi16(_mm_setzero_si128(), v));
+    let (dipv, patchv, medv) = (_mm_set1_epi16(dip), _mm_set1_epi16(patch), _mm_set1_epi16(med));
+    let mut count = _mm_setzero_si128();
+    // Lanes of the last group that the previous groups counted: the first 8·groups − n.
+    let overlap = 8 * groups - n;
+    let first_lanes = _mm_cmplt_epi16(_mm_setr_epi16(0, 1, 2, 3, 4, 5, 6, 7), _mm_set1_epi16(overlap as i16));
+    for g in 0..groups {
+        let last = g + 1 == groups;
+        let o = if last { n - 8 } else { 8 * g };
+        let (p, a, e, u, d) = (
+            load(row, o + 2),
+            load(row, o),
+            load(row, o + 4),
+            load(upr, o),
+            load(dnr, o),
+        );
+        let p2 = _mm_add_epi16(p, p);
+        let dh = _mm_sub_epi16(_mm_sub_epi16(p2, a), e);
+        let dv = _mm_sub_epi16(_mm_sub_epi16(p2, u), d);
+        // s·(med − p), s = ±1.
+        let lvl = _mm_sub_epi16(medv, p);
+        let lvl = if s < 0 {
+            _mm_sub_epi16(_mm_setzero_si128(), lvl)
+        } else {
+            lvl
+        };
+        let bad = _mm_or_si128(
+            _mm_or_si128(_mm_cmpgt_epi16(abs(dh), dipv), _mm_cmpgt_epi16(abs(dv), dipv)),
+            _mm_cmpgt_epi16(lvl, patchv),
+        );
+        let bad = if last { _mm_andnot_si128(first_lanes, bad) } else { bad };
+        // A bad lane is −1.
+        count = _mm_sub_epi16(count, bad);
+    }
+    let pairs = _mm_madd_epi16(count, _mm_set1_epi16(1));
+    let quad = _mm_add_epi32(pairs, _mm_shuffle_epi32(pairs, 0b01_00_11_10));
+    let sum = _mm_add_epi32(quad, _mm_shuffle_epi32(quad, 0b10_11_00_01));
+    _mm_cvtsi128_si32(sum) as u32
 }

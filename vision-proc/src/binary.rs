@@ -186,9 +186,9 @@ fn morph3_impl<const ERODE: bool>(src: &BitImage, dst: &mut BitImage, tmp: &mut 
 /// once and kept for the two output rows that also need it.
 #[inline(always)]
 fn morph3_narrow<const ERODE: bool, const WPR: usize>(s: &[u64], d: &mut [u64], last: u64) {
-    let h = s.len() / WPR;
-    let horizontal_row = |y: usize| -> [u64; WPR] {
-        let mut r: [u64; WPR] = s[y * WPR..(y + 1) * WPR].try_into().expect("WPR words");
+    let horizontal_row = |row: &[u64]| -> [u64; WPR] {
+        let mut r = [0u64; WPR];
+        r.copy_from_slice(row);
         // Bits beyond the width count as outside (background).
         r[WPR - 1] &= last;
         let mut out = [0u64; WPR];
@@ -202,12 +202,13 @@ fn morph3_narrow<const ERODE: bool, const WPR: usize>(s: &[u64], d: &mut [u64], 
         out[WPR - 1] &= last;
         out
     };
+    let mut rows = s.chunks_exact(WPR);
     let mut above = [0u64; WPR];
-    let mut cur = horizontal_row(0);
-    for y in 0..h {
-        let below = if y + 1 < h { horizontal_row(y + 1) } else { [0; WPR] };
+    let mut cur = rows.next().map_or([0; WPR], horizontal_row);
+    for drow in d.chunks_exact_mut(WPR) {
+        let below = rows.next().map_or([0; WPR], horizontal_row);
         for k in 0..WPR {
-            d[y * WPR + k] = op3::<ERODE>(cur[k], above[k], below[k]);
+            drow[k] = op3::<ERODE>(cur[k], above[k], below[k]);
         }
         above = cur;
         cur = below;
@@ -271,6 +272,18 @@ pub fn threshold_by_column(
         let row = &pixels[y * width..(y + 1) * width];
         let t = &thr[row_tile[y] as usize * width..(row_tile[y] as usize + 1) * width];
         let dst = &mut out.bits[y * wpr..(y + 1) * wpr];
+        #[cfg(target_arch = "x86_64")]
+        if width >= 16 {
+            // SAFETY: SSE2 is part of the x86_64 baseline; both rows hold `width` ≥ 16 bytes.
+            unsafe { pack_row_sse2(row, t, dst) };
+            if !above {
+                for w in dst.iter_mut() {
+                    *w = !*w;
+                }
+                dst[wpr - 1] &= mask;
+            }
+            continue;
+        }
         for (w, (chunk, tc)) in row.chunks(64).zip(t.chunks(64)).enumerate() {
             dst[w] = pack_above_each(chunk, tc);
         }
@@ -280,6 +293,48 @@ pub fn threshold_by_column(
             }
             dst[wpr - 1] &= mask;
         }
+    }
+}
+
+/// Bits of (row[i] > t[i]) for a whole row of at least 16 pixels into its words, sixteen
+/// pixels a compare; the last, partial group is the row's last 16 bytes, shifted.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "sse2")]
+fn pack_row_sse2(row: &[u8], t: &[u8], dst: &mut [u64]) {
+    use std::arch::x86_64::*;
+    let n = row.len();
+    assert!(n >= 16 && t.len() == n && dst.len() == n.div_ceil(64));
+    let bias = _mm_set1_epi8(i8::MIN);
+    let above16 = |i: usize| -> u32 {
+        // SAFETY: i + 16 ≤ n for both rows (callers below).
+        let (v, tv) = unsafe {
+            (
+                _mm_loadu_si128(row.as_ptr().add(i) as *const __m128i),
+                _mm_loadu_si128(t.as_ptr().add(i) as *const __m128i),
+            )
+        };
+        // Unsigned p > t is signed (p ^ 0x80) > (t ^ 0x80).
+        _mm_movemask_epi8(_mm_cmpgt_epi8(_mm_xor_si128(v, bias), _mm_xor_si128(tv, bias))) as u32
+    };
+    let words = n / 64;
+    for (k, d) in dst.iter_mut().enumerate().take(words) {
+        let i = 64 * k;
+        *d = above16(i) as u64
+            | (above16(i + 16) as u64) << 16
+            | (above16(i + 32) as u64) << 32
+            | (above16(i + 48) as u64) << 48;
+    }
+    let rem = n - 64 * words;
+    if rem > 0 {
+        let i = 64 * words;
+        let mut w = 0u64;
+        for j in 0..rem / 16 {
+            w |= (above16(i + 16 * j) as u64) << (16 * j);
+        }
+        if rem % 16 > 0 {
+            w |= ((above16(n - 16) >> (16 - rem % 16)) as u64) << (16 * (rem / 16));
+        }
+        dst[words] = w;
     }
 }
 

@@ -38,6 +38,8 @@ pub struct Detector {
     col_threshold: Vec<u8>,
     row_tile: Vec<u8>,
     tile_split: Vec<Option<OtsuSplit>>,
+    /// Class spreads of the tiles with a split.
+    spread: Vec<f32>,
     grid_in: Vec<GridInput>,
     grid_out: GridLayout,
     candidates: Vec<CupResult>,
@@ -85,6 +87,7 @@ impl Detector {
             col_threshold: vec![0; w * MAX_TILES],
             row_tile: vec![0; h],
             tile_split: vec![None; MAX_TILES * MAX_TILES],
+            spread: Vec::with_capacity(MAX_TILES * MAX_TILES),
             grid_in: Vec::with_capacity(MAX_CUPS),
             grid_out: GridLayout {
                 cell_of: Vec::with_capacity(MAX_CUPS),
@@ -239,13 +242,16 @@ impl Detector {
         }
         // A tile without two populations (all bank, all cup, a defect) takes the frame's
         // split; so does one whose populations are much closer than the typical tile's.
-        let mut spread = [0f32; MAX_TILES * MAX_TILES];
-        let mut n_valid = 0;
-        for s in self.tile_split[..tiles].iter().flatten() {
-            spread[n_valid] = (s.mean_high - s.mean_low) as f32;
-            n_valid += 1;
-        }
-        let typical = median_or(&mut spread[..n_valid], 0.0) as f64;
+        let spread = &mut self.spread;
+        spread.clear();
+        spread.extend(
+            self.tile_split[..tiles]
+                .iter()
+                .flatten()
+                .map(|s| (s.mean_high - s.mean_low) as f32),
+        );
+        let n_valid = spread.len();
+        let typical = median_or(spread, 0.0) as f64;
         let mut any_invalid = n_valid < tiles;
         for s in &mut self.tile_split[..tiles] {
             if s.is_some_and(|s| s.mean_high - s.mean_low <= 0.4 * typical) {

@@ -195,21 +195,38 @@ pub(crate) fn edgefit_centre(
                 &slots.curvature[r.clone()],
             );
             let (valid, lb) = (&slots.valid[r.clone()], &slots.lb[r.clone()]);
+            let n = r.len();
             let mut e = [0f32; CHUNK];
             let mut ok = [false; CHUNK];
-            for i in 0..k.len() {
+            // One length for all (so that the loop has no bounds checks and vectorises).
+            let (k, p, q, curv, valid, e_, ok_) = (
+                &k[..n],
+                &p[..n],
+                &q[..n],
+                &curv[..n],
+                &valid[..n],
+                &mut e[..n],
+                &mut ok[..n],
+            );
+            for i in 0..n {
                 let own = curv[i];
                 let kk = if per_profile && own < -1e-3 { own } else { kappa };
                 let d = -p[i] / kk + q[i];
-                e[i] = k[i] + d;
-                ok[i] = (valid[i] != 0) & (d.abs() <= 0.75);
+                e_[i] = k[i] + d;
+                ok_[i] = (valid[i] != 0) & (d.abs() <= 0.75);
             }
-            for i in 0..k.len() {
-                if ok[i] {
-                    pts.push([along(side, span, c0 + i), e[i]]);
-                    sum += lb[i];
-                }
+            // The valid ones in order, without branches: every slot is written, the count
+            // only moves past the valid ones. (Adding +0 leaves the non-negative sum of
+            // ln g exactly as it was.)
+            let mut kept = [[0f32; 2]; CHUNK];
+            let mut m = 0;
+            let lb = &lb[..n];
+            for i in 0..n {
+                kept[m] = [along(side, span, c0 + i), e[i]];
+                sum += if ok[i] { lb[i] } else { 0.0 };
+                m += ok[i] as usize;
             }
+            pts.extend_from_slice(&kept[..m]);
         }
         step[side] = sum;
     }
@@ -228,18 +245,28 @@ pub(crate) fn edgefit_centre(
     let sigma_g = (noise * std::f64::consts::SQRT_2) as f32;
     for (side, span) in spans.iter().enumerate() {
         let mut last_dip = f32::NAN;
-        for i in 0..span.len {
-            let j = span.start + i;
-            if slots.valid[j] == 0 {
-                continue;
+        const CHUNK: usize = 64;
+        for c0 in (0..span.len).step_by(CHUNK) {
+            let r = span.start + c0..span.start + (c0 + CHUNK).min(span.len);
+            let (valid, g, lb) = (&slots.valid[r.clone()], &slots.g[r.clone()], &slots.lb[r.clone()]);
+            // The dip test without branches (the divisions four at a time), then the dips
+            // in order.
+            let n = r.len();
+            let mut dip = [false; CHUNK];
+            let (valid, g, lb, dip_) = (&valid[..n], &g[..n], &lb[..n], &mut dip[..n]);
+            let level = step[side];
+            for i in 0..n {
+                let tol = (4.0 * sigma_g / g[i]).max(0.3);
+                dip_[i] = (valid[i] != 0) & (lb[i] < level - tol);
             }
-            let tol = (4.0 * sigma_g / slots.g[j]).max(0.3);
-            if slots.lb[j] < step[side] - tol {
-                let a = along(side, span, i);
-                if (a - last_dip).abs() < 1.5 {
-                    return Err(Rejection::EdgeContrast);
+            for i in 0..n {
+                if dip[i] {
+                    let a = along(side, span, c0 + i);
+                    if (a - last_dip).abs() < 1.5 {
+                        return Err(Rejection::EdgeContrast);
+                    }
+                    last_dip = a;
                 }
-                last_dip = a;
             }
         }
     }

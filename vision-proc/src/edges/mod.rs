@@ -230,6 +230,32 @@ impl PeakSlots {
         start
     }
 
+    /// Raw pointers to the arrays for the SIMD stores (all arrays have the same length).
+    #[cfg(target_arch = "x86_64")]
+    pub(crate) fn lanes(&mut self) -> side::Lanes {
+        let len = self.k.len();
+        debug_assert!([
+            self.g.len(),
+            self.lb.len(),
+            self.curvature.len(),
+            self.p.len(),
+            self.q.len(),
+            self.valid.len()
+        ]
+        .iter()
+        .all(|&l| l == len));
+        side::Lanes {
+            k: self.k.as_mut_ptr(),
+            g: self.g.as_mut_ptr(),
+            lb: self.lb.as_mut_ptr(),
+            curvature: self.curvature.as_mut_ptr(),
+            p: self.p.as_mut_ptr(),
+            q: self.q.as_mut_ptr(),
+            valid: self.valid.as_mut_ptr(),
+            len,
+        }
+    }
+
     /// Stores a peak in slot `i` (< `len`).
     #[inline]
     pub fn set(&mut self, i: usize, s: &PeakSample) {

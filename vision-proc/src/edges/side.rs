@@ -43,7 +43,7 @@ pub const MAX_DRIFT: f32 = 2.0;
 #[inline]
 #[allow(clippy::too_many_arguments)]
 fn store4(
-    out: &mut PeakSlots,
+    out: &Lanes,
     o: usize,
     ok: std::arch::x86_64::__m128,
     kf: std::arch::x86_64::__m128,
@@ -53,25 +53,40 @@ fn store4(
     m: usize,
 ) {
     use std::arch::x86_64::*;
-    let store = |dst: &mut [f32], v: __m128| {
-        let dst: &mut [f32; 4] = dst.try_into().expect("four lanes");
-        // SAFETY: `dst` holds four f32.
-        unsafe { _mm_storeu_ps(dst.as_mut_ptr(), v) };
-    };
+    assert!(o + 4 <= out.len, "slot {o} past the lanes");
     // |k − edge| ≤ MAX_DRIFT, as (k − edge).abs() > MAX_DRIFT is false (NaN-free here).
     let dk = _mm_sub_ps(kf, _mm_set1_ps(frame.edge));
     let near = _mm_cmple_ps(_mm_andnot_ps(_mm_set1_ps(-0.0), dk), _mm_set1_ps(MAX_DRIFT));
-    let bits = _mm_movemask_ps(_mm_and_ps(ok, near)) as u32;
-    let valid: &mut [u8; 4] = (&mut out.valid[o..o + 4]).try_into().expect("four lanes");
-    for (i, v) in valid.iter_mut().enumerate() {
-        *v = ((bits >> i) & 1) as u8 & (lane0 + i < m) as u8;
+    let passed = _mm_movemask_ps(_mm_and_ps(ok, near)) as u32;
+    // The group's first m lanes only.
+    let bits = passed & ((1u32 << m.saturating_sub(lane0).min(4)) - 1);
+    // One byte (0 or 1) per lane bit.
+    let bytes = (bits & 1) | (bits & 2) << 7 | (bits & 4) << 14 | (bits & 8) << 21;
+    // SAFETY: o + 4 ≤ len (asserted above), and every array of `out` holds `len` slots.
+    unsafe {
+        std::ptr::write_unaligned(out.valid.add(o) as *mut u32, bytes);
+        _mm_storeu_ps(out.k.add(o), _mm_sub_ps(kf, _mm_set1_ps(frame.origin)));
+        _mm_storeu_ps(out.g.add(o), g);
+        _mm_storeu_ps(out.lb.add(o), lb);
+        _mm_storeu_ps(out.curvature.add(o), curv);
+        _mm_storeu_ps(out.p.add(o), p);
+        _mm_storeu_ps(out.q.add(o), q);
     }
-    store(&mut out.k[o..o + 4], _mm_sub_ps(kf, _mm_set1_ps(frame.origin)));
-    store(&mut out.g[o..o + 4], g);
-    store(&mut out.lb[o..o + 4], lb);
-    store(&mut out.curvature[o..o + 4], curv);
-    store(&mut out.p[o..o + 4], p);
-    store(&mut out.q[o..o + 4], q);
+}
+
+/// Raw pointers to the arrays of a [`PeakSlots`], each `len` long, for the stores of the
+/// SIMD kernels (one bounds check a group instead of one a vector). Only made by
+/// [`PeakSlots::lanes`], and only used while that borrow lasts.
+#[cfg(target_arch = "x86_64")]
+pub(crate) struct Lanes {
+    pub(super) k: *mut f32,
+    pub(super) g: *mut f32,
+    pub(super) lb: *mut f32,
+    pub(super) curvature: *mut f32,
+    pub(super) p: *mut f32,
+    pub(super) q: *mut f32,
+    pub(super) valid: *mut u8,
+    pub(super) len: usize,
 }
 
 /// Pixels `row[..m]` (m ≤ 8) as a little-endian word, zero past m.
@@ -101,7 +116,7 @@ fn group(
     c: isize,
     ln: &LnTable,
     m: usize,
-    out: &mut PeakSlots,
+    out: &Lanes,
     at: usize,
     frame: SideFrame,
 ) {
@@ -120,7 +135,7 @@ fn group_sse2(
     c: isize,
     ln: &LnTable,
     m: usize,
-    out: &mut PeakSlots,
+    out: &Lanes,
     at: usize,
     frame: SideFrame,
 ) {
@@ -418,7 +433,26 @@ pub fn long_side_peaks(
     let n = n.min(width.saturating_sub(x0));
     let min_g = min_gradient.max(1) as i16;
     let neg = sign < 0;
+    #[cfg(target_arch = "x86_64")]
+    let out = &out.lanes();
     let mut x = 0;
+    // Every group's nine rows inside the frame, and its last word too: loads without
+    // per-word checks.
+    if c >= 4 && c + 4 < height as isize && (c as usize + 4) * width + x0 + n.next_multiple_of(LANES) <= px.len() {
+        let first = (c as usize - 4) * width + x0;
+        while x < n {
+            let m = (n - x).min(LANES);
+            let rows: [Option<u64>; 9] = std::array::from_fn(|j| {
+                let i = first + j * width + x;
+                debug_assert!(i + LANES <= px.len());
+                // SAFETY: i + 8 ≤ (c + 4)·width + x0 + ⌈n⌉₈ ≤ px.len() (checked above).
+                Some(unsafe { std::ptr::read_unaligned(px.as_ptr().add(i) as *const u64) })
+            });
+            group(&rows, neg, min_g, c, ln, m, out, base + x, frame);
+            x += m;
+        }
+        return;
+    }
     while x < n {
         let m = (n - x).min(LANES);
         // Rows c − 4 ..= c + 4.
@@ -459,6 +493,8 @@ pub fn short_side_peaks(
     debug_assert!(c >= 4 && c + 4 < width);
     let min_g = min_gradient.max(1) as i16;
     let neg = sign < 0;
+    #[cfg(target_arch = "x86_64")]
+    let out = &out.lanes();
     let mut y = 0;
     while y < n {
         let m = (n - y).min(LANES);
@@ -486,7 +522,7 @@ fn short_group(
     c: isize,
     ln: &LnTable,
     m: usize,
-    out: &mut PeakSlots,
+    out: &Lanes,
     at: usize,
     frame: SideFrame,
 ) {
@@ -508,7 +544,7 @@ fn short_group_sse2(
     c: isize,
     ln: &LnTable,
     m: usize,
-    out: &mut PeakSlots,
+    out: &Lanes,
     at: usize,
     frame: SideFrame,
 ) {

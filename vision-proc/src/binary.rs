@@ -331,7 +331,7 @@ fn pack_row_sse2(row: &[u8], t: &[u8], dst: &mut [u64]) {
         for j in 0..rem / 16 {
             w |= (above16(i + 16 * j) as u64) << (16 * j);
         }
-        if rem % 16 > 0 {
+        if !rem.is_multiple_of(16) {
             w |= ((above16(n - 16) >> (16 - rem % 16)) as u64) << (16 * (rem / 16));
         }
         dst[words] = w;

@@ -395,6 +395,35 @@ mod tests {
     }
 
     #[test]
+    fn column_thresholds_pack_every_width() {
+        let mut state = 0x853c_49e6_748f_ea9bu64;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        for w in [1usize, 15, 16, 17, 31, 63, 64, 65, 80, 127, 128, 132, 150, 200, 659] {
+            let h = 5;
+            let px: Vec<u8> = (0..w * h).map(|_| next() as u8).collect();
+            let thr: Vec<u8> = (0..w * 2).map(|_| next() as u8).collect();
+            let row_tile: Vec<u8> = (0..h).map(|y| (y % 2) as u8).collect();
+            for above in [true, false] {
+                let mut img = BitImage::with_capacity(w, h);
+                threshold_by_column(&px, w, h, &thr, &row_tile, above, &mut img);
+                for y in 0..h {
+                    for x in 0..w {
+                        let fg = px[y * w + x] > thr[(y % 2) * w + x];
+                        assert_eq!(img.get(x, y), fg == above, "w {w} x {x} y {y} above {above}");
+                    }
+                }
+                let ones: usize = (0..h).map(|y| (0..w).filter(|&x| img.get(x, y)).count()).sum();
+                assert_eq!(img.count_ones(), ones, "bits beyond the width stay clear");
+            }
+        }
+    }
+
+    #[test]
     fn threshold_packs_every_width() {
         for w in [1usize, 5, 63, 64, 65, 127, 128, 132, 200] {
             let px: Vec<u8> = (0..w * 3).map(|i| if i % 3 == 0 { 200 } else { 10 }).collect();

@@ -250,3 +250,72 @@ fn anomalies_sse2(
     let sum = _mm_add_epi32(quad, _mm_shuffle_epi32(quad, 0b10_11_00_01));
     _mm_cvtsi128_si32(sum) as u32
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn xorshift(state: &mut u64) -> u64 {
+        *state ^= *state << 13;
+        *state ^= *state >> 7;
+        *state ^= *state << 17;
+        *state
+    }
+
+    #[test]
+    fn nth_of_16_is_select_nth() {
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        for round in 0..20_000 {
+            // Few distinct values often (ties), the whole range sometimes.
+            let m = if round % 2 == 0 { 4 } else { 256 };
+            let v: [u8; 16] = std::array::from_fn(|_| (xorshift(&mut state) % m) as u8);
+            for k in [0, 7, 8, 15] {
+                let mut w = v;
+                assert_eq!(nth_of_16(&v, k), *w.select_nth_unstable(k).1, "{v:?} k {k}");
+            }
+        }
+    }
+
+    #[test]
+    fn anomaly_counts_match_pixel_by_pixel() {
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let w = 60usize;
+        for round in 0..2_000 {
+            let px: Vec<u8> = (0..w * 7)
+                .map(|_| {
+                    let r = xorshift(&mut state);
+                    // A flat level with noise, and now and then a spike.
+                    if r.is_multiple_of(23) {
+                        (r >> 8) as u8
+                    } else {
+                        120 + ((r >> 8) % 9) as u8
+                    }
+                })
+                .collect();
+            let n = 1 + round % 50;
+            let at = 3 * w + 2 + round % 5;
+            let vertical = round % 3 != 0;
+            let (up, down) = if vertical { (at - 2 * w, at + 2 * w) } else { (at, at) };
+            let params = [
+                10 + (round % 20) as i32,
+                if round % 4 == 0 { i32::MAX } else { 15 },
+                124,
+                if round % 2 == 0 { 1 } else { -1 },
+            ];
+            let [dip, patch, med, s] = params;
+            let want: u32 = (0..n)
+                .map(|i| {
+                    let p = px[at + i] as i32;
+                    let dh = 2 * p - px[at + i - 2] as i32 - px[at + i + 2] as i32;
+                    let dv = 2 * p - px[up + i] as i32 - px[down + i] as i32;
+                    ((dh.abs() > dip) | (dv.abs() > dip) | (s * (med - p) > patch)) as u32
+                })
+                .sum();
+            assert_eq!(
+                count_anomalies(&px, [at, up, down], n, params),
+                want,
+                "round {round} n {n}"
+            );
+        }
+    }
+}

@@ -140,8 +140,7 @@ fn group_sse2(
     frame: SideFrame,
 ) {
     use std::arch::x86_64::*;
-    // Value-only intrinsics (no memory access) are safe inside this SSE2 function; the
-    // stores are the unaligned ones into slices checked to be long enough.
+    // Value-only intrinsics (no memory access): safe inside this SSE2 function.
     let zero = _mm_setzero_si128();
     let none = _mm_set1_epi16(NONE);
     let r: [Option<__m128i>; 9] =
@@ -156,6 +155,59 @@ fn group_sse2(
         }
         _ => none,
     });
+    long_tail_sse2(&g, min_g, c, ln, m, out, at, frame);
+}
+
+/// [`group_sse2`] for a group whose nine rows are all in the frame, with the sign of the
+/// step fixed at compile time: no branches before the selection.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "sse2")]
+#[inline]
+#[allow(clippy::too_many_arguments)]
+fn full_group_sse2<const NEG: bool>(
+    rows: &[u64; 9],
+    min_g: i16,
+    c: isize,
+    ln: &LnTable,
+    m: usize,
+    out: &Lanes,
+    at: usize,
+    frame: SideFrame,
+) {
+    use std::arch::x86_64::*;
+    // Value-only intrinsics (no memory access): safe inside this SSE2 function.
+    let zero = _mm_setzero_si128();
+    let r: [__m128i; 9] = std::array::from_fn(|j| _mm_unpacklo_epi8(_mm_cvtsi64_si128(rows[j] as i64), zero));
+    let g: [__m128i; 7] = std::array::from_fn(|j| {
+        if NEG {
+            _mm_sub_epi16(r[j], r[j + 2])
+        } else {
+            _mm_sub_epi16(r[j + 2], r[j])
+        }
+    });
+    long_tail_sse2(&g, min_g, c, ln, m, out, at, frame);
+}
+
+/// The selection, the peak tests and the samples of a group of long-side columns from
+/// its differences g[0..7] at rows c − 3 ..= c + 3.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "sse2")]
+#[inline]
+#[allow(clippy::too_many_arguments)]
+fn long_tail_sse2(
+    g: &[std::arch::x86_64::__m128i; 7],
+    min_g: i16,
+    c: isize,
+    ln: &LnTable,
+    m: usize,
+    out: &Lanes,
+    at: usize,
+    frame: SideFrame,
+) {
+    use std::arch::x86_64::*;
+    // Value-only intrinsics (no memory access) are safe inside this SSE2 function; the
+    // stores are the unaligned ones into arrays of the right size.
+    let zero = _mm_setzero_si128();
     let mut best = g[1];
     let mut kk = _mm_set1_epi16(1);
     let mut below = g[0];
@@ -254,6 +306,49 @@ fn peak_terms4(
     let p = _mm_or_ps(_mm_and_ps(ok, p), _mm_andnot_ps(ok, nan));
     let q = _mm_or_ps(_mm_and_ps(ok, q), _mm_andnot_ps(ok, nan));
     [curv, p, q]
+}
+
+/// A group whose nine rows are all in the frame.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn full_group(
+    rows: &[u64; 9],
+    neg: bool,
+    min_g: i16,
+    c: isize,
+    ln: &LnTable,
+    m: usize,
+    out: &Lanes,
+    at: usize,
+    frame: SideFrame,
+) {
+    // SAFETY: SSE2 is part of the x86_64 baseline, so the target feature is always present.
+    unsafe {
+        if neg {
+            full_group_sse2::<true>(rows, min_g, c, ln, m, out, at, frame)
+        } else {
+            full_group_sse2::<false>(rows, min_g, c, ln, m, out, at, frame)
+        }
+    }
+}
+
+/// A group whose nine rows are all in the frame.
+#[cfg(not(target_arch = "x86_64"))]
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn full_group(
+    rows: &[u64; 9],
+    neg: bool,
+    min_g: i16,
+    c: isize,
+    ln: &LnTable,
+    m: usize,
+    out: &mut PeakSlots,
+    at: usize,
+    frame: SideFrame,
+) {
+    group(&rows.map(Some), neg, min_g, c, ln, m, out, at, frame)
 }
 
 /// Portable form of the SSE2 group selection.
@@ -442,13 +537,13 @@ pub fn long_side_peaks(
         let first = (c as usize - 4) * width + x0;
         while x < n {
             let m = (n - x).min(LANES);
-            let rows: [Option<u64>; 9] = std::array::from_fn(|j| {
+            let rows: [u64; 9] = std::array::from_fn(|j| {
                 let i = first + j * width + x;
                 debug_assert!(i + LANES <= px.len());
                 // SAFETY: i + 8 ≤ (c + 4)·width + x0 + ⌈n⌉₈ ≤ px.len() (checked above).
-                Some(unsafe { std::ptr::read_unaligned(px.as_ptr().add(i) as *const u64) })
+                unsafe { std::ptr::read_unaligned(px.as_ptr().add(i) as *const u64) }
             });
-            group(&rows, neg, min_g, c, ln, m, out, base + x, frame);
+            full_group(&rows, neg, min_g, c, ln, m, out, base + x, frame);
             x += m;
         }
         return;

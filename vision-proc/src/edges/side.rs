@@ -594,17 +594,81 @@ pub fn short_side_peaks(
     while y < n {
         let m = (n - y).min(LANES);
         // Word j holds pixel c − 4 + j of rows y0 + y + i in byte i.
-        let mut cols = [0u64; 9];
-        for i in 0..m {
-            let start = (y0 + y + i) * width + c - 4;
-            let row: &[u8; 9] = px[start..start + 9].try_into().expect("nine pixels");
-            for (w, &p) in cols.iter_mut().zip(row) {
-                *w |= (p as u64) << (8 * i);
-            }
-        }
+        let start = |i: usize| (y0 + y + i) * width + c - 4;
+        #[cfg(target_arch = "x86_64")]
+        let cols = if start(m - 1) + 16 <= px.len() {
+            // Lanes past m repeat the first row (their results are not kept).
+            let starts: [usize; LANES] = std::array::from_fn(|i| start(if i < m { i } else { 0 }));
+            // SAFETY: SSE2 is part of the x86_64 baseline; every start + 16 ≤ px.len()
+            // (the rows increase, and the last one was checked).
+            unsafe { transpose_8x9_sse2(px, &starts) }
+        } else {
+            gather_8x9(px, m, start)
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        let cols = gather_8x9(px, m, start);
         short_group(&cols, neg, min_g, c as isize, ln, m, out, base + y, frame);
         y += m;
     }
+}
+
+/// The nine pixels from `start(i)` of the rows i < m as words: byte i of word j is pixel j
+/// of row i (zero for rows past m).
+#[inline(always)]
+fn gather_8x9(px: &[u8], m: usize, start: impl Fn(usize) -> usize) -> [u64; 9] {
+    let mut cols = [0u64; 9];
+    for i in 0..m {
+        let s = start(i);
+        let row: &[u8; 9] = px[s..s + 9].try_into().expect("nine pixels");
+        for (w, &p) in cols.iter_mut().zip(row) {
+            *w |= (p as u64) << (8 * i);
+        }
+    }
+    cols
+}
+
+/// [`gather_8x9`] for eight rows by an 8 × 16 byte transpose in SSE2 unpacks.
+///
+/// # Safety
+/// Every `starts[i] + 16 ≤ px.len()`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "sse2")]
+unsafe fn transpose_8x9_sse2(px: &[u8], starts: &[usize; LANES]) -> [u64; 9] {
+    use std::arch::x86_64::*;
+    // SAFETY: the caller guarantees 16 readable bytes from every start.
+    let r: [__m128i; 8] =
+        std::array::from_fn(|i| unsafe { _mm_loadu_si128(px.as_ptr().add(starts[i]) as *const __m128i) });
+    // Bytes 0..8 of row pairs interleaved, then pairs of pairs, then quads: word j of the
+    // results is byte j of all eight rows.
+    let a: [__m128i; 4] = std::array::from_fn(|k| _mm_unpacklo_epi8(r[2 * k], r[2 * k + 1]));
+    let b = [
+        _mm_unpacklo_epi16(a[0], a[1]),
+        _mm_unpackhi_epi16(a[0], a[1]),
+        _mm_unpacklo_epi16(a[2], a[3]),
+        _mm_unpackhi_epi16(a[2], a[3]),
+    ];
+    let q = [
+        _mm_unpacklo_epi32(b[0], b[2]),
+        _mm_unpackhi_epi32(b[0], b[2]),
+        _mm_unpacklo_epi32(b[1], b[3]),
+        _mm_unpackhi_epi32(b[1], b[3]),
+    ];
+    // Byte 8 of every row: the high halves, the same way, first word only.
+    let ah: [__m128i; 4] = std::array::from_fn(|k| _mm_unpackhi_epi8(r[2 * k], r[2 * k + 1]));
+    let b8 = _mm_unpacklo_epi32(_mm_unpacklo_epi16(ah[0], ah[1]), _mm_unpacklo_epi16(ah[2], ah[3]));
+    let lo = |v: __m128i| _mm_cvtsi128_si64(v) as u64;
+    let hi = |v: __m128i| _mm_cvtsi128_si64(_mm_unpackhi_epi64(v, v)) as u64;
+    [
+        lo(q[0]),
+        hi(q[0]),
+        lo(q[1]),
+        hi(q[1]),
+        lo(q[2]),
+        hi(q[2]),
+        lo(q[3]),
+        hi(q[3]),
+        lo(b8),
+    ]
 }
 
 #[cfg(target_arch = "x86_64")]

@@ -175,9 +175,11 @@ pub(crate) fn edgefit_centre(
     pts.clear();
     let mut step = [0f32; 4];
     // Position along the side of the side's i-th profile.
+    // (Both terms are exact in f32: integers and a half-integer below 2²⁴, so the f32
+    // difference is the exact one, rounded once, as from f64.)
     let along = |side: usize, span: &SideSpan, i: usize| -> f32 {
-        let along0 = if side < LEFT { c[0] } else { c[1] };
-        ((span.from + i as i32) as f64 - along0) as f32
+        let along0 = if side < LEFT { c[0] } else { c[1] } as f32;
+        (span.from + i as i32) as f32 - along0
     };
     let per_profile = width == PeakWidth::PerProfile;
     for (side, span) in spans.iter().enumerate() {

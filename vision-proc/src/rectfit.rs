@@ -60,7 +60,7 @@ impl RectFit {
     }
 }
 
-/// Per-side sums of the kept points: n, Σu, Σv, Σu², Σuv.
+/// Per-side sums of the kept points: n, Σu, Σv, Σu², Σuv, Σv².
 #[derive(Debug, Clone, Copy, Default)]
 struct SideSums {
     n: f64,
@@ -68,6 +68,7 @@ struct SideSums {
     v: f64,
     uu: f64,
     uv: f64,
+    vv: f64,
 }
 
 impl SideSums {
@@ -79,6 +80,14 @@ impl SideSums {
         self.v += v;
         self.uu += u * u;
         self.uv += u * v;
+        self.vv += v * v;
+    }
+
+    /// Σ(v − a − b·u)² from the sums. The points are local to the cup (|u|, |v| of tens of
+    /// px, residuals of hundredths), so the cancellation costs about 1e−11 of the result.
+    #[inline]
+    fn squared_residuals(&self, a: f64, b: f64) -> f64 {
+        self.vv - 2.0 * a * self.v - 2.0 * b * self.uv + self.n * a * a + 2.0 * a * b * self.u + b * b * self.uu
     }
 }
 
@@ -155,6 +164,20 @@ pub fn fit_rect(p: &SidePoints, min_points: [usize; 4], min_tol: f64, scratch: &
         }
     }
     let first = fit_sums(&all, min_points)?;
+    let total: usize = p.sides.iter().map(Vec::len).sum();
+    // When the squared residuals sum to less than min_tol², no single one exceeds min_tol:
+    // nothing to drop, and the RMS follows from the sums.
+    let ss: f64 = (0..4)
+        .map(|s| {
+            let (a, b) = first.line(s);
+            all[s].squared_residuals(a, b)
+        })
+        .sum();
+    if ss < min_tol * min_tol {
+        let mut fit = first;
+        fit.rms = (ss.max(0.0) / total.max(1) as f64).sqrt();
+        return Some(fit);
+    }
     // Residuals of the first fit; when none exceeds `min_tol` there is nothing to drop.
     scratch.abs_res.clear();
     // Whether some residual exceeds `min_tol` (a flag rather than the largest residual: no
@@ -169,7 +192,6 @@ pub fn fit_rect(p: &SidePoints, min_points: [usize; 4], min_tol: f64, scratch: &
             scratch.abs_res.push(r.abs() as f32);
         }
     }
-    let total = scratch.abs_res.len();
     if !big {
         let mut fit = first;
         fit.rms = (ss / total.max(1) as f64).sqrt();
@@ -215,6 +237,41 @@ pub fn fit_rect(p: &SidePoints, min_points: [usize; 4], min_tol: f64, scratch: &
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn rms_from_the_sums_equals_the_residuals() {
+        let mut state = 0x1234_5678_9abc_def0u64;
+        let mut noise = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state % 1000) as f64 / 1000.0 - 0.5
+        };
+        let b = -0.012f64;
+        let mut p = SidePoints::with_capacity(64);
+        for i in -14..=14 {
+            let x = i as f64;
+            p.sides[TOP].push([x as f32, (-5.5 + b * x + 0.05 * noise()) as f32]);
+            p.sides[BOTTOM].push([x as f32, (5.5 + b * x + 0.05 * noise()) as f32]);
+        }
+        for i in -4..=4 {
+            let y = i as f64;
+            p.sides[LEFT].push([y as f32, (-18.0 - b * y + 0.05 * noise()) as f32]);
+            p.sides[RIGHT].push([y as f32, (18.0 - b * y + 0.05 * noise()) as f32]);
+        }
+        let f = fit_rect(&p, [5, 5, 3, 3], 0.5, &mut FitScratch::default()).expect("fit");
+        let (mut ss, mut n) = (0.0, 0);
+        for s in 0..4 {
+            let (a, b) = f.line(s);
+            for q in &p.sides[s] {
+                ss += (q[1] as f64 - a - b * q[0] as f64).powi(2);
+                n += 1;
+            }
+        }
+        let rms = (ss / n as f64).sqrt();
+        assert!(rms > 0.005 && (f.rms - rms).abs() < 1e-9, "{} vs {rms}", f.rms);
+        assert_eq!(f.outliers, [0; 4]);
+    }
 
     #[test]
     fn rect_fit_recovers_a_tilted_rectangle_and_drops_outliers() {

@@ -100,6 +100,25 @@ impl Labeler {
         }
     }
 
+    /// Appends the run [x0, x1) of row y as its own component; false (and the overflow
+    /// flagged) when the cap is reached.
+    #[inline]
+    fn push_run(&mut self, y: usize, x0: usize, x1: usize) -> bool {
+        if self.runs.len() >= self.max_runs {
+            self.overflow = true;
+            return false;
+        }
+        let id = self.runs.len() as u32;
+        self.runs.push(Run {
+            y: y as u16,
+            x0: x0 as u16,
+            x1: x1 as u16,
+            label: id,
+        });
+        self.parent.push(id);
+        true
+    }
+
     /// Labels the 8-connected components of `img`. Results are in `self.blobs`, in order of
     /// their first run (top to bottom, left to right).
     pub fn label(&mut self, img: &BitImage) {
@@ -111,26 +130,49 @@ impl Labeler {
         'rows: for y in 0..img.height {
             let start = self.runs.len();
             let row = img.row(y);
-            let mut x = 0usize;
-            while x < img.width {
-                // Next set bit at or after x.
-                let Some(s) = next_bit(row, x, true, img.width) else {
-                    break;
+            // Run starts and ends from the bit transitions of each word: a start where a
+            // pixel is set and its left neighbour is not, an end (one past) where a pixel is
+            // clear and its left neighbour set. They alternate along the row.
+            let last = row.len() - 1;
+            let mut carry = 0u64;
+            let mut open: Option<usize> = None;
+            for (wi, &word) in row.iter().enumerate() {
+                // Bits beyond the width count as background.
+                let w = if wi == last && img.width % 64 != 0 {
+                    word & ((1u64 << (img.width % 64)) - 1)
+                } else {
+                    word
                 };
-                let e = next_bit(row, s, false, img.width).unwrap_or(img.width);
-                if self.runs.len() >= self.max_runs {
-                    self.overflow = true;
+                let left = (w << 1) | carry;
+                carry = w >> 63;
+                let (mut starts, mut ends) = (w & !left, !w & left);
+                loop {
+                    match open {
+                        None => {
+                            if starts == 0 {
+                                break;
+                            }
+                            open = Some(wi * 64 + starts.trailing_zeros() as usize);
+                            starts &= starts - 1;
+                        }
+                        Some(s) => {
+                            if ends == 0 {
+                                break;
+                            }
+                            let e = wi * 64 + ends.trailing_zeros() as usize;
+                            ends &= ends - 1;
+                            open = None;
+                            if !self.push_run(y, s, e) {
+                                break 'rows;
+                            }
+                        }
+                    }
+                }
+            }
+            if let Some(s) = open {
+                if !self.push_run(y, s, img.width) {
                     break 'rows;
                 }
-                let id = self.runs.len() as u32;
-                self.runs.push(Run {
-                    y: y as u16,
-                    x0: s as u16,
-                    x1: e as u16,
-                    label: id,
-                });
-                self.parent.push(id);
-                x = e;
             }
             // Join with 8-connected runs of the row above (two-pointer sweep).
             let cur = start..self.runs.len();
@@ -195,28 +237,6 @@ impl Labeler {
             b.sum_x += n * (r.x0 as u64 + r.x1 as u64 - 1) / 2;
             b.sum_y += n * r.y as u64;
         }
-    }
-}
-
-/// Index of the next pixel at or after `from` whose bit equals `set`.
-#[inline]
-fn next_bit(row: &[u64], from: usize, set: bool, width: usize) -> Option<usize> {
-    let mut w = from / 64;
-    if w >= row.len() {
-        return None;
-    }
-    let mut word = if set { row[w] } else { !row[w] };
-    word &= u64::MAX << (from % 64);
-    loop {
-        if word != 0 {
-            let x = w * 64 + word.trailing_zeros() as usize;
-            return (x < width).then_some(x);
-        }
-        w += 1;
-        if w >= row.len() {
-            return None;
-        }
-        word = if set { row[w] } else { !row[w] };
     }
 }
 
@@ -331,10 +351,16 @@ mod tests {
                     let mut want = Vec::new();
                     for y in 0..h {
                         let mut x = 0;
-                        while let Some(s) = next_bit(img.row(y), x, true, w) {
-                            let e = next_bit(img.row(y), s, false, w).unwrap_or(w);
-                            want.push((y as u16, s as u16, e as u16));
-                            x = e;
+                        while x < w {
+                            if img.get(x, y) {
+                                let s = x;
+                                while x < w && img.get(x, y) {
+                                    x += 1;
+                                }
+                                want.push((y as u16, s as u16, x as u16));
+                            } else {
+                                x += 1;
+                            }
                         }
                     }
                     let mut l = Labeler::new(8192, 8192);

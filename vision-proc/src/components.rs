@@ -138,7 +138,7 @@ impl Labeler {
             let mut open: Option<usize> = None;
             for (wi, &word) in row.iter().enumerate() {
                 // Bits beyond the width count as background.
-                let w = if wi == last && img.width % 64 != 0 {
+                let w = if wi == last && !img.width.is_multiple_of(64) {
                     word & ((1u64 << (img.width % 64)) - 1)
                 } else {
                     word

@@ -117,29 +117,10 @@ pub(crate) fn collect_edges(
                 base,
                 frame,
             );
-        } else if !vertical && r == 2 && (4..f.width as isize - 4).contains(&((near + 0.5).max(0.0) as isize)) && n > 0
-        {
+        } else if !vertical && r == 2 && n > 0 {
             // Row segments, eight rows at a time.
             let c0 = (near + 0.5).max(0.0) as usize;
             short_side_peaks(f.px, f.width, from as usize, n, c0, s, min_g, ln, out, base, frame);
-        } else if !vertical && r == 2 {
-            // Near the frame's edge: the peak search one row at a time, the samples four
-            // at a time.
-            let mut pend = [(0usize, 0f32, [0u16; 5]); 4];
-            let mut np = 0;
-            for i in 0..n {
-                if let Some((k, g)) = f.row((from + i as i32) as usize).peak_candidate2(near, s, min_g) {
-                    pend[np] = (i, k, g);
-                    np += 1;
-                }
-                if np == 4 || (i + 1 == n && np > 0) {
-                    let ps = PeakSample::batch4_reach2(pend.map(|q| q.1), pend.map(|q| q.2), ln);
-                    for (q, p) in pend[..np].iter().zip(ps) {
-                        keep(out, base + q.0, p);
-                    }
-                    np = 0;
-                }
-            }
         } else {
             for i in 0..n {
                 let t = (from + i as i32) as usize;

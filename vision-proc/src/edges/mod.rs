@@ -504,7 +504,17 @@ mod tests {
         }
         // The short sides: rows of the transposed frame (a vertical step), reach 2, any
         // count of rows (groups of eight and a remainder).
-        for (edge, near) in [(30.3f32, 29.5f32), (30.3, 30.5), (5.2, 4.5), (64.4, 64.5)] {
+        // Also with columns c − 4 ..= c + 4 past the frame's left and right edges.
+        for (edge, near) in [
+            (30.3f32, 29.5f32),
+            (30.3, 30.5),
+            (5.2, 4.5),
+            (64.4, 64.5),
+            (2.2, 1.5),
+            (0.8, -0.5),
+            (68.1, 68.5),
+            (67.2, 66.5),
+        ] {
             let c = (near + 0.5).max(0.0) as usize;
             let frame = SideFrame {
                 edge: near,

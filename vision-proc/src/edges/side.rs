@@ -566,10 +566,10 @@ pub fn long_side_peaks(
 /// The gradient peaks of a vertical side (the left or right of a cup) for the rows
 /// `y0 .. y0 + n` of a frame `width` px wide, each searched within ±2 columns of column
 /// `c`, with the ±2 neighbours of the peak (as [`super::Profile::peak_sample`] with reach 2,
-/// and the same results), into slots `base .. base + n` of `out`. Eight rows at a time:
-/// the nine pixels c − 4 ..= c + 4 of each row are gathered into lanes, then the
-/// selection and the sample are computed as for the long sides (SSE2 on x86_64). Needs
-/// 4 ≤ c and c + 4 < width; other profiles take [`super::Profile::peak_sample`].
+/// and the same results, also where columns c − 4 ..= c + 4 leave the frame), into slots
+/// `base .. base + n` of `out`. Eight rows at a time: the nine pixels c − 4 ..= c + 4 of
+/// each row are gathered into lanes, then the selection and the sample are computed as for
+/// the long sides (SSE2 on x86_64).
 #[allow(clippy::too_many_arguments)]
 #[inline]
 pub fn short_side_peaks(
@@ -585,43 +585,47 @@ pub fn short_side_peaks(
     base: usize,
     frame: SideFrame,
 ) {
-    debug_assert!(c >= 4 && c + 4 < width);
     let min_g = min_gradient.max(1) as i16;
     let neg = sign < 0;
+    // Columns c − 4 ..= c + 4 inside the frame (the same for every row).
+    let present: [bool; 9] = std::array::from_fn(|j| (0..width as isize).contains(&(c as isize - 4 + j as isize)));
+    let all = present.iter().all(|&p| p);
     #[cfg(target_arch = "x86_64")]
     let out = &out.lanes();
     let mut y = 0;
     while y < n {
         let m = (n - y).min(LANES);
         // Word j holds pixel c − 4 + j of rows y0 + y + i in byte i.
-        let start = |i: usize| (y0 + y + i) * width + c - 4;
+        let start = |i: usize| (y0 + y + i) * width + c;
         #[cfg(target_arch = "x86_64")]
-        let cols = if start(m - 1) + 16 <= px.len() {
+        let cols = if all && start(m - 1) + 12 <= px.len() {
             // Lanes past m repeat the first row (their results are not kept).
-            let starts: [usize; LANES] = std::array::from_fn(|i| start(if i < m { i } else { 0 }));
+            let starts: [usize; LANES] = std::array::from_fn(|i| start(if i < m { i } else { 0 }) - 4);
             // SAFETY: SSE2 is part of the x86_64 baseline; every start + 16 ≤ px.len()
             // (the rows increase, and the last one was checked).
             unsafe { transpose_8x9_sse2(px, &starts) }
         } else {
-            gather_8x9(px, m, start)
+            gather_8x9(px, m, &present, start)
         };
         #[cfg(not(target_arch = "x86_64"))]
-        let cols = gather_8x9(px, m, start);
-        short_group(&cols, neg, min_g, c as isize, ln, m, out, base + y, frame);
+        let cols = gather_8x9(px, m, &present, start);
+        short_group(&cols, &present, neg, min_g, c as isize, ln, m, out, base + y, frame);
         y += m;
     }
 }
 
-/// The nine pixels from `start(i)` of the rows i < m as words: byte i of word j is pixel j
-/// of row i (zero for rows past m).
+/// The pixels c − 4 + j (j < 9, where `present`) of the rows i < m, `start(i)` being the
+/// index of pixel c of row i, as words: byte i of word j is pixel j of row i (zero for rows
+/// past m and for missing pixels).
 #[inline(always)]
-fn gather_8x9(px: &[u8], m: usize, start: impl Fn(usize) -> usize) -> [u64; 9] {
+fn gather_8x9(px: &[u8], m: usize, present: &[bool; 9], start: impl Fn(usize) -> usize) -> [u64; 9] {
     let mut cols = [0u64; 9];
     for i in 0..m {
         let s = start(i);
-        let row: &[u8; 9] = px[s..s + 9].try_into().expect("nine pixels");
-        for (w, &p) in cols.iter_mut().zip(row) {
-            *w |= (p as u64) << (8 * i);
+        for (j, w) in cols.iter_mut().enumerate() {
+            if present[j] {
+                *w |= (px[s + j - 4] as u64) << (8 * i);
+            }
         }
     }
     cols
@@ -676,6 +680,7 @@ unsafe fn transpose_8x9_sse2(px: &[u8], starts: &[usize; LANES]) -> [u64; 9] {
 #[allow(clippy::too_many_arguments)]
 fn short_group(
     cols: &[u64; 9],
+    present: &[bool; 9],
     neg: bool,
     min_g: i16,
     c: isize,
@@ -686,7 +691,7 @@ fn short_group(
     frame: SideFrame,
 ) {
     // SAFETY: SSE2 is part of the x86_64 baseline, so the target feature is always present.
-    unsafe { short_group_sse2(cols, neg, min_g, c, ln, m, out, at, frame) }
+    unsafe { short_group_sse2(cols, present, neg, min_g, c, ln, m, out, at, frame) }
 }
 
 /// One group of [`short_side_peaks`]: the differences g[0..7] at c − 3 ..= c + 3, the first
@@ -698,6 +703,7 @@ fn short_group(
 #[allow(clippy::too_many_arguments)]
 fn short_group_sse2(
     cols: &[u64; 9],
+    present: &[bool; 9],
     neg: bool,
     min_g: i16,
     c: isize,
@@ -713,8 +719,12 @@ fn short_group_sse2(
     let zero = _mm_setzero_si128();
     let none = _mm_set1_epi16(NONE);
     let r: [__m128i; 9] = std::array::from_fn(|j| _mm_unpacklo_epi8(_mm_cvtsi64_si128(cols[j] as i64), zero));
+    // A difference with a sample outside the frame is missing (the same columns for all
+    // rows of the side).
     let g: [__m128i; 7] = std::array::from_fn(|j| {
-        if neg {
+        if !(present[j] && present[j + 2]) {
+            none
+        } else if neg {
             _mm_sub_epi16(r[j], r[j + 2])
         } else {
             _mm_sub_epi16(r[j + 2], r[j])
@@ -782,6 +792,7 @@ fn short_group_sse2(
 #[allow(clippy::too_many_arguments)]
 fn short_group(
     cols: &[u64; 9],
+    present: &[bool; 9],
     neg: bool,
     min_g: i16,
     c: isize,
@@ -794,17 +805,22 @@ fn short_group(
     for i in 0..LANES {
         out.valid[at + i] = 0;
     }
+    // The present columns are one stretch j0 ..= j1 (the frame cuts the nine at one end).
+    let Some(j0) = present.iter().position(|&p| p) else {
+        return;
+    };
+    let j1 = 8 - present.iter().rev().position(|&p| p).unwrap_or(0);
     for i in 0..m {
         let px: [u8; 9] = std::array::from_fn(|j| (cols[j] >> (8 * i)) as u8);
         let profile = super::Profile {
-            px: &px,
+            px: &px[j0..=j1],
             base: 0,
             step: 1,
-            len: 9,
+            len: j1 - j0 + 1,
         };
         let sign = if neg { -1 } else { 1 };
-        if let Some(mut p) = profile.peak_sample(4.0, sign, min_g as i32, 2, ln) {
-            p.k += (c - 4) as f32;
+        if let Some(mut p) = profile.peak_sample((4 - j0) as f32, sign, min_g as i32, 2, ln) {
+            p.k += (c - 4 + j0 as isize) as f32;
             if (p.k - frame.edge).abs() <= MAX_DRIFT {
                 p.k -= frame.origin;
                 out.set(at + i, &p);

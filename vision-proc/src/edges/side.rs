@@ -751,14 +751,18 @@ fn short_group_sse2(
     let ok = _mm_andnot_si128(bad, _mm_set1_epi16(-1));
     let okh = [_mm_unpacklo_epi16(ok, ok), _mm_unpackhi_epi16(ok, ok)];
     let clamp = |v: __m128i| _mm_min_epi16(_mm_max_epi16(v, zero), _mm_set1_epi16(510));
-    let gv: [__m128i; 5] = nb.map(clamp);
-    let words: [[u16; LANES]; 5] = gv.map(|v| {
-        let mut a = [0u16; LANES];
-        // SAFETY: `a` holds 16 bytes.
-        unsafe { _mm_storeu_si128(a.as_mut_ptr() as *mut __m128i, v) };
-        a
-    });
-    let lns: [[f32; LANES]; 5] = words.map(|w| std::array::from_fn(|i| ln.ln(w[i])));
+    // (Loops rather than array maps, which the compiler keeps out of line here.)
+    let mut gv = [zero; 5];
+    let mut lns = [[0f32; LANES]; 5];
+    for j in 0..5 {
+        gv[j] = clamp(nb[j]);
+        let mut w = [0u16; LANES];
+        // SAFETY: `w` holds 16 bytes.
+        unsafe { _mm_storeu_si128(w.as_mut_ptr() as *mut __m128i, gv[j]) };
+        for i in 0..LANES {
+            lns[j][i] = ln.ln(w[i]);
+        }
+    }
     let base = _mm_set1_epi32((c - 3) as i32);
     for h in 0..2 {
         let half = |v: __m128i| {
@@ -768,7 +772,7 @@ fn short_group_sse2(
                 _mm_unpackhi_epi16(v, zero)
             }
         };
-        let f: [__m128; 5] = gv.map(|v| _mm_cvtepi32_ps(half(v)));
+        let f: [__m128; 5] = std::array::from_fn(|j| _mm_cvtepi32_ps(half(gv[j])));
         // SAFETY: four f32 from arrays of eight.
         let l: [__m128; 5] = std::array::from_fn(|j| unsafe { _mm_loadu_ps(lns[j][4 * h..].as_ptr()) });
         let [curv, p, q] = reach2_terms4(f, l);

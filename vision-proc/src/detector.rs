@@ -206,6 +206,7 @@ impl Detector {
             *h = [0; BINS];
         }
         let col_bounds: [usize; MAX_TILES + 1] = std::array::from_fn(|t| (t * width).div_ceil(ntx).min(width));
+        let quarter = self.config.algorithm == Algorithm::EdgeFit;
         for y in 0..height {
             self.row_tile[y] = (y * nty / height).min(nty - 1) as u8;
         }
@@ -221,15 +222,22 @@ impl Detector {
             let first = band_start.next_multiple_of(step);
             for tx in 0..ntx {
                 let (c0, c1) = (col_bounds[tx], col_bounds[tx + 1]);
-                // Every other row and every other pixel (the even offsets in the tile): a
-                // quarter of a tile is ample for a threshold between cup and bank. Four
-                // interleaved counts, because runs of equal bins (a flat cup) would otherwise
-                // wait on each other's store.
+                // Every other row; for edgefit, whose positions do not depend on the
+                // threshold, also every other pixel (the even offsets in the tile). The
+                // methods that judge the binary shape keep every pixel of those rows: with
+                // half of them, the threshold's jitter from frame to frame moves their box
+                // edges more often (bbox's 3σ reproducibility 0.25 → 0.33 px) and lets a
+                // dust-cut cup pass as a whole one. Four interleaved counts, because runs of
+                // equal bins (a flat cup) would otherwise wait on each other's store.
                 let hist = &mut self.hist[ty * ntx + tx];
                 let mut more = [[0u32; BINS]; 3];
                 for y in (first..band_end).step_by(step) {
                     let seg = &pixels[y * width + c0..y * width + c1];
-                    count_bins::<2>(seg, hist, &mut more);
+                    if quarter {
+                        count_bins::<2>(seg, hist, &mut more);
+                    } else {
+                        count_bins::<1>(seg, hist, &mut more);
+                    }
                 }
                 for (i, h) in hist.iter_mut().enumerate() {
                     *h += more[0][i] + more[1][i] + more[2][i];

@@ -273,19 +273,19 @@ pub fn threshold_by_column(
         let t = &thr[row_tile[y] as usize * width..(row_tile[y] as usize + 1) * width];
         let dst = &mut out.bits[y * wpr..(y + 1) * wpr];
         #[cfg(target_arch = "x86_64")]
-        if width >= 16 {
+        let simd = width >= 16;
+        #[cfg(not(target_arch = "x86_64"))]
+        let simd = false;
+        if simd {
+            #[cfg(target_arch = "x86_64")]
             // SAFETY: SSE2 is part of the x86_64 baseline; both rows hold `width` ≥ 16 bytes.
-            unsafe { pack_row_sse2(row, t, dst) };
-            if !above {
-                for w in dst.iter_mut() {
-                    *w = !*w;
-                }
-                dst[wpr - 1] &= mask;
+            unsafe {
+                pack_row_sse2(row, t, dst)
+            };
+        } else {
+            for (w, (chunk, tc)) in row.chunks(64).zip(t.chunks(64)).enumerate() {
+                dst[w] = pack_above_each(chunk, tc);
             }
-            continue;
-        }
-        for (w, (chunk, tc)) in row.chunks(64).zip(t.chunks(64)).enumerate() {
-            dst[w] = pack_above_each(chunk, tc);
         }
         if !above {
             for w in dst.iter_mut() {
@@ -338,39 +338,14 @@ fn pack_row_sse2(row: &[u8], t: &[u8], dst: &mut [u64]) {
     }
 }
 
-/// Bits of (p[i] > t[i]) for up to 64 pixels.
+/// Bits of (p[i] > t[i]) for up to 64 pixels (rows too narrow for [`pack_row_sse2`]).
 #[inline]
 fn pack_above_each(chunk: &[u8], t: &[u8]) -> u64 {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if chunk.len() == 64 && t.len() == 64 {
-            // SAFETY: SSE2 is part of the x86_64 baseline; both slices have 64 bytes.
-            return unsafe { pack_above_each_sse2(chunk, t) };
-        }
-    }
     let mut w = 0u64;
     for (i, (&p, &q)) in chunk.iter().zip(t).enumerate() {
         w |= ((p > q) as u64) << i;
     }
     w
-}
-
-#[cfg(target_arch = "x86_64")]
-#[inline]
-unsafe fn pack_above_each_sse2(chunk: &[u8], t: &[u8]) -> u64 {
-    use std::arch::x86_64::*;
-    // SAFETY: the caller guarantees 64 readable bytes in each slice; loads are unaligned.
-    unsafe {
-        let bias = _mm_set1_epi8(i8::MIN);
-        let mut w = 0u64;
-        for k in 0..4 {
-            let v = _mm_loadu_si128(chunk.as_ptr().add(16 * k) as *const __m128i);
-            let tv = _mm_loadu_si128(t.as_ptr().add(16 * k) as *const __m128i);
-            let gt = _mm_cmpgt_epi8(_mm_xor_si128(v, bias), _mm_xor_si128(tv, bias));
-            w |= (_mm_movemask_epi8(gt) as u16 as u64) << (16 * k);
-        }
-        w
-    }
 }
 
 #[cfg(test)]

@@ -2,7 +2,10 @@
 //! centre where the mid-lines cross (see ARCHITECTURE.md, "edgefit").
 
 use crate::components::Blob;
-use crate::edges::{long_side_peaks, short_side_peaks, LnTable, PeakSample, PeakSlots, SideFrame, MAX_DRIFT};
+use crate::edges::{
+    long_side_peaks, peak_offset, short_side_peaks, LnTable, PeakSample, PeakSlots, SideFrame, MAX_DRIFT,
+    MAX_PEAK_OFFSET,
+};
 use crate::frame::FrameRef;
 use crate::rectfit::{fit_rect, FitScratch, RectFit, SidePoints, BOTTOM, LEFT, RIGHT, TOP};
 use crate::types::{DetectorConfig, PeakWidth, Rejection};
@@ -194,9 +197,9 @@ pub(crate) fn edgefit_centre(
             for i in 0..n {
                 let own = curv[i];
                 let kk = if per_profile && own < -1e-3 { own } else { kappa };
-                let d = -p[i] / kk + q[i];
+                let d = peak_offset(p[i], q[i], kk);
                 e_[i] = k[i] + d;
-                ok_[i] = (valid[i] != 0) & (d.abs() <= 0.75);
+                ok_[i] = (valid[i] != 0) & (d.abs() <= MAX_PEAK_OFFSET);
             }
             // The valid ones in order, without branches: every slot is written, the count
             // only moves past the valid ones. (Adding +0 leaves the non-negative sum of

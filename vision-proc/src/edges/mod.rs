@@ -103,30 +103,6 @@ impl PeakSample {
         Self::from_sums(k, g2 as f32, l2, curvature, [sw, si, sii, si, swl, swil])
     }
 
-    /// [`Self::new`] with reach 2 for four peaks at once (SSE2 on x86_64, the same IEEE
-    /// operations, so the same results bit for bit).
-    #[inline]
-    pub fn batch4_reach2(k: [f32; 4], g: [[u16; 5]; 4], ln: &LnTable) -> [Self; 4] {
-        #[cfg(target_arch = "x86_64")]
-        {
-            // SAFETY: SSE2 is part of the x86_64 baseline, so the target feature is always
-            // present.
-            let [gv, lb, curvature, p, q] = unsafe { peak_parts4_reach2_sse2(g, ln) };
-            std::array::from_fn(|i| Self {
-                k: k[i],
-                g: gv[i],
-                lb: lb[i],
-                curvature: curvature[i],
-                p: p[i],
-                q: q[i],
-            })
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        {
-            std::array::from_fn(|i| Self::new::<2>(k[i], g[i], ln))
-        }
-    }
-
     /// From the weighted sums Σw, Σwi, Σwi², Σwi³, Σw·ln g, Σwi·ln g of a fit of
     /// ln g = α + β·i + κ·i²/2: β = (Σw·Σwiy − Σwi·Σwy)/(Σw·Σwi² − (Σwi)²) with
     /// y = ln g − κi²/2, and the vertex δ = −β/κ = −p/κ + q.
@@ -149,19 +125,23 @@ impl PeakSample {
             q,
         }
     }
+}
 
-    /// Sub-pixel peak position, given the curvature `kappa` (< 0) of the log-gradient.
-    ///
-    /// The derivative of a blurred step is the line-spread function, close to a Gaussian,
-    /// whose logarithm is a parabola of curvature −1/s². With s known for the frame (all
-    /// edges share the optics), only the parabola's offset and slope are fitted, by
-    /// weighted least squares over the samples near the peak. That is less noisy than a
-    /// free three-point fit and works with samples missing at the frame's border.
-    #[inline]
-    pub fn position(&self, kappa: f32) -> Option<f32> {
-        let d = -self.p / kappa + self.q;
-        (d.abs() <= 0.75).then_some(self.k + d)
-    }
+/// Largest offset of a fitted vertex from its peak sample, px: beyond it the samples do
+/// not describe one peak.
+pub const MAX_PEAK_OFFSET: f32 = 0.75;
+
+/// The vertex's offset from the peak sample, δ = −p/κ + q, from a sample's two terms and the
+/// curvature `kappa` (< 0) of the log-gradient.
+///
+/// The derivative of a blurred step is the line-spread function, close to a Gaussian,
+/// whose logarithm is a parabola of curvature −1/s². With s known for the frame (all
+/// edges share the optics), only the parabola's offset and slope are fitted, by
+/// weighted least squares over the samples near the peak. That is less noisy than a
+/// free three-point fit and works with samples missing at the frame's border.
+#[inline(always)]
+pub fn peak_offset(p: f32, q: f32, kappa: f32) -> f32 {
+    -p / kappa + q
 }
 
 /// Room past the last slot of a [`PeakSlots`]: the SIMD kernels store whole groups of
@@ -177,7 +157,7 @@ pub struct PeakSlots {
     pub g: Vec<f32>,
     pub lb: Vec<f32>,
     pub curvature: Vec<f32>,
-    /// The two terms of the peak's offset, δ = −p/κ + q (see [`PeakSample::position`]).
+    /// The two terms of the peak's offset, δ = −p/κ + q (see [`peak_offset`]).
     pub p: Vec<f32>,
     pub q: Vec<f32>,
     pub valid: Vec<u8>,
@@ -279,18 +259,9 @@ impl PeakSlots {
             q: self.q[i],
         })
     }
-
-    /// [`PeakSample::position`] of slot `i`'s peak.
-    #[inline]
-    pub fn position(&self, i: usize, kappa: f32) -> Option<f32> {
-        let d = -self.p[i] / kappa + self.q[i];
-        (d.abs() <= 0.75).then_some(self.k[i] + d)
-    }
 }
 
 mod side;
-#[cfg(target_arch = "x86_64")]
-use side::peak_parts4_reach2_sse2;
 pub use side::{long_side_peaks, short_side_peaks, SideFrame, MAX_DRIFT};
 
 /// A line of pixels: `px[base + i·step]` for integer i in [0, len).
@@ -390,14 +361,6 @@ impl Profile<'_> {
         }
         let gk = v.map(|x| x.clamp(0, 510) as u16);
         Some(((c + kk as isize - 3) as f32, gk))
-    }
-
-    /// The peak index and the differences at offsets −2 ..= 2 from it that
-    /// [`Self::peak_sample`] with reach 2 builds its sample from;
-    /// [`PeakSample::batch4_reach2`] turns them into samples.
-    #[inline]
-    pub fn peak_candidate2(&self, near: f32, sign: i32, min_gradient: i32) -> Option<(f32, [u16; 5])> {
-        self.peak_candidate(near, sign, min_gradient)
     }
 
     /// The paper's ruler step: from the bounding box's edge pixel `start`, the maximum of
@@ -571,10 +534,29 @@ mod tests {
             let m = if round % 3 == 0 { 4 } else { 511 };
             let gs: [[u16; 5]; 4] = std::array::from_fn(|_| std::array::from_fn(|_| next(m) as u16));
             let ks: [f32; 4] = std::array::from_fn(|_| next(40) as f32);
-            let batch = PeakSample::batch4_reach2(ks, gs, &ln);
+            // The kernels' arithmetic: reach 2, and reach 1 as reach 2 with the outer two
+            // differences zero.
+            #[cfg(target_arch = "x86_64")]
+            for (reach, gs) in [(2, gs), (1, gs.map(|g| [0, g[1], g[2], g[3], 0]))] {
+                let [gv, lb, curvature, p, q] = side::peak_parts4(gs, &ln);
+                for i in 0..4 {
+                    let got = PeakSample {
+                        k: ks[i],
+                        g: gv[i],
+                        lb: lb[i],
+                        curvature: curvature[i],
+                        p: p[i],
+                        q: q[i],
+                    };
+                    let want = if reach == 2 {
+                        PeakSample::new::<2>(ks[i], gs[i], &ln)
+                    } else {
+                        PeakSample::new::<1>(ks[i], gs[i], &ln)
+                    };
+                    assert_eq!(bits(&got), bits(&want), "reach {reach}, {:?}", gs[i]);
+                }
+            }
             for i in 0..4 {
-                let want = PeakSample::new::<2>(ks[i], gs[i], &ln);
-                assert_eq!(bits(&batch[i]), bits(&want), "reach 2, {:?}", gs[i]);
                 let g = gs[i];
                 let want = PeakSample::new::<1>(ks[i], g, &ln);
                 assert_eq!(

@@ -1,27 +1,17 @@
-//! The long sides of cups, a group of columns at a time: row differences and the peak
-//! selection in SIMD lanes (SSE2 on x86_64, the same steps in scalar code elsewhere).
+//! The sides of cups, eight profiles at a time: the columns of a long side (the top or
+//! bottom of a cup) or the rows of a short one. The nine samples around the box edge of
+//! each profile are brought into lanes, their differences taken, the peak picked without
+//! branches and its sample computed in SIMD lanes (SSE2 on x86_64, the profile-by-profile
+//! search elsewhere), with the results of [`super::Profile::peak_sample`] bit for bit.
 
-#[cfg(not(target_arch = "x86_64"))]
-use super::PeakSample;
 use super::{LnTable, PeakSlots};
 
-/// Columns handled together by the peak selection of [`long_side_peaks`].
+/// Profiles handled together.
 const LANES: usize = 8;
 
 /// The marker of a difference outside the frame.
+#[cfg(target_arch = "x86_64")]
 const NONE: i16 = i16::MIN;
-
-/// The peak selection of one group of [`LANES`] columns: the largest of the differences
-/// g[1..=5] (the first on ties), its index and its two neighbours.
-#[cfg(not(target_arch = "x86_64"))]
-struct Selected {
-    best: [i16; LANES],
-    kk: [i16; LANES],
-    below: [i16; LANES],
-    above: [i16; LANES],
-    /// Bit i set where lane i passes the peak tests (at least `min_g`, a local maximum).
-    valid: u32,
-}
 
 /// Where a side's peaks are kept: within [`MAX_DRIFT`] px of the box edge `edge`, and
 /// stored relative to `origin` (the cup's box centre across the side).
@@ -101,219 +91,17 @@ fn load8(row: &[u8]) -> u64 {
     }
 }
 
-/// One group of up to [`LANES`] columns at `out[at..at + m]`, from the words of the 8
-/// bytes of rows c − 4 ..= c + 4 (`None` for rows outside the frame): the differences at
-/// rows c − 3 ..= c + 3, the largest of g[1..=5] (the first on ties) with its neighbours,
-/// the peak tests, and the arithmetic of [`PeakSample::new1`], all in SSE2 lanes (the same
-/// IEEE operations, so the same results), stored as whole vectors.
+/// One group of up to [`LANES`] profiles at `out[at..at + m]`. Byte i of `words[j]` is
+/// sample j (at c − 4 + j) of profile i; `present[j]` says whether sample j is inside the
+/// frame (the same for every profile of a side). The peak is searched among c − 2 ..= c + 2
+/// and the R differences on each side of it are kept (R = 1 across a long side, 2 across a
+/// short one), as [`super::Profile::peak_sample`] with reach R.
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn group(
-    rows: &[Option<u64>; 9],
-    neg: bool,
-    min_g: i16,
-    c: isize,
-    ln: &LnTable,
-    m: usize,
-    out: &Lanes,
-    at: usize,
-    frame: SideFrame,
-) {
-    // SAFETY: SSE2 is part of the x86_64 baseline, so the target feature is always present.
-    unsafe { group_sse2(rows, neg, min_g, c, ln, m, out, at, frame) }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "sse2")]
-#[inline]
-#[allow(clippy::too_many_arguments)]
-fn group_sse2(
-    rows: &[Option<u64>; 9],
-    neg: bool,
-    min_g: i16,
-    c: isize,
-    ln: &LnTable,
-    m: usize,
-    out: &Lanes,
-    at: usize,
-    frame: SideFrame,
-) {
-    use std::arch::x86_64::*;
-    // Value-only intrinsics (no memory access): safe inside this SSE2 function.
-    let zero = _mm_setzero_si128();
-    let none = _mm_set1_epi16(NONE);
-    let r: [Option<__m128i>; 9] =
-        std::array::from_fn(|j| rows[j].map(|w| _mm_unpacklo_epi8(_mm_cvtsi64_si128(w as i64), zero)));
-    let g: [__m128i; 7] = std::array::from_fn(|j| match (r[j], r[j + 2]) {
-        (Some(u), Some(v)) => {
-            if neg {
-                _mm_sub_epi16(u, v)
-            } else {
-                _mm_sub_epi16(v, u)
-            }
-        }
-        _ => none,
-    });
-    long_tail_sse2(&g, min_g, c, ln, m, out, at, frame);
-}
-
-/// [`group_sse2`] for a group whose nine rows are all in the frame, with the sign of the
-/// step fixed at compile time: no branches before the selection.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "sse2")]
-#[inline]
-#[allow(clippy::too_many_arguments)]
-fn full_group_sse2<const NEG: bool>(
-    rows: &[u64; 9],
-    min_g: i16,
-    c: isize,
-    ln: &LnTable,
-    m: usize,
-    out: &Lanes,
-    at: usize,
-    frame: SideFrame,
-) {
-    use std::arch::x86_64::*;
-    // Value-only intrinsics (no memory access): safe inside this SSE2 function.
-    let zero = _mm_setzero_si128();
-    let r: [__m128i; 9] = std::array::from_fn(|j| _mm_unpacklo_epi8(_mm_cvtsi64_si128(rows[j] as i64), zero));
-    let g: [__m128i; 7] = std::array::from_fn(|j| {
-        if NEG {
-            _mm_sub_epi16(r[j], r[j + 2])
-        } else {
-            _mm_sub_epi16(r[j + 2], r[j])
-        }
-    });
-    long_tail_sse2(&g, min_g, c, ln, m, out, at, frame);
-}
-
-/// The selection, the peak tests and the samples of a group of long-side columns from
-/// its differences g[0..7] at rows c − 3 ..= c + 3.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "sse2")]
-#[inline]
-#[allow(clippy::too_many_arguments)]
-fn long_tail_sse2(
-    g: &[std::arch::x86_64::__m128i; 7],
-    min_g: i16,
-    c: isize,
-    ln: &LnTable,
-    m: usize,
-    out: &Lanes,
-    at: usize,
-    frame: SideFrame,
-) {
-    use std::arch::x86_64::*;
-    // Value-only intrinsics (no memory access) are safe inside this SSE2 function; the
-    // stores are the unaligned ones into arrays of the right size.
-    let zero = _mm_setzero_si128();
-    let mut best = g[1];
-    let mut kk = _mm_set1_epi16(1);
-    let mut below = g[0];
-    let mut above = g[2];
-    for j in 2..=5 {
-        let take = _mm_cmpgt_epi16(g[j], best);
-        let blend = |t: __m128i, f: __m128i| _mm_or_si128(_mm_and_si128(take, t), _mm_andnot_si128(take, f));
-        best = blend(g[j], best);
-        kk = blend(_mm_set1_epi16(j as i16), kk);
-        below = blend(g[j - 1], below);
-        above = blend(g[j + 1], above);
-    }
-    // Rejected: best < min_g, below > best or above > best.
-    let bad = _mm_or_si128(
-        _mm_cmpgt_epi16(_mm_set1_epi16(min_g), best),
-        _mm_or_si128(_mm_cmpgt_epi16(below, best), _mm_cmpgt_epi16(above, best)),
-    );
-    // Passed: the complement of `bad`, widened to 32-bit lanes for the float halves.
-    let ok = _mm_andnot_si128(bad, _mm_set1_epi16(-1));
-    // The differences as grey levels 0 ..= 510 (a missing one, i16::MIN, becomes 0).
-    let clamp = |v: __m128i| _mm_min_epi16(_mm_max_epi16(v, zero), _mm_set1_epi16(510));
-    let (g1, g2, g3) = (clamp(below), clamp(best), clamp(above));
-    let words = |v: __m128i| -> [u16; LANES] {
-        let mut a = [0u16; LANES];
-        // SAFETY: `a` holds 16 bytes.
-        unsafe { _mm_storeu_si128(a.as_mut_ptr() as *mut __m128i, v) };
-        a
-    };
-    let (w1, w2, w3) = (words(g1), words(g2), words(g3));
-    let lns = |w: &[u16; LANES]| -> [f32; LANES] { std::array::from_fn(|i| ln.ln(w[i])) };
-    let (ln1, ln2, ln3) = (lns(&w1), lns(&w2), lns(&w3));
-    // Peak rows c − 3 + kk as i32 then f32 (exact: frames are below 2²⁴ px).
-    let base = _mm_set1_epi32((c - 3) as i32);
-    let halves = |v: __m128i| [_mm_unpacklo_epi16(v, zero), _mm_unpackhi_epi16(v, zero)];
-    let (kh, h1, h2, h3) = (halves(kk), halves(g1), halves(g2), halves(g3));
-    let okh = [_mm_unpacklo_epi16(ok, ok), _mm_unpackhi_epi16(ok, ok)];
-    for h in 0..2 {
-        let lv = |l: &[f32; LANES]| {
-            // SAFETY: four f32 from an array of eight.
-            unsafe { _mm_loadu_ps(l[4 * h..].as_ptr()) }
-        };
-        let (f1, f2, f3) = (_mm_cvtepi32_ps(h1[h]), _mm_cvtepi32_ps(h2[h]), _mm_cvtepi32_ps(h3[h]));
-        let (l1, l2, l3) = (lv(&ln1), lv(&ln2), lv(&ln3));
-        let [curv, p, q] = peak_terms4(f1, f2, f3, l1, l2, l3);
-        let kf = _mm_cvtepi32_ps(_mm_add_epi32(base, kh[h]));
-        store4(
-            out,
-            at + 4 * h,
-            _mm_castsi128_ps(okh[h]),
-            kf,
-            [f2, l2, curv, p, q],
-            frame,
-            4 * h,
-            m,
-        );
-    }
-}
-
-/// The curvature, p and q of [`PeakSample::new1`] for four lanes of differences f1, f2, f3
-/// (offsets −1, 0, 1) and their logarithms.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "sse2")]
-#[inline]
-fn peak_terms4(
-    f1: std::arch::x86_64::__m128,
-    f2: std::arch::x86_64::__m128,
-    f3: std::arch::x86_64::__m128,
-    l1: std::arch::x86_64::__m128,
-    l2: std::arch::x86_64::__m128,
-    l3: std::arch::x86_64::__m128,
-) -> [std::arch::x86_64::__m128; 3] {
-    use std::arch::x86_64::*;
-    // Value-only intrinsics (no memory access): safe inside this SSE2 function.
-    let (w1, w2, w3) = (_mm_mul_ps(f1, f1), _mm_mul_ps(f2, f2), _mm_mul_ps(f3, f3));
-    let sw = _mm_add_ps(_mm_add_ps(w1, w2), w3);
-    let si = _mm_sub_ps(w3, w1);
-    let sii = _mm_add_ps(w3, w1);
-    let (wl1, wl2, wl3) = (_mm_mul_ps(w1, l1), _mm_mul_ps(w2, l2), _mm_mul_ps(w3, l3));
-    let swl = _mm_add_ps(_mm_add_ps(wl1, wl3), wl2);
-    let swil = _mm_sub_ps(wl3, wl1);
-    let nan = _mm_set1_ps(f32::NAN);
-    let zero = _mm_setzero_ps();
-    // g1 > 0 && g3 > 0 (as floats, exactly the same test).
-    let both = _mm_and_ps(_mm_cmpgt_ps(f1, zero), _mm_cmpgt_ps(f3, zero));
-    let curv = _mm_add_ps(_mm_sub_ps(l1, _mm_mul_ps(_mm_set1_ps(2.0), l2)), l3);
-    let curv = _mm_or_ps(_mm_and_ps(both, curv), _mm_andnot_ps(both, nan));
-    // from_sums with siii = si.
-    let den = _mm_sub_ps(_mm_mul_ps(sw, sii), _mm_mul_ps(si, si));
-    let ok = _mm_cmpgt_ps(den, _mm_mul_ps(_mm_mul_ps(_mm_set1_ps(1e-6), sw), sw));
-    let inv = _mm_div_ps(_mm_set1_ps(1.0), den);
-    let p = _mm_mul_ps(_mm_sub_ps(_mm_mul_ps(sw, swil), _mm_mul_ps(si, swl)), inv);
-    let q = _mm_mul_ps(
-        _mm_mul_ps(_mm_set1_ps(0.5), _mm_sub_ps(_mm_mul_ps(sw, si), _mm_mul_ps(si, sii))),
-        inv,
-    );
-    let p = _mm_or_ps(_mm_and_ps(ok, p), _mm_andnot_ps(ok, nan));
-    let q = _mm_or_ps(_mm_and_ps(ok, q), _mm_andnot_ps(ok, nan));
-    [curv, p, q]
-}
-
-/// A group whose nine rows are all in the frame.
-#[cfg(target_arch = "x86_64")]
-#[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn full_group(
-    rows: &[u64; 9],
+fn group<const R: usize>(
+    words: &[u64; 9],
+    present: &[bool; 9],
     neg: bool,
     min_g: i16,
     c: isize,
@@ -326,79 +114,127 @@ fn full_group(
     // SAFETY: SSE2 is part of the x86_64 baseline, so the target feature is always present.
     unsafe {
         if neg {
-            full_group_sse2::<true>(rows, min_g, c, ln, m, out, at, frame)
+            group_sse2::<R, true>(words, present, min_g, c, ln, m, out, at, frame)
         } else {
-            full_group_sse2::<false>(rows, min_g, c, ln, m, out, at, frame)
+            group_sse2::<R, false>(words, present, min_g, c, ln, m, out, at, frame)
         }
     }
 }
 
-/// A group whose nine rows are all in the frame.
-#[cfg(not(target_arch = "x86_64"))]
-#[inline(always)]
+/// [`group`] in SSE2 lanes, the step's sign fixed at compile time: the differences
+/// g[0..7] at c − 3 ..= c + 3, the first largest of g[1..=5] with the differences around it
+/// (missing ones past g[0..7]), the peak tests, and the arithmetic of [`PeakSample::new`]
+/// (the same IEEE operations, so the same results), stored as whole vectors.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "sse2")]
+#[inline]
 #[allow(clippy::too_many_arguments)]
-fn full_group(
-    rows: &[u64; 9],
-    neg: bool,
+fn group_sse2<const R: usize, const NEG: bool>(
+    words: &[u64; 9],
+    present: &[bool; 9],
     min_g: i16,
     c: isize,
     ln: &LnTable,
     m: usize,
-    out: &mut PeakSlots,
+    out: &Lanes,
     at: usize,
     frame: SideFrame,
 ) {
-    group(&rows.map(Some), neg, min_g, c, ln, m, out, at, frame)
-}
-
-/// Portable form of the SSE2 group selection.
-#[cfg(not(target_arch = "x86_64"))]
-#[inline(always)]
-fn select_group(rows: &[Option<u64>; 9], neg: bool, min_g: i16) -> Selected {
-    let px = |j: usize, i: usize| rows[j].map(|w| (w >> (8 * i)) as u8 as i16);
-    let g: [[i16; LANES]; 7] = std::array::from_fn(|j| {
-        std::array::from_fn(|i| match (px(j, i), px(j + 2, i)) {
-            (Some(u), Some(v)) => {
-                if neg {
-                    u - v
-                } else {
-                    v - u
-                }
-            }
-            _ => NONE,
-        })
+    use std::arch::x86_64::*;
+    // Value-only intrinsics (no memory access) are safe inside this SSE2 function; the
+    // stores are the unaligned ones into arrays of the right size.
+    let zero = _mm_setzero_si128();
+    let none = _mm_set1_epi16(NONE);
+    let r: [__m128i; 9] = std::array::from_fn(|j| _mm_unpacklo_epi8(_mm_cvtsi64_si128(words[j] as i64), zero));
+    // A difference with a sample outside the frame is missing.
+    let g: [__m128i; 7] = std::array::from_fn(|j| {
+        if !(present[j] && present[j + 2]) {
+            none
+        } else if NEG {
+            _mm_sub_epi16(r[j], r[j + 2])
+        } else {
+            _mm_sub_epi16(r[j + 2], r[j])
+        }
     });
-    let mut s = Selected {
-        best: g[1],
-        kk: [1; LANES],
-        below: g[0],
-        above: g[2],
-        valid: 0,
-    };
-    for j in 2..=5 {
+    // Difference at index −1 ..= 7 (outside 0..7: missing); nb[i] is the one at offset
+    // i − 2 from the peak, and only those within R are used.
+    let at_g = |i: isize| if (0..7).contains(&i) { g[i as usize] } else { none };
+    let used = |i: usize| i.abs_diff(2) <= R;
+    let mut best = g[1];
+    let mut kk = _mm_set1_epi16(1);
+    let mut nb: [__m128i; 5] = std::array::from_fn(|i| at_g(i as isize - 1));
+    for j in 2..=5isize {
+        let take = _mm_cmpgt_epi16(g[j as usize], best);
+        let blend = |t: __m128i, f: __m128i| _mm_or_si128(_mm_and_si128(take, t), _mm_andnot_si128(take, f));
+        best = blend(g[j as usize], best);
+        kk = blend(_mm_set1_epi16(j as i16), kk);
+        for (i, v) in nb.iter_mut().enumerate() {
+            if used(i) {
+                *v = blend(at_g(j - 2 + i as isize), *v);
+            }
+        }
+    }
+    // Rejected: best < min_g, or a neighbour above it.
+    let bad = _mm_or_si128(
+        _mm_cmpgt_epi16(_mm_set1_epi16(min_g), best),
+        _mm_or_si128(_mm_cmpgt_epi16(nb[1], best), _mm_cmpgt_epi16(nb[3], best)),
+    );
+    // Passed: the complement of `bad`, widened to 32-bit lanes for the float halves.
+    let ok = _mm_andnot_si128(bad, _mm_set1_epi16(-1));
+    let okh = [_mm_unpacklo_epi16(ok, ok), _mm_unpackhi_epi16(ok, ok)];
+    // The differences as grey levels 0 ..= 510 (a missing one, i16::MIN, becomes 0), and
+    // their logarithms; unused neighbours stay +0. (Loops rather than array maps, which
+    // the compiler keeps out of line here.)
+    let clamp = |v: __m128i| _mm_min_epi16(_mm_max_epi16(v, zero), _mm_set1_epi16(510));
+    let mut gv = [zero; 5];
+    let mut lns = [[0f32; LANES]; 5];
+    for j in 0..5 {
+        if !used(j) {
+            continue;
+        }
+        gv[j] = clamp(nb[j]);
+        let mut w = [0u16; LANES];
+        // SAFETY: `w` holds 16 bytes.
+        unsafe { _mm_storeu_si128(w.as_mut_ptr() as *mut __m128i, gv[j]) };
         for i in 0..LANES {
-            let take = g[j][i] > s.best[i];
-            s.best[i] = if take { g[j][i] } else { s.best[i] };
-            s.kk[i] = if take { j as i16 } else { s.kk[i] };
-            s.below[i] = if take { g[j - 1][i] } else { s.below[i] };
-            s.above[i] = if take { g[j + 1][i] } else { s.above[i] };
+            lns[j][i] = ln.ln(w[i]);
         }
     }
-    for i in 0..LANES {
-        let b = s.best[i];
-        if !(b < min_g || s.below[i] > b || s.above[i] > b) {
-            s.valid |= 1 << i;
-        }
+    // Peak positions c − 3 + kk as i32 then f32 (exact: frames are below 2²⁴ px).
+    let base = _mm_set1_epi32((c - 3) as i32);
+    for h in 0..2 {
+        let half = |v: __m128i| {
+            if h == 0 {
+                _mm_unpacklo_epi16(v, zero)
+            } else {
+                _mm_unpackhi_epi16(v, zero)
+            }
+        };
+        let f: [__m128; 5] = std::array::from_fn(|j| _mm_cvtepi32_ps(half(gv[j])));
+        // SAFETY: four f32 from arrays of eight.
+        let l: [__m128; 5] = std::array::from_fn(|j| unsafe { _mm_loadu_ps(lns[j][4 * h..].as_ptr()) });
+        let [curv, p, q] = reach2_terms4(f, l);
+        let kf = _mm_cvtepi32_ps(_mm_add_epi32(base, half(kk)));
+        store4(
+            out,
+            at + 4 * h,
+            _mm_castsi128_ps(okh[h]),
+            kf,
+            [f[2], l[2], curv, p, q],
+            frame,
+            4 * h,
+            m,
+        );
     }
-    s
 }
 
-/// Portable form of the SSE2 group: the selection, then [`PeakSample::new1`] per lane.
+/// Portable form of [`group`]: per profile, the scalar search over the present samples.
 #[cfg(not(target_arch = "x86_64"))]
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn group(
-    rows: &[Option<u64>; 9],
+fn group<const R: usize>(
+    words: &[u64; 9],
+    present: &[bool; 9],
     neg: bool,
     min_g: i16,
     c: isize,
@@ -408,16 +244,26 @@ fn group(
     at: usize,
     frame: SideFrame,
 ) {
-    let s = select_group(rows, neg, min_g);
     for i in 0..LANES {
         out.valid[at + i] = 0;
     }
+    // The present samples are one stretch j0 ..= j1 (the frame cuts the nine at one end).
+    let Some(j0) = present.iter().position(|&p| p) else {
+        return;
+    };
+    let j1 = 8 - present.iter().rev().position(|&p| p).unwrap_or(0);
     for i in 0..m {
-        if s.valid >> i & 1 != 0 {
-            let k = (c + s.kk[i] as isize - 3) as f32;
-            let g = |v: i16| v.clamp(0, 510) as u16;
-            if (k - frame.edge).abs() <= MAX_DRIFT {
-                let mut p = PeakSample::new1(k, g(s.best[i]), g(s.below[i]), g(s.above[i]), ln);
+        let px: [u8; 9] = std::array::from_fn(|j| (words[j] >> (8 * i)) as u8);
+        let profile = super::Profile {
+            px: &px[j0..=j1],
+            base: 0,
+            step: 1,
+            len: j1 - j0 + 1,
+        };
+        let sign = if neg { -1 } else { 1 };
+        if let Some(mut p) = profile.peak_sample((4 - j0) as f32, sign, min_g as i32, R, ln) {
+            p.k += (c - 4 + j0 as isize) as f32;
+            if (p.k - frame.edge).abs() <= MAX_DRIFT {
                 p.k -= frame.origin;
                 out.set(at + i, &p);
             }
@@ -425,29 +271,10 @@ fn group(
     }
 }
 
-/// [`PeakSample::new`] with reach 2 for four peaks: g, ln g, curvature, p and q.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "sse2")]
-#[inline]
-pub(super) fn peak_parts4_reach2_sse2(g: [[u16; 5]; 4], ln: &LnTable) -> [[f32; 4]; 5] {
-    use std::arch::x86_64::*;
-    // Value-only intrinsics (no memory access): safe inside this SSE2 function.
-    let f: [__m128; 5] = std::array::from_fn(|j| {
-        _mm_cvtepi32_ps(_mm_setr_epi32(
-            g[0][j] as i32,
-            g[1][j] as i32,
-            g[2][j] as i32,
-            g[3][j] as i32,
-        ))
-    });
-    let l: [__m128; 5] =
-        std::array::from_fn(|j| _mm_setr_ps(ln.ln(g[0][j]), ln.ln(g[1][j]), ln.ln(g[2][j]), ln.ln(g[3][j])));
-    let [curv, p, q] = reach2_terms4(f, l);
-    [lanes4(f[2]), lanes4(l[2]), lanes4(curv), lanes4(p), lanes4(q)]
-}
-
 /// The curvature, p and q of [`PeakSample::new`] with reach 2 for four lanes of
-/// differences `f` (offsets −2 ..= 2) and their logarithms `l`.
+/// differences `f` (offsets −2 ..= 2) and their logarithms `l`. With the outer two lanes
+/// +0 it is reach 1 ([`PeakSample::new1`]): every term they add is an exact +0 (all w and
+/// w·ln g are ≥ +0), so the sums are the reach-1 sums bit for bit.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "sse2")]
 #[inline]
@@ -485,30 +312,11 @@ fn reach2_terms4(
     [curv, p, q]
 }
 
-/// The four lanes of a vector.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "sse2")]
-#[inline]
-fn lanes4(v: std::arch::x86_64::__m128) -> [f32; 4] {
-    use std::arch::x86_64::*;
-    // Value-only intrinsics (no memory access): safe inside this SSE2 function.
-    let lo = _mm_cvtsi128_si64(_mm_castps_si128(v)) as u64;
-    let hi = _mm_cvtsi128_si64(_mm_castps_si128(_mm_movehl_ps(v, v))) as u64;
-    [
-        f32::from_bits(lo as u32),
-        f32::from_bits((lo >> 32) as u32),
-        f32::from_bits(hi as u32),
-        f32::from_bits((hi >> 32) as u32),
-    ]
-}
-
 /// The gradient peaks of a horizontal side (the top or bottom of a cup) for the columns
 /// `x0 .. x0 + n` of a `width × height` frame, each searched within ±2 rows of row `c`,
 /// with the ±1 neighbours of the peak (as [`super::Profile::peak_sample`] with reach 1, and
 /// the same results), into slots `base .. base + n` of `out` (which [`PeakSlots::extend`]
-/// made). Eight columns at a time, the symmetric differences of the nine rows around `c`
-/// are taken, the peak row of every column is picked and its sample computed without
-/// branches (SSE2 on x86_64), instead of walking one column at a time.
+/// made), eight columns at a time.
 #[allow(clippy::too_many_arguments)]
 #[inline]
 pub fn long_side_peaks(
@@ -528,37 +336,36 @@ pub fn long_side_peaks(
     let n = n.min(width.saturating_sub(x0));
     let min_g = min_gradient.max(1) as i16;
     let neg = sign < 0;
+    // Rows c − 4 ..= c + 4 inside the frame (the same for every column).
+    let present: [bool; 9] = std::array::from_fn(|j| (0..height as isize).contains(&(c - 4 + j as isize)));
+    // With all nine rows inside, and the last word of the last row too, loads need no
+    // per-word checks.
+    let unchecked = present.iter().all(|&p| p) && (c as usize + 4) * width + x0 + n.next_multiple_of(LANES) <= px.len();
     #[cfg(target_arch = "x86_64")]
     let out = &out.lanes();
     let mut x = 0;
-    // Every group's nine rows inside the frame, and its last word too: loads without
-    // per-word checks.
-    if c >= 4 && c + 4 < height as isize && (c as usize + 4) * width + x0 + n.next_multiple_of(LANES) <= px.len() {
-        let first = (c as usize - 4) * width + x0;
-        while x < n {
-            let m = (n - x).min(LANES);
-            let rows: [u64; 9] = std::array::from_fn(|j| {
-                let i = first + j * width + x;
+    while x < n {
+        let m = (n - x).min(LANES);
+        // Word j: the eight pixels of row c − 4 + j from column x0 + x.
+        let start = |j: usize| (c + j as isize - 4) as usize * width + x0 + x;
+        let words: [u64; 9] = if unchecked {
+            std::array::from_fn(|j| {
+                let i = start(j);
                 debug_assert!(i + LANES <= px.len());
                 // SAFETY: i + 8 ≤ (c + 4)·width + x0 + ⌈n⌉₈ ≤ px.len() (checked above).
                 unsafe { std::ptr::read_unaligned(px.as_ptr().add(i) as *const u64) }
-            });
-            full_group(&rows, neg, min_g, c, ln, m, out, base + x, frame);
-            x += m;
-        }
-        return;
-    }
-    while x < n {
-        let m = (n - x).min(LANES);
-        // Rows c − 4 ..= c + 4.
-        let rows: [Option<u64>; 9] = std::array::from_fn(|j| {
-            let y = c + j as isize - 4;
-            (y >= 0 && y < height as isize).then(|| {
-                let start = y as usize * width + x0 + x;
-                load8(&px[start..(start + LANES).min(px.len())])
             })
-        });
-        group(&rows, neg, min_g, c, ln, m, out, base + x, frame);
+        } else {
+            std::array::from_fn(|j| {
+                if present[j] {
+                    let i = start(j);
+                    load8(&px[i..(i + LANES).min(px.len())])
+                } else {
+                    0
+                }
+            })
+        };
+        group::<1>(&words, &present, neg, min_g, c, ln, m, out, base + x, frame);
         x += m;
     }
 }
@@ -568,8 +375,8 @@ pub fn long_side_peaks(
 /// `c`, with the ±2 neighbours of the peak (as [`super::Profile::peak_sample`] with reach 2,
 /// and the same results, also where columns c − 4 ..= c + 4 leave the frame), into slots
 /// `base .. base + n` of `out`. Eight rows at a time: the nine pixels c − 4 ..= c + 4 of
-/// each row are gathered into lanes, then the selection and the sample are computed as for
-/// the long sides (SSE2 on x86_64).
+/// each row are brought into lanes (an 8 × 16 byte transpose on x86_64), then handled as
+/// the long sides' columns.
 #[allow(clippy::too_many_arguments)]
 #[inline]
 pub fn short_side_peaks(
@@ -598,7 +405,7 @@ pub fn short_side_peaks(
         // Word j holds pixel c − 4 + j of rows y0 + y + i in byte i.
         let start = |i: usize| (y0 + y + i) * width + c;
         #[cfg(target_arch = "x86_64")]
-        let cols = if all && start(m - 1) + 12 <= px.len() {
+        let words = if all && start(m - 1) + 12 <= px.len() {
             // Lanes past m repeat the first row (their results are not kept).
             let starts: [usize; LANES] = std::array::from_fn(|i| start(if i < m { i } else { 0 }) - 4);
             // SAFETY: SSE2 is part of the x86_64 baseline; every start + 16 ≤ px.len()
@@ -608,8 +415,8 @@ pub fn short_side_peaks(
             gather_8x9(px, m, &present, start)
         };
         #[cfg(not(target_arch = "x86_64"))]
-        let cols = gather_8x9(px, m, &present, start);
-        short_group(&cols, &present, neg, min_g, c as isize, ln, m, out, base + y, frame);
+        let words = gather_8x9(px, m, &present, start);
+        group::<2>(&words, &present, neg, min_g, c as isize, ln, m, out, base + y, frame);
         y += m;
     }
 }
@@ -675,160 +482,45 @@ unsafe fn transpose_8x9_sse2(px: &[u8], starts: &[usize; LANES]) -> [u64; 9] {
     ]
 }
 
-#[cfg(target_arch = "x86_64")]
-#[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn short_group(
-    cols: &[u64; 9],
-    present: &[bool; 9],
-    neg: bool,
-    min_g: i16,
-    c: isize,
-    ln: &LnTable,
-    m: usize,
-    out: &Lanes,
-    at: usize,
-    frame: SideFrame,
-) {
-    // SAFETY: SSE2 is part of the x86_64 baseline, so the target feature is always present.
-    unsafe { short_group_sse2(cols, present, neg, min_g, c, ln, m, out, at, frame) }
+/// Test access to the reach-2 arithmetic of the kernels: g, ln g, curvature, p and q of
+/// four peaks from their differences at offsets −2 ..= 2.
+#[cfg(all(test, target_arch = "x86_64"))]
+pub(super) fn peak_parts4(g: [[u16; 5]; 4], ln: &LnTable) -> [[f32; 4]; 5] {
+    // SAFETY: SSE2 is part of the x86_64 baseline.
+    unsafe { peak_parts4_sse2(g, ln) }
 }
 
-/// One group of [`short_side_peaks`]: the differences g[0..7] at c − 3 ..= c + 3, the first
-/// largest of g[1..=5] with the four differences around it (missing ones past g[0..7]),
-/// the peak tests and [`PeakSample::new`]'s arithmetic with reach 2, in SSE2 lanes.
-#[cfg(target_arch = "x86_64")]
+#[cfg(all(test, target_arch = "x86_64"))]
 #[target_feature(enable = "sse2")]
-#[inline]
-#[allow(clippy::too_many_arguments)]
-fn short_group_sse2(
-    cols: &[u64; 9],
-    present: &[bool; 9],
-    neg: bool,
-    min_g: i16,
-    c: isize,
-    ln: &LnTable,
-    m: usize,
-    out: &Lanes,
-    at: usize,
-    frame: SideFrame,
-) {
+fn peak_parts4_sse2(g: [[u16; 5]; 4], ln: &LnTable) -> [[f32; 4]; 5] {
     use std::arch::x86_64::*;
-    // Value-only intrinsics (no memory access) are safe inside this SSE2 function; the
-    // stores are the unaligned ones into arrays and slices checked to be long enough.
-    let zero = _mm_setzero_si128();
-    let none = _mm_set1_epi16(NONE);
-    let r: [__m128i; 9] = std::array::from_fn(|j| _mm_unpacklo_epi8(_mm_cvtsi64_si128(cols[j] as i64), zero));
-    // A difference with a sample outside the frame is missing (the same columns for all
-    // rows of the side).
-    let g: [__m128i; 7] = std::array::from_fn(|j| {
-        if !(present[j] && present[j + 2]) {
-            none
-        } else if neg {
-            _mm_sub_epi16(r[j], r[j + 2])
-        } else {
-            _mm_sub_epi16(r[j + 2], r[j])
-        }
+    // Value-only intrinsics (no memory access): safe inside this SSE2 function.
+    let f: [__m128; 5] = std::array::from_fn(|j| {
+        _mm_cvtepi32_ps(_mm_setr_epi32(
+            g[0][j] as i32,
+            g[1][j] as i32,
+            g[2][j] as i32,
+            g[3][j] as i32,
+        ))
     });
-    // Difference at index −1 ..= 7 (outside 0..7: missing).
-    let at_g = |i: isize| if (0..7).contains(&i) { g[i as usize] } else { none };
-    let mut best = g[1];
-    let mut kk = _mm_set1_epi16(1);
-    let mut nb: [__m128i; 5] = std::array::from_fn(|i| at_g(i as isize - 1));
-    for j in 2..=5isize {
-        let take = _mm_cmpgt_epi16(g[j as usize], best);
-        let blend = |t: __m128i, f: __m128i| _mm_or_si128(_mm_and_si128(take, t), _mm_andnot_si128(take, f));
-        best = blend(g[j as usize], best);
-        kk = blend(_mm_set1_epi16(j as i16), kk);
-        for (i, v) in nb.iter_mut().enumerate() {
-            *v = blend(at_g(j - 2 + i as isize), *v);
-        }
-    }
-    let bad = _mm_or_si128(
-        _mm_cmpgt_epi16(_mm_set1_epi16(min_g), best),
-        _mm_or_si128(_mm_cmpgt_epi16(nb[1], best), _mm_cmpgt_epi16(nb[3], best)),
-    );
-    let ok = _mm_andnot_si128(bad, _mm_set1_epi16(-1));
-    let okh = [_mm_unpacklo_epi16(ok, ok), _mm_unpackhi_epi16(ok, ok)];
-    let clamp = |v: __m128i| _mm_min_epi16(_mm_max_epi16(v, zero), _mm_set1_epi16(510));
-    // (Loops rather than array maps, which the compiler keeps out of line here.)
-    let mut gv = [zero; 5];
-    let mut lns = [[0f32; LANES]; 5];
-    for j in 0..5 {
-        gv[j] = clamp(nb[j]);
-        let mut w = [0u16; LANES];
-        // SAFETY: `w` holds 16 bytes.
-        unsafe { _mm_storeu_si128(w.as_mut_ptr() as *mut __m128i, gv[j]) };
-        for i in 0..LANES {
-            lns[j][i] = ln.ln(w[i]);
-        }
-    }
-    let base = _mm_set1_epi32((c - 3) as i32);
-    for h in 0..2 {
-        let half = |v: __m128i| {
-            if h == 0 {
-                _mm_unpacklo_epi16(v, zero)
-            } else {
-                _mm_unpackhi_epi16(v, zero)
-            }
-        };
-        let f: [__m128; 5] = std::array::from_fn(|j| _mm_cvtepi32_ps(half(gv[j])));
-        // SAFETY: four f32 from arrays of eight.
-        let l: [__m128; 5] = std::array::from_fn(|j| unsafe { _mm_loadu_ps(lns[j][4 * h..].as_ptr()) });
-        let [curv, p, q] = reach2_terms4(f, l);
-        let kf = _mm_cvtepi32_ps(_mm_add_epi32(base, half(kk)));
-        store4(
-            out,
-            at + 4 * h,
-            _mm_castsi128_ps(okh[h]),
-            kf,
-            [f[2], l[2], curv, p, q],
-            frame,
-            4 * h,
-            m,
-        );
-    }
+    let l: [__m128; 5] =
+        std::array::from_fn(|j| _mm_setr_ps(ln.ln(g[0][j]), ln.ln(g[1][j]), ln.ln(g[2][j]), ln.ln(g[3][j])));
+    let [curv, p, q] = reach2_terms4(f, l);
+    [lanes4(f[2]), lanes4(l[2]), lanes4(curv), lanes4(p), lanes4(q)]
 }
 
-/// Portable form of [`short_group`]: per lane, the scalar profile search.
-#[cfg(not(target_arch = "x86_64"))]
-#[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn short_group(
-    cols: &[u64; 9],
-    present: &[bool; 9],
-    neg: bool,
-    min_g: i16,
-    c: isize,
-    ln: &LnTable,
-    m: usize,
-    out: &mut PeakSlots,
-    at: usize,
-    frame: SideFrame,
-) {
-    for i in 0..LANES {
-        out.valid[at + i] = 0;
-    }
-    // The present columns are one stretch j0 ..= j1 (the frame cuts the nine at one end).
-    let Some(j0) = present.iter().position(|&p| p) else {
-        return;
-    };
-    let j1 = 8 - present.iter().rev().position(|&p| p).unwrap_or(0);
-    for i in 0..m {
-        let px: [u8; 9] = std::array::from_fn(|j| (cols[j] >> (8 * i)) as u8);
-        let profile = super::Profile {
-            px: &px[j0..=j1],
-            base: 0,
-            step: 1,
-            len: j1 - j0 + 1,
-        };
-        let sign = if neg { -1 } else { 1 };
-        if let Some(mut p) = profile.peak_sample((4 - j0) as f32, sign, min_g as i32, 2, ln) {
-            p.k += (c - 4 + j0 as isize) as f32;
-            if (p.k - frame.edge).abs() <= MAX_DRIFT {
-                p.k -= frame.origin;
-                out.set(at + i, &p);
-            }
-        }
-    }
+/// The four lanes of a vector.
+#[cfg(all(test, target_arch = "x86_64"))]
+#[target_feature(enable = "sse2")]
+fn lanes4(v: std::arch::x86_64::__m128) -> [f32; 4] {
+    use std::arch::x86_64::*;
+    // Value-only intrinsics (no memory access): safe inside this SSE2 function.
+    let lo = _mm_cvtsi128_si64(_mm_castps_si128(v)) as u64;
+    let hi = _mm_cvtsi128_si64(_mm_castps_si128(_mm_movehl_ps(v, v))) as u64;
+    [
+        f32::from_bits(lo as u32),
+        f32::from_bits((lo >> 32) as u32),
+        f32::from_bits(hi as u32),
+        f32::from_bits((hi >> 32) as u32),
+    ]
 }

@@ -6,8 +6,8 @@ use crate::binary::{close3, open3, BitImage};
 use crate::centres::{cog_centre, ruler_centre, MAX_TRACE};
 use crate::components::{Blob, Labeler};
 use crate::defects::{interior_anomaly, noise_scale};
-use crate::edgefit::{collect_edges, edgefit_centre, CupSpans, EdgeContext};
-use crate::edges::{LnTable, PeakSlots};
+use crate::edgefit::{collect_edges, edgefit_centre, measure_short_rows, CupSpans, EdgeContext, EdgeSlots};
+use crate::edges::LnTable;
 use crate::frame::FrameRef;
 use crate::grid::{complete, GridInput, GridLayout, GridSpec};
 use crate::otsu::{otsu, OtsuSplit};
@@ -44,7 +44,7 @@ pub struct Detector {
     grid_out: GridLayout,
     candidates: Vec<CupResult>,
     candidate_blob: Vec<usize>,
-    slots: PeakSlots,
+    slots: EdgeSlots,
     spans: Vec<CupSpans>,
     /// Log-gradient curvatures of vertical (top, bottom) and horizontal (left, right) profiles.
     kappa: [Vec<f32>; 2],
@@ -96,7 +96,7 @@ impl Detector {
             },
             candidates: Vec::with_capacity(MAX_CUPS),
             candidate_blob: Vec::with_capacity(MAX_CUPS),
-            slots: PeakSlots::with_capacity(MAX_CUPS * 4 * side),
+            slots: EdgeSlots::with_capacity(MAX_CUPS * 4 * side),
             spans: Vec::with_capacity(MAX_CUPS),
             kappa: [
                 Vec::with_capacity(MAX_CUPS * 2 * side),
@@ -405,6 +405,17 @@ impl Detector {
                 angle_rad: 0.0,
             });
             self.candidate_blob.push(bi);
+        }
+        if cfg.algorithm == Algorithm::EdgeFit {
+            let ctx = EdgeContext {
+                sign,
+                contrast,
+                noise: 0.0,
+                kappa: [0.0; 2],
+                cfg: &cfg,
+                ln: &self.ln,
+            };
+            measure_short_rows(&frame, &ctx, &mut self.slots, &mut self.kappa[1]);
         }
         let kappa = [
             histogram_median(&self.kappa[0], -1.0),

@@ -3,8 +3,8 @@
 
 use crate::components::Blob;
 use crate::edges::{
-    long_side_peaks, peak_offset, short_side_peaks, LnTable, PeakSample, PeakSlots, SideFrame, MAX_DRIFT,
-    MAX_PEAK_OFFSET,
+    long_side_peaks, peak_offset, short_rows_peaks, short_side_peaks, LnTable, PeakSample, PeakSlots, ShortRow,
+    SideFrame, MAX_DRIFT, MAX_PEAK_OFFSET,
 };
 use crate::frame::FrameRef;
 use crate::rectfit::{fit_rect, FitScratch, RectFit, SidePoints, BOTTOM, LEFT, RIGHT, TOP};
@@ -13,14 +13,15 @@ use crate::types::{DetectorConfig, PeakWidth, Rejection};
 /// Largest |ln| ratio of the mean gradient steps of opposite sides of a cup (a factor 1.5).
 const MAX_SIDE_STEP_LN: f32 = 0.4;
 
-/// The slots of one side of a cup in the frame's [`PeakSlots`]: `len` profiles from slot
-/// `start`, the first at column or row `from`. Peaks are across the side, local to the
-/// cup's box centre.
+/// The slots of one side of a cup in [`EdgeSlots`]: `len` profiles from slot `start`, the
+/// first at column or row `from`. Peaks are across the side, local to the cup's box centre.
 #[derive(Debug, Clone, Copy, Default)]
 pub(crate) struct SideSpan {
     pub(crate) start: usize,
     pub(crate) len: usize,
     pub(crate) from: i32,
+    /// In the slots of queued rows ([`EdgeSlots::short`]) rather than the others.
+    pub(crate) queued: bool,
 }
 
 /// The four sides of a cup (TOP, BOTTOM, LEFT, RIGHT).
@@ -39,14 +40,87 @@ pub(crate) struct EdgeContext<'a> {
     pub(crate) ln: &'a LnTable,
 }
 
+/// Where the edge measurement of a frame keeps its peaks: a slot per profile, in `short`
+/// for the rows of left and right sides queued in `rows` (to be measured for all cups
+/// together by [`measure_short_rows`]), in `long` for every other side.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct EdgeSlots {
+    pub(crate) long: PeakSlots,
+    pub(crate) short: PeakSlots,
+    pub(crate) rows: Vec<ShortRow>,
+    /// Slots of `short` from which `rows` are queued.
+    pub(crate) rows_from: usize,
+    /// Queued slots whose curvature is sampled once measured (see [`sample_curvature`]).
+    pub(crate) sampled: Vec<u32>,
+}
+
+impl EdgeSlots {
+    pub(crate) fn with_capacity(n: usize) -> Self {
+        Self {
+            long: PeakSlots::with_capacity(n),
+            short: PeakSlots::with_capacity(n),
+            rows: Vec::with_capacity(n),
+            rows_from: 0,
+            sampled: Vec::with_capacity(n),
+        }
+    }
+
+    pub(crate) fn clear(&mut self) {
+        self.long.clear();
+        self.short.clear();
+        self.rows.clear();
+        self.rows_from = 0;
+        self.sampled.clear();
+    }
+
+    /// The slots of a side.
+    fn of(&self, span: &SideSpan) -> &PeakSlots {
+        if span.queued {
+            &self.short
+        } else {
+            &self.long
+        }
+    }
+}
+
+/// Every fourth profile is plenty for the frame's median curvature: the slots of `r`
+/// whose column or row (`from` for the first) is a multiple of four.
+fn sampled_slots(r: std::ops::Range<usize>, from: i32) -> std::iter::StepBy<std::ops::Range<usize>> {
+    let first = (from.rem_euclid(4) != 0) as usize * (4 - from.rem_euclid(4)) as usize;
+    (r.start + first..r.end).step_by(4)
+}
+
+/// The valid, finite curvature of slot `i`, to `kappa`.
+fn sample_curvature(out: &PeakSlots, i: usize, kappa: &mut Vec<f32>) {
+    if out.valid[i] != 0 && out.curvature[i].is_finite() {
+        kappa.push(out.curvature[i]);
+    }
+}
+
+/// The gradient peaks of the rows that [`collect_edges`] queued, for all cups at once; then
+/// the curvatures it chose to `kappa` (of horizontal profiles).
+pub(crate) fn measure_short_rows(f: &FrameRef, e: &EdgeContext, slots: &mut EdgeSlots, kappa: &mut Vec<f32>) {
+    let min_g = (0.25 * e.contrast) as i32;
+    let base = slots.rows_from;
+    short_rows_peaks(f.px, f.width, &slots.rows, min_g, e.ln, &mut slots.short, base);
+    for &i in &slots.sampled {
+        sample_curvature(&slots.short, i as usize, kappa);
+    }
+    slots.sampled.clear();
+    slots.rows.clear();
+    slots.rows_from = slots.short.len();
+}
+
 /// Gradient peaks along the four sides of a blob (away from the rounded corners): columns
-/// for the top and bottom, rows for the left and right, one slot of `out` per profile.
-/// Every fourth profile's curvature goes to `kappa` (vertical, horizontal profiles).
+/// for the top and bottom, rows for the left and right, one slot per profile.
+/// Every fourth profile's curvature goes to `kappa` (vertical, horizontal profiles); the
+/// rows of the left and right sides are only queued when they can be measured with the
+/// other cups' (see [`EdgeSlots`]).
 pub(crate) fn collect_edges(
     f: &FrameRef,
     b: &Blob,
     e: &EdgeContext,
-    out: &mut PeakSlots,
+    slots: &mut EdgeSlots,
     kappa: &mut [Vec<f32>; 2],
 ) -> CupSpans {
     let EdgeContext {
@@ -85,6 +159,17 @@ pub(crate) fn collect_edges(
         let across0 = if vertical { c[1] } else { c[0] } as f32;
         let r = reach[usize::from(!vertical)] as usize;
         let n = (to - from + 1).max(0) as usize;
+        // Rows of a short side whose nine columns lie inside the frame are queued, to be
+        // measured with those of the other cups (the kernels need 16 bytes from c − 4);
+        // every other side is measured here, into the long sides' slots.
+        let c0 = (near + 0.5).max(0.0) as usize;
+        let queue = !vertical
+            && r == 2
+            && n > 0
+            && c0 >= 4
+            && c0 + 4 < f.width
+            && (from as usize + n - 1) * f.width + c0 + 12 <= f.px.len();
+        let out = if queue { &mut slots.short } else { &mut slots.long };
         let base = out.extend(n);
         let frame = SideFrame {
             edge: start,
@@ -102,6 +187,7 @@ pub(crate) fn collect_edges(
             start: base,
             len: n,
             from,
+            queued: queue,
         };
         if vertical && r == 1 && from >= 0 && n > 0 {
             // Whole row segments at a time.
@@ -120,9 +206,23 @@ pub(crate) fn collect_edges(
                 base,
                 frame,
             );
+        } else if queue {
+            if slots.rows.is_empty() {
+                slots.rows_from = base;
+            }
+            debug_assert_eq!(base, slots.rows_from + slots.rows.len(), "rows queued in slot order");
+            slots
+                .sampled
+                .extend(sampled_slots(base..base + n, from).map(|i| i as u32));
+            slots.rows.extend((0..n).map(|i| ShortRow {
+                y: (from as usize + i) as u32,
+                c: c0 as u32,
+                falling: s < 0,
+                frame,
+            }));
+            continue;
         } else if !vertical && r == 2 && n > 0 {
-            // Row segments, eight rows at a time.
-            let c0 = (near + 0.5).max(0.0) as usize;
+            // Row segments, eight rows at a time, where columns leave the frame.
             short_side_peaks(f.px, f.width, from as usize, n, c0, s, min_g, ln, out, base, frame);
         } else {
             for i in 0..n {
@@ -133,12 +233,8 @@ pub(crate) fn collect_edges(
                 }
             }
         }
-        // Every fourth profile is plenty for the frame's median curvature.
-        let first = (from.rem_euclid(4) != 0) as usize * (4 - from.rem_euclid(4)) as usize;
-        for i in (base + first..base + n).step_by(4) {
-            if out.valid[i] != 0 && out.curvature[i].is_finite() {
-                kappa[usize::from(!vertical)].push(out.curvature[i]);
-            }
+        for i in sampled_slots(base..base + n, from) {
+            sample_curvature(out, i, &mut kappa[usize::from(!vertical)]);
         }
     }
     spans
@@ -148,7 +244,7 @@ pub(crate) fn collect_edges(
 /// with one slope, the centre where the mid-lines cross.
 pub(crate) fn edgefit_centre(
     b: &Blob,
-    slots: &PeakSlots,
+    slots: &EdgeSlots,
     spans: &CupSpans,
     e: &EdgeContext,
     pts: &mut SidePoints,
@@ -168,6 +264,7 @@ pub(crate) fn edgefit_centre(
     let per_profile = width == PeakWidth::PerProfile;
     for (side, span) in spans.iter().enumerate() {
         let kappa = kappa[usize::from(side >= LEFT)];
+        let slots = slots.of(span);
         let (pts, mut sum) = (&mut pts.sides[side], 0f32);
         // Positions of a chunk of profiles without branches (so that the divisions go four
         // at a time), then the valid ones in order.
@@ -230,6 +327,7 @@ pub(crate) fn edgefit_centre(
     // corner at each end, do not count.)
     let sigma_g = (noise * std::f64::consts::SQRT_2) as f32;
     for (side, span) in spans.iter().enumerate() {
+        let slots = slots.of(span);
         let mut last_dip = f32::NAN;
         const CHUNK: usize = 64;
         for c0 in (0..span.len).step_by(CHUNK) {

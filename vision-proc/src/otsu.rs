@@ -114,21 +114,52 @@ fn otsu_small(hist: &[u32]) -> Option<OtsuSplit> {
         sum_sq += t * t * c;
     }
     let (nf, sumf) = (n as f64, sum as f64);
-    let (mut best_t, mut best_num, mut best_den, mut best_w0, mut best_s0) =
-        (level[0] as usize, -1.0f64, 1.0f64, 0.0f64, 0.0f64);
-    let (mut w0f, mut s0f) = (0.0f64, 0.0f64);
-    // The highest occupied level is not a split.
-    for (&t, &c) in level[..m - 1].iter().zip(&count[..m - 1]) {
-        w0f += c as f64;
-        s0f += (t as u64 * c as u64) as f64;
-        let d = nf * s0f - sumf * w0f;
-        let num = d * d;
-        let den = w0f * (nf - w0f);
-        if num * best_den > best_num * den {
-            (best_t, best_num, best_den, best_w0, best_s0) = (t as usize, num, den, w0f, s0f);
-        }
+    // The criterion's numerator and denominator at every split (the highest occupied level
+    // is not one), without a chain from level to level but the class sums' adds.
+    let mut num = [0f64; 64];
+    let mut den = [0f64; 64];
+    let mut w0 = [0f64; 64];
+    let mut s0 = [0f64; 64];
+    let (mut w, mut t0) = (0.0f64, 0.0f64);
+    for i in 0..m - 1 {
+        w += count[i] as f64;
+        t0 += (level[i] as u64 * count[i] as u64) as f64;
+        w0[i] = w;
+        s0[i] = t0;
     }
-    Some(split(best_t, best_num, best_den, best_w0, best_s0, n, sum, sum_sq))
+    for i in 0..m - 1 {
+        let d = nf * s0[i] - sumf * w0[i];
+        num[i] = d * d;
+        den[i] = w0[i] * (nf - w0[i]);
+    }
+    // The first best in two interleaved scans (even and odd splits), each with the strict
+    // comparison of fractions, so that the two chains of compares overlap; then the better
+    // of the two, the earlier on a tie: the first best of the whole scan.
+    let splits = m - 1;
+    let (mut ie, mut io) = (0usize, 1usize);
+    let mut i = 2;
+    while i + 1 < splits {
+        if num[i] * den[ie] > num[ie] * den[i] {
+            ie = i;
+        }
+        if num[i + 1] * den[io] > num[io] * den[i + 1] {
+            io = i + 1;
+        }
+        i += 2;
+    }
+    if i < splits && num[i] * den[ie] > num[ie] * den[i] {
+        ie = i;
+    }
+    let i = if io >= splits {
+        ie
+    } else if num[io] * den[ie] > num[ie] * den[io] {
+        io
+    } else if num[ie] * den[io] > num[io] * den[ie] {
+        ie
+    } else {
+        ie.min(io)
+    };
+    Some(split(level[i] as usize, num[i], den[i], w0[i], s0[i], n, sum, sum_sq))
 }
 
 /// The split at the best level, from the totals and that level's class sums.

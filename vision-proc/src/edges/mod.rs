@@ -262,7 +262,7 @@ impl PeakSlots {
 }
 
 mod side;
-pub use side::{long_side_peaks, short_side_peaks, SideFrame, MAX_DRIFT};
+pub use side::{long_side_peaks, short_rows_peaks, short_side_peaks, ShortRow, SideFrame, MAX_DRIFT};
 
 /// A line of pixels: `px[base + i·step]` for integer i in [0, len).
 #[derive(Debug, Clone, Copy)]
@@ -514,6 +514,72 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn packed_rows_equal_side_by_side() {
+        // Rows of many short sides in one queue (mixed signs, columns, frames, some whose
+        // nine columns leave the frame) against each row measured on its own.
+        let ln = LnTable::default();
+        let (w, h) = (70usize, 20usize);
+        let col_major = step_frame(h, w, 30.3, 6);
+        let mut px: Vec<u8> = (0..w * h).map(|i| col_major[(i % w) * h + i / w]).collect();
+        // A second, falling step further right.
+        for y in 0..h {
+            for x in 45..w {
+                px[y * w + x] = 255 - px[y * w + x].min(200);
+            }
+        }
+        let mut rows = Vec::new();
+        let mut state = 0x51f1_5eedu32;
+        for k in 0..61 {
+            state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            // Rows 40..44 leave the frame (their group goes row by row); the other groups
+            // of eight are measured together.
+            let c = if (40..44).contains(&k) {
+                [2u32, 67, 3, 66][k % 4]
+            } else {
+                [30u32, 31, 29, 45, 46, 4, 65][k % 7]
+            };
+            rows.push(ShortRow {
+                y: (state >> 16) % h as u32,
+                c,
+                falling: (state >> 8) & 1 == 1,
+                frame: SideFrame {
+                    edge: c as f32 - 0.5 + ((state >> 4) & 1) as f32,
+                    origin: (k % 5) as f32 - 2.25,
+                },
+            });
+        }
+        let mut packed = PeakSlots::with_capacity(4);
+        let base = packed.extend(rows.len());
+        short_rows_peaks(&px, w, &rows, 20, &ln, &mut packed, base);
+        let mut found = 0;
+        for (i, r) in rows.iter().enumerate() {
+            let mut one = PeakSlots::with_capacity(4);
+            let b = one.extend(1);
+            let sign = if r.falling { -1 } else { 1 };
+            short_side_peaks(
+                &px,
+                w,
+                r.y as usize,
+                1,
+                r.c as usize,
+                sign,
+                20,
+                &ln,
+                &mut one,
+                b,
+                r.frame,
+            );
+            assert_eq!(
+                format!("{:?}", packed.get(base + i)),
+                format!("{:?}", one.get(b)),
+                "row {i}: {r:?}"
+            );
+            found += one.get(b).is_some() as usize;
+        }
+        assert!(found > 10, "peaks found: {found}");
     }
 
     /// Bits of a sample, so that NaNs compare equal.

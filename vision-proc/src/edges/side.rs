@@ -25,7 +25,7 @@ pub struct SideFrame {
 pub const MAX_DRIFT: f32 = 2.0;
 
 /// Stores four lanes of a group at `out[o..o + 4]`: `ok` is the lanes' peak tests (all
-/// ones where passed), `kf` the peak rows. A lane is valid when it passed, lies within
+/// ones where passed), `kf` the peak rows, `edge` and `origin` the lanes' [`SideFrame`]s. A lane is valid when it passed, lies within
 /// [`MAX_DRIFT`] of the edge and is one of the group's first `m` (`lane0` is the first
 /// lane's index in the group).
 #[cfg(target_arch = "x86_64")]
@@ -38,14 +38,14 @@ fn store4(
     ok: std::arch::x86_64::__m128,
     kf: std::arch::x86_64::__m128,
     [g, lb, curv, p, q]: [std::arch::x86_64::__m128; 5],
-    frame: SideFrame,
+    [edge, origin]: [std::arch::x86_64::__m128; 2],
     lane0: usize,
     m: usize,
 ) {
     use std::arch::x86_64::*;
     assert!(o + 4 <= out.len, "slot {o} past the lanes");
     // |k − edge| ≤ MAX_DRIFT, as (k − edge).abs() > MAX_DRIFT is false (NaN-free here).
-    let dk = _mm_sub_ps(kf, _mm_set1_ps(frame.edge));
+    let dk = _mm_sub_ps(kf, edge);
     let near = _mm_cmple_ps(_mm_andnot_ps(_mm_set1_ps(-0.0), dk), _mm_set1_ps(MAX_DRIFT));
     let passed = _mm_movemask_ps(_mm_and_ps(ok, near)) as u32;
     // The group's first m lanes only.
@@ -55,7 +55,7 @@ fn store4(
     // SAFETY: o + 4 ≤ len (asserted above), and every array of `out` holds `len` slots.
     unsafe {
         std::ptr::write_unaligned(out.valid.add(o) as *mut u32, bytes);
-        _mm_storeu_ps(out.k.add(o), _mm_sub_ps(kf, _mm_set1_ps(frame.origin)));
+        _mm_storeu_ps(out.k.add(o), _mm_sub_ps(kf, origin));
         _mm_storeu_ps(out.g.add(o), g);
         _mm_storeu_ps(out.lb.add(o), lb);
         _mm_storeu_ps(out.curvature.add(o), curv);
@@ -63,6 +63,40 @@ fn store4(
         _mm_storeu_ps(out.q.add(o), q);
     }
 }
+
+/// What the lanes of a group may not share: the position c − 3 of their first difference
+/// (i32, lanes 0..4 and 4..8), their [`SideFrame`]s, and (for `SIGN` = [`MIXED`]) which of
+/// them look for a falling step (all ones in that i16 lane).
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+struct LaneFrames {
+    base: [std::arch::x86_64::__m128i; 2],
+    edge: [std::arch::x86_64::__m128; 2],
+    origin: [std::arch::x86_64::__m128; 2],
+    neg: std::arch::x86_64::__m128i,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl LaneFrames {
+    /// The same for every lane.
+    #[target_feature(enable = "sse2")]
+    fn uniform(c: isize, frame: SideFrame) -> Self {
+        use std::arch::x86_64::*;
+        let base = _mm_set1_epi32((c - 3) as i32);
+        Self {
+            base: [base; 2],
+            edge: [_mm_set1_ps(frame.edge); 2],
+            origin: [_mm_set1_ps(frame.origin); 2],
+            neg: _mm_setzero_si128(),
+        }
+    }
+}
+
+/// The step's sign of a group: rising, falling, or per lane.
+const RISING: u8 = 0;
+const FALLING: u8 = 1;
+#[cfg(target_arch = "x86_64")]
+const MIXED: u8 = 2;
 
 /// Raw pointers to the arrays of a [`PeakSlots`], each `len` long, for the stores of the
 /// SIMD kernels (one bounds check a group instead of one a vector). Only made by
@@ -113,10 +147,14 @@ fn group<const R: usize>(
 ) {
     // SAFETY: SSE2 is part of the x86_64 baseline, so the target feature is always present.
     unsafe {
+        use std::arch::x86_64::*;
+        let r: [__m128i; 9] =
+            std::array::from_fn(|j| _mm_unpacklo_epi8(_mm_cvtsi64_si128(words[j] as i64), _mm_setzero_si128()));
+        let lanes = LaneFrames::uniform(c, frame);
         if neg {
-            group_sse2::<R, true>(words, present, min_g, c, ln, m, out, at, frame)
+            group_sse2::<R, FALLING>(&r, present, min_g, lanes, ln, m, out, at)
         } else {
-            group_sse2::<R, false>(words, present, min_g, c, ln, m, out, at, frame)
+            group_sse2::<R, RISING>(&r, present, min_g, lanes, ln, m, out, at)
         }
     }
 }
@@ -129,31 +167,33 @@ fn group<const R: usize>(
 #[target_feature(enable = "sse2")]
 #[inline]
 #[allow(clippy::too_many_arguments)]
-fn group_sse2<const R: usize, const NEG: bool>(
-    words: &[u64; 9],
+fn group_sse2<const R: usize, const SIGN: u8>(
+    r: &[std::arch::x86_64::__m128i; 9],
     present: &[bool; 9],
     min_g: i16,
-    c: isize,
+    lanes: LaneFrames,
     ln: &LnTable,
     m: usize,
     out: &Lanes,
     at: usize,
-    frame: SideFrame,
 ) {
     use std::arch::x86_64::*;
     // Value-only intrinsics (no memory access) are safe inside this SSE2 function; the
     // stores are the unaligned ones into arrays of the right size.
     let zero = _mm_setzero_si128();
     let none = _mm_set1_epi16(NONE);
-    let r: [__m128i; 9] = std::array::from_fn(|j| _mm_unpacklo_epi8(_mm_cvtsi64_si128(words[j] as i64), zero));
     // A difference with a sample outside the frame is missing.
     let g: [__m128i; 7] = std::array::from_fn(|j| {
         if !(present[j] && present[j + 2]) {
             none
-        } else if NEG {
+        } else if SIGN == FALLING {
             _mm_sub_epi16(r[j], r[j + 2])
-        } else {
+        } else if SIGN == RISING {
             _mm_sub_epi16(r[j + 2], r[j])
+        } else {
+            // d or −d by lane: (d ⊕ m) − m with m all ones where falling.
+            let d = _mm_sub_epi16(r[j + 2], r[j]);
+            _mm_sub_epi16(_mm_xor_si128(d, lanes.neg), lanes.neg)
         }
     });
     // Difference at index −1 ..= 7 (outside 0..7: missing); nb[i] is the one at offset
@@ -201,7 +241,6 @@ fn group_sse2<const R: usize, const NEG: bool>(
         }
     }
     // Peak positions c − 3 + kk as i32 then f32 (exact: frames are below 2²⁴ px).
-    let base = _mm_set1_epi32((c - 3) as i32);
     for h in 0..2 {
         let half = |v: __m128i| {
             if h == 0 {
@@ -214,14 +253,14 @@ fn group_sse2<const R: usize, const NEG: bool>(
         // SAFETY: four f32 from arrays of eight.
         let l: [__m128; 5] = std::array::from_fn(|j| unsafe { _mm_loadu_ps(lns[j][4 * h..].as_ptr()) });
         let [curv, p, q] = reach2_terms4(f, l);
-        let kf = _mm_cvtepi32_ps(_mm_add_epi32(base, half(kk)));
+        let kf = _mm_cvtepi32_ps(_mm_add_epi32(lanes.base[h], half(kk)));
         store4(
             out,
             at + 4 * h,
             _mm_castsi128_ps(okh[h]),
             kf,
             [f[2], l[2], curv, p, q],
-            frame,
+            [lanes.edge[h], lanes.origin[h]],
             4 * h,
             m,
         );
@@ -259,6 +298,7 @@ fn group<const R: usize>(
             base: 0,
             step: 1,
             len: j1 - j0 + 1,
+            pair: false,
         };
         let sign = if neg { -1 } else { 1 };
         if let Some(mut p) = profile.peak_sample((4 - j0) as f32, sign, min_g as i32, R, ln) {
@@ -418,6 +458,108 @@ pub fn short_side_peaks(
         let words = gather_8x9(px, m, &present, start);
         group::<2>(&words, &present, neg, min_g, c as isize, ln, m, out, base + y, frame);
         y += m;
+    }
+}
+
+/// One row across a short side, for [`short_rows_peaks`].
+#[derive(Debug, Clone, Copy)]
+pub struct ShortRow {
+    /// The row, and the column c around which its peak is searched.
+    pub y: u32,
+    pub c: u32,
+    /// A falling step (the right side of a bright cup, the left of a dark one).
+    pub falling: bool,
+    pub frame: SideFrame,
+}
+
+/// The gradient peaks of `rows` (of any sides and cups) into slots `base + i` of `out`, as
+/// [`short_side_peaks`] would give them one row at a time (the same results bit for bit),
+/// eight rows at a time whatever side they belong to: the short sides of a cup have only
+/// about ten rows, which would leave most lanes of a second group of eight empty.
+#[allow(clippy::too_many_arguments)]
+pub fn short_rows_peaks(
+    px: &[u8],
+    width: usize,
+    rows: &[ShortRow],
+    min_gradient: i32,
+    ln: &LnTable,
+    out: &mut PeakSlots,
+    base: usize,
+) {
+    let one = |out: &mut PeakSlots, i: usize| {
+        let r = rows[i];
+        let sign = if r.falling { -1 } else { 1 };
+        short_side_peaks(
+            px,
+            width,
+            r.y as usize,
+            1,
+            r.c as usize,
+            sign,
+            min_gradient,
+            ln,
+            out,
+            base + i,
+            r.frame,
+        );
+    };
+    #[cfg(target_arch = "x86_64")]
+    {
+        let min_g = min_gradient.max(1) as i16;
+        let mut i = 0;
+        while i < rows.len() {
+            let group = &rows[i..(i + LANES).min(rows.len())];
+            let m = group.len();
+            // Columns c − 4 ..= c + 4 inside the frame, and 16 bytes from c − 4 inside the
+            // pixels, for every row of the group; otherwise one row at a time.
+            let inside = group.iter().all(|r| {
+                let (c, y) = (r.c as usize, r.y as usize);
+                c >= 4 && c + 4 < width && y * width + c + 12 <= px.len()
+            });
+            if !inside {
+                for k in i..i + m {
+                    one(out, k);
+                }
+                i += m;
+                continue;
+            }
+            // Lanes past m repeat the first row (their results are not kept).
+            let lane = |k: usize| group[if k < m { k } else { 0 }];
+            let starts: [usize; LANES] = std::array::from_fn(|k| {
+                let r = lane(k);
+                r.y as usize * width + r.c as usize - 4
+            });
+            // SAFETY: SSE2 is part of the x86_64 baseline; every start + 16 ≤ px.len()
+            // (checked above).
+            unsafe {
+                use std::arch::x86_64::*;
+                let words = transpose_8x9_sse2(px, &starts);
+                let r: [__m128i; 9] =
+                    std::array::from_fn(|j| _mm_unpacklo_epi8(_mm_cvtsi64_si128(words[j] as i64), _mm_setzero_si128()));
+                let f = |k: usize, v: fn(&ShortRow) -> f32| -> __m128 {
+                    _mm_setr_ps(v(&lane(k)), v(&lane(k + 1)), v(&lane(k + 2)), v(&lane(k + 3)))
+                };
+                let b = |k: usize| (lane(k).c as i32) - 3;
+                let lanes = LaneFrames {
+                    base: [
+                        _mm_setr_epi32(b(0), b(1), b(2), b(3)),
+                        _mm_setr_epi32(b(4), b(5), b(6), b(7)),
+                    ],
+                    edge: [f(0, |r| r.frame.edge), f(4, |r| r.frame.edge)],
+                    origin: [f(0, |r| r.frame.origin), f(4, |r| r.frame.origin)],
+                    neg: {
+                        let n = |k: usize| -(lane(k).falling as i16);
+                        _mm_setr_epi16(n(0), n(1), n(2), n(3), n(4), n(5), n(6), n(7))
+                    },
+                };
+                group_sse2::<2, MIXED>(&r, &[true; 9], min_g, lanes, ln, m, &out.lanes(), base + i);
+            }
+            i += m;
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    for i in 0..rows.len() {
+        one(out, i);
     }
 }
 

@@ -7,7 +7,7 @@ use crate::edges::{
     SideFrame, MAX_DRIFT, MAX_PEAK_OFFSET,
 };
 use crate::frame::FrameRef;
-use crate::rectfit::{fit_rect, FitScratch, RectFit, SidePoints, BOTTOM, LEFT, RIGHT, TOP};
+use crate::rectfit::{fit_rect, fit_sums, settled_from_sums, FitScratch, RectFit, SidePoints, SideSums, BOTTOM, LEFT, RIGHT, TOP};
 use crate::types::{DetectorConfig, PeakWidth, Rejection};
 
 /// Largest |ln| ratio of the mean gradient steps of opposite sides of a cup (a factor 1.5).
@@ -240,6 +240,205 @@ pub(crate) fn collect_edges(
     spans
 }
 
+/// The columns of a side's slots, each cut to the side's length (so that the loops over
+/// them have no bounds checks).
+struct SideColumns<'a> {
+    k: &'a [f32],
+    p: &'a [f32],
+    q: &'a [f32],
+    curvature: &'a [f32],
+    lb: &'a [f32],
+    valid: &'a [u8],
+}
+
+impl<'a> SideColumns<'a> {
+    fn new(slots: &'a PeakSlots, span: &SideSpan) -> Self {
+        let r = span.start..span.start + span.len;
+        Self {
+            k: &slots.k[r.clone()],
+            p: &slots.p[r.clone()],
+            q: &slots.q[r.clone()],
+            curvature: &slots.curvature[r.clone()],
+            lb: &slots.lb[r.clone()],
+            valid: &slots.valid[r],
+        }
+    }
+
+    /// The edge point of profile `i`: across the side, from the peak sample's offset with
+    /// the frame's curvature `kappa` (or, with `per_profile`, the profile's own when it has
+    /// one); and whether it counts (a peak, and a vertex near its sample).
+    #[inline(always)]
+    fn point(&self, i: usize, kappa: f32, per_profile: bool) -> (f32, bool) {
+        let own = self.curvature[i];
+        let kk = if per_profile && own < -1e-3 { own } else { kappa };
+        let d = peak_offset(self.p[i], self.q[i], kk);
+        (self.k[i] + d, (self.valid[i] != 0) & (d.abs() <= MAX_PEAK_OFFSET))
+    }
+}
+
+/// One pass over a side's slots: the sums of its edge points (u along the side from
+/// `along0`, v across it) for the rectangle fit, and the sum of their ln g.
+fn side_sums(slots: &PeakSlots, span: &SideSpan, kappa: f32, per_profile: bool, along0: f32) -> (SideSums, f32) {
+    let cols = SideColumns::new(slots, span);
+    #[cfg(target_arch = "x86_64")]
+    {
+        // SAFETY: SSE2 is part of the x86_64 baseline.
+        unsafe { side_sums_sse2(&cols, span.from, along0, kappa, per_profile) }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        side_sums_scalar(&cols, span.from, along0, kappa, per_profile)
+    }
+}
+
+/// [`side_sums`] one profile at a time, in order.
+#[cfg_attr(target_arch = "x86_64", allow(dead_code))]
+fn side_sums_scalar(cols: &SideColumns, from: i32, along0: f32, kappa: f32, per_profile: bool) -> (SideSums, f32) {
+    let (mut s, mut lb) = (SideSums::default(), 0f32);
+    for i in 0..cols.k.len() {
+        let (e, ok) = cols.point(i, kappa, per_profile);
+        if ok {
+            // Integers and a half-integer below 2²⁴: the f32 difference is the exact one,
+            // rounded once.
+            let (u, v) = (((from + i as i32) as f32 - along0) as f64, e as f64);
+            s.n += 1.0;
+            s.u += u;
+            s.v += v;
+            s.uu += u * u;
+            s.uv += u * v;
+            s.vv += v * v;
+            lb += cols.lb[i];
+        }
+    }
+    (s, lb)
+}
+
+/// [`side_sums`] four profiles at a time: the points in f32 lanes with the operations of
+/// [`SideColumns::point`] (so the same points), the sums in f64 lanes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "sse2")]
+fn side_sums_sse2(cols: &SideColumns, from: i32, along0: f32, kappa: f32, per_profile: bool) -> (SideSums, f32) {
+    use std::arch::x86_64::*;
+    let n = cols.k.len();
+    let full = n / 4 * 4;
+    let z = _mm_setzero_pd();
+    // [n, Σu, Σv, Σu², Σuv, Σv²], low and high lane pairs.
+    let mut acc = [[z; 2]; 6];
+    let mut lbs = _mm_setzero_ps();
+    let (kap, own_min, max_off) = (_mm_set1_ps(kappa), _mm_set1_ps(-1e-3), _mm_set1_ps(MAX_PEAK_OFFSET));
+    let (sign, one, a0) = (_mm_set1_ps(-0.0), _mm_set1_ps(1.0), _mm_set1_ps(along0));
+    let load = |v: &[f32], j: usize| {
+        let v: &[f32; 4] = v[j..j + 4].try_into().expect("four lanes");
+        // SAFETY: four f32 from an array of four.
+        unsafe { _mm_loadu_ps(v.as_ptr()) }
+    };
+    for j in (0..full).step_by(4) {
+        let (k, p, q, cv, lb) = (
+            load(cols.k, j),
+            load(cols.p, j),
+            load(cols.q, j),
+            load(cols.curvature, j),
+            load(cols.lb, j),
+        );
+        let kk = if per_profile {
+            let m = _mm_cmplt_ps(cv, own_min);
+            _mm_or_ps(_mm_and_ps(m, cv), _mm_andnot_ps(m, kap))
+        } else {
+            kap
+        };
+        // d = −p/κ + q, e = k + d (as peak_offset and SideColumns::point).
+        let d = _mm_add_ps(_mm_div_ps(_mm_xor_ps(p, sign), kk), q);
+        let e = _mm_add_ps(k, d);
+        let valid = u32::from_le_bytes(cols.valid[j..j + 4].try_into().expect("four bytes"));
+        let vz = _mm_setzero_si128();
+        let v32 = _mm_unpacklo_epi16(_mm_unpacklo_epi8(_mm_cvtsi32_si128(valid as i32), vz), vz);
+        let ok = _mm_and_ps(
+            _mm_castsi128_ps(_mm_cmpgt_epi32(v32, vz)),
+            _mm_cmple_ps(_mm_andnot_ps(sign, d), max_off),
+        );
+        let jj = from + j as i32;
+        let u = _mm_sub_ps(_mm_cvtepi32_ps(_mm_setr_epi32(jj, jj + 1, jj + 2, jj + 3)), a0);
+        let (w, u, v) = (_mm_and_ps(ok, one), _mm_and_ps(ok, u), _mm_and_ps(ok, e));
+        lbs = _mm_add_ps(lbs, _mm_and_ps(ok, lb));
+        for h in 0..2 {
+            let half = |x: __m128| {
+                if h == 0 {
+                    _mm_cvtps_pd(x)
+                } else {
+                    _mm_cvtps_pd(_mm_movehl_ps(x, x))
+                }
+            };
+            let (w, u, v) = (half(w), half(u), half(v));
+            acc[0][h] = _mm_add_pd(acc[0][h], w);
+            acc[1][h] = _mm_add_pd(acc[1][h], u);
+            acc[2][h] = _mm_add_pd(acc[2][h], v);
+            acc[3][h] = _mm_add_pd(acc[3][h], _mm_mul_pd(u, u));
+            acc[4][h] = _mm_add_pd(acc[4][h], _mm_mul_pd(u, v));
+            acc[5][h] = _mm_add_pd(acc[5][h], _mm_mul_pd(v, v));
+        }
+    }
+    let total = |a: [__m128d; 2]| {
+        let s = _mm_add_pd(a[0], a[1]);
+        _mm_cvtsd_f64(_mm_add_sd(s, _mm_unpackhi_pd(s, s)))
+    };
+    let mut lb4 = [0f32; 4];
+    // SAFETY: four f32 into an array of four.
+    unsafe { _mm_storeu_ps(lb4.as_mut_ptr(), lbs) };
+    let tail = SideColumns {
+        k: &cols.k[full..],
+        p: &cols.p[full..],
+        q: &cols.q[full..],
+        curvature: &cols.curvature[full..],
+        lb: &cols.lb[full..],
+        valid: &cols.valid[full..],
+    };
+    let (t, tlb) = side_sums_scalar(&tail, from + full as i32, along0, kappa, per_profile);
+    let sums = SideSums {
+        n: total(acc[0]) + t.n,
+        u: total(acc[1]) + t.u,
+        v: total(acc[2]) + t.v,
+        uu: total(acc[3]) + t.uu,
+        uv: total(acc[4]) + t.uv,
+        vv: total(acc[5]) + t.vv,
+    };
+    (sums, (lb4[0] + lb4[1]) + (lb4[2] + lb4[3]) + tlb)
+}
+
+/// Over a side's edge points, against the line v = a + b·u: the sum of the squared
+/// residuals, and whether one exceeds `tol` (as the residual pass of [`fit_rect`]).
+fn side_residuals(
+    slots: &PeakSlots,
+    span: &SideSpan,
+    kappa: f32,
+    per_profile: bool,
+    along0: f32,
+    (a, b): (f64, f64),
+    tol: f64,
+) -> (f64, bool) {
+    let cols = SideColumns::new(slots, span);
+    let (mut ss, mut big) = (0f64, false);
+    for i in 0..cols.k.len() {
+        let (e, ok) = cols.point(i, kappa, per_profile);
+        let u = (span.from + i as i32) as f32 - along0;
+        let r = e as f64 - a - b * u as f64;
+        let r = if ok { r } else { 0.0 };
+        ss += r * r;
+        big |= r.abs() > tol;
+    }
+    (ss, big)
+}
+
+/// The edge points of a side's slots that count, in order, to `pts` (for the robust fit).
+fn side_points(slots: &PeakSlots, span: &SideSpan, kappa: f32, per_profile: bool, along0: f32, pts: &mut Vec<[f32; 2]>) {
+    let cols = SideColumns::new(slots, span);
+    for i in 0..span.len {
+        let (e, ok) = cols.point(i, kappa, per_profile);
+        if ok {
+            pts.push([(span.from + i as i32) as f32 - along0, e]);
+        }
+    }
+}
+
 /// Ours: sub-pixel edge points along the whole length of each side, a robust rectangle fit
 /// with one slope, the centre where the mid-lines cross.
 pub(crate) fn edgefit_centre(
@@ -252,72 +451,19 @@ pub(crate) fn edgefit_centre(
 ) -> Result<([f64; 2], RectFit), Rejection> {
     let (kappa, width, noise, cfg) = (e.kappa, e.cfg.peak_width, e.noise, e.cfg);
     let c = b.box_centre();
-    pts.clear();
-    let mut step = [0f32; 4];
-    // Position along the side of the side's i-th profile.
-    // (Both terms are exact in f32: integers and a half-integer below 2²⁴, so the f32
-    // difference is the exact one, rounded once, as from f64.)
-    let along = |side: usize, span: &SideSpan, i: usize| -> f32 {
-        let along0 = if side < LEFT { c[0] } else { c[1] } as f32;
-        (span.from + i as i32) as f32 - along0
-    };
     let per_profile = width == PeakWidth::PerProfile;
+    // Per side: the curvature of its profiles, and the box centre along it.
+    let side_kappa = |side: usize| kappa[usize::from(side >= LEFT)];
+    let along0 = |side: usize| if side < LEFT { c[0] } else { c[1] } as f32;
+    let mut sums = [SideSums::default(); 4];
+    let mut step = [0f32; 4];
     for (side, span) in spans.iter().enumerate() {
-        let kappa = kappa[usize::from(side >= LEFT)];
-        let slots = slots.of(span);
-        let (pts, mut sum) = (&mut pts.sides[side], 0f32);
-        // Positions of a chunk of profiles without branches (so that the divisions go four
-        // at a time), then the valid ones in order.
-        const CHUNK: usize = 64;
-        for c0 in (0..span.len).step_by(CHUNK) {
-            let r = span.start + c0..span.start + (c0 + CHUNK).min(span.len);
-            let (k, p, q, curv) = (
-                &slots.k[r.clone()],
-                &slots.p[r.clone()],
-                &slots.q[r.clone()],
-                &slots.curvature[r.clone()],
-            );
-            let (valid, lb) = (&slots.valid[r.clone()], &slots.lb[r.clone()]);
-            let n = r.len();
-            let mut e = [0f32; CHUNK];
-            let mut ok = [false; CHUNK];
-            // One length for all (so that the loop has no bounds checks and vectorises).
-            let (k, p, q, curv, valid, e_, ok_) = (
-                &k[..n],
-                &p[..n],
-                &q[..n],
-                &curv[..n],
-                &valid[..n],
-                &mut e[..n],
-                &mut ok[..n],
-            );
-            for i in 0..n {
-                let own = curv[i];
-                let kk = if per_profile && own < -1e-3 { own } else { kappa };
-                let d = peak_offset(p[i], q[i], kk);
-                e_[i] = k[i] + d;
-                ok_[i] = (valid[i] != 0) & (d.abs() <= MAX_PEAK_OFFSET);
-            }
-            // The valid ones in order, without branches: every slot is written, the count
-            // only moves past the valid ones. (Adding +0 leaves the non-negative sum of
-            // ln g exactly as it was.)
-            let mut kept = [[0f32; 2]; CHUNK];
-            let mut m = 0;
-            let lb = &lb[..n];
-            for i in 0..n {
-                kept[m] = [along(side, span, c0 + i), e[i]];
-                sum += if ok[i] { lb[i] } else { 0.0 };
-                m += ok[i] as usize;
-            }
-            pts.extend_from_slice(&kept[..m]);
-        }
-        step[side] = sum;
+        let (s, lb) = side_sums(slots.of(span), span, side_kappa(side), per_profile, along0(side));
+        sums[side] = s;
+        step[side] = lb / (s.n as usize).max(1) as f32;
     }
     // Opposite sides of a cup see the same step (shading and reflectance change little
     // across one cup); a side whose step is much fainter has something lying along it.
-    for s in 0..4 {
-        step[s] /= pts.sides[s].len().max(1) as f32;
-    }
     if (step[TOP] - step[BOTTOM]).abs() > MAX_SIDE_STEP_LN || (step[LEFT] - step[RIGHT]).abs() > MAX_SIDE_STEP_LN {
         return Err(Rejection::EdgeContrast);
     }
@@ -345,7 +491,7 @@ pub(crate) fn edgefit_centre(
             }
             for i in 0..n {
                 if dip[i] {
-                    let a = along(side, span, c0 + i);
+                    let a = (span.from + (c0 + i) as i32) as f32 - along0(side);
                     if (a - last_dip).abs() < 1.5 {
                         return Err(Rejection::EdgeContrast);
                     }
@@ -365,14 +511,45 @@ pub(crate) fn edgefit_centre(
         (short * 3 / 5).max(2),
     ];
     for s in 0..4 {
-        if pts.sides[s].len() < need[s] {
+        if (sums[s].n as usize) < need[s] {
             return Err(Rejection::FewEdgePoints);
         }
     }
-    let rect = fit_rect(pts, [need[0].max(2), need[1].max(2), 2, 2], 0.5, scratch).ok_or(Rejection::FewEdgePoints)?;
+    let min_points = [need[0].max(2), need[1].max(2), 2, 2];
+    const MIN_TOL: f64 = 0.5;
+    // Mostly the sums settle the fit; or else one pass over the residuals; the robust pass
+    // needs the points themselves.
+    let first = fit_sums(&sums, min_points).ok_or(Rejection::FewEdgePoints)?;
+    let rect = match settled_from_sums(first, &sums, MIN_TOL) {
+        Some(rect) => rect,
+        None => {
+            let (mut ss, mut big) = (0f64, false);
+            for (side, span) in spans.iter().enumerate() {
+                let line = first.line(side);
+                let (kappa, along0) = (side_kappa(side), along0(side));
+                let (s, b) = side_residuals(slots.of(span), span, kappa, per_profile, along0, line, MIN_TOL);
+                ss += s;
+                big |= b;
+            }
+            if !big {
+                let total = sums.iter().map(|s| s.n).sum::<f64>();
+                RectFit {
+                    rms: (ss / total.max(1.0)).sqrt(),
+                    ..first
+                }
+            } else {
+                pts.clear();
+                for (side, span) in spans.iter().enumerate() {
+                    let (kappa, along0) = (side_kappa(side), along0(side));
+                    side_points(slots.of(span), span, kappa, per_profile, along0, &mut pts.sides[side]);
+                }
+                fit_rect(pts, min_points, MIN_TOL, scratch).ok_or(Rejection::FewEdgePoints)?
+            }
+        }
+    };
     // Outliers mean a bite, dust or a scratch on that side.
     for s in 0..4 {
-        let n = pts.sides[s].len() as u32;
+        let n = sums[s].n as u32;
         if rect.outliers[s] >= 2 && rect.outliers[s] * 12 > n {
             return Err(Rejection::EdgeOutliers);
         }
@@ -385,4 +562,66 @@ pub(crate) fn edgefit_centre(
     }
     let lc = rect.centre();
     Ok(([c[0] + lc[0], c[1] + lc[1]], rect))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Slots with peaks, missing peaks, NaN offsets and vertices too far from their sample.
+    fn random_slots(n: usize, seed: u32) -> PeakSlots {
+        let mut state = seed;
+        let mut next = |m: u32| {
+            state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            (state >> 8) % m
+        };
+        let mut slots = PeakSlots::with_capacity(n);
+        let base = slots.extend(n);
+        for i in base..base + n {
+            if next(5) == 0 {
+                continue; // no peak
+            }
+            slots.k[i] = next(12) as f32 - 6.0;
+            slots.g[i] = 20.0 + next(200) as f32;
+            slots.lb[i] = slots.g[i].ln();
+            slots.curvature[i] = if next(7) == 0 { f32::NAN } else { -(next(1000) as f32) / 1000.0 };
+            slots.p[i] = if next(11) == 0 { f32::NAN } else { (next(2000) as f32 - 1000.0) / 1500.0 };
+            slots.q[i] = (next(200) as f32 - 100.0) / 400.0;
+            slots.valid[i] = 1;
+        }
+        slots
+    }
+
+    #[test]
+    fn side_sums_in_lanes_equal_one_by_one() {
+        for (round, n) in [0usize, 1, 3, 4, 5, 8, 9, 30, 31, 61].into_iter().enumerate() {
+            let slots = random_slots(n, 0x5eed_0000 + round as u32);
+            let span = SideSpan {
+                start: 0,
+                len: n,
+                from: 40 + round as i32,
+                queued: false,
+            };
+            for per_profile in [false, true] {
+                let cols = SideColumns::new(&slots, &span);
+                let (want, want_lb) = side_sums_scalar(&cols, span.from, 55.5, -0.6, per_profile);
+                let (got, got_lb) = side_sums(&slots, &span, -0.6, per_profile, 55.5);
+                let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * (1.0 + a.abs());
+                assert_eq!(got.n, want.n, "n {n}");
+                for (g, w) in [
+                    (got.u, want.u),
+                    (got.v, want.v),
+                    (got.uu, want.uu),
+                    (got.uv, want.uv),
+                    (got.vv, want.vv),
+                ] {
+                    assert!(close(g, w), "n {n} per_profile {per_profile}: {g} vs {w}");
+                }
+                assert!((got_lb - want_lb).abs() <= 1e-4 * (1.0 + want_lb.abs()), "{got_lb} vs {want_lb}");
+                if n > 8 {
+                    assert!(want.n > 0.0 && want.n < n as f64, "some points count, some do not");
+                }
+            }
+        }
+    }
 }

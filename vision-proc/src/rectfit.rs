@@ -62,13 +62,13 @@ impl RectFit {
 
 /// Per-side sums of the kept points: n, Σu, Σv, Σu², Σuv, Σv².
 #[derive(Debug, Clone, Copy, Default)]
-struct SideSums {
-    n: f64,
-    u: f64,
-    v: f64,
-    uu: f64,
-    uv: f64,
-    vv: f64,
+pub(crate) struct SideSums {
+    pub(crate) n: f64,
+    pub(crate) u: f64,
+    pub(crate) v: f64,
+    pub(crate) uu: f64,
+    pub(crate) uv: f64,
+    pub(crate) vv: f64,
 }
 
 impl SideSums {
@@ -93,7 +93,7 @@ impl SideSums {
 
 /// Least-squares rectangle from per-side sums; `None` when a side has fewer than
 /// `min_points`.
-fn fit_sums(sums: &[SideSums; 4], min_points: [usize; 4]) -> Option<RectFit> {
+pub(crate) fn fit_sums(sums: &[SideSums; 4], min_points: [usize; 4]) -> Option<RectFit> {
     let (mut num, mut den) = (0.0, 0.0);
     let mut mean = [[0f64; 2]; 4];
     for s in 0..4 {
@@ -126,7 +126,7 @@ fn fit_sums(sums: &[SideSums; 4], min_points: [usize; 4]) -> Option<RectFit> {
 impl RectFit {
     /// The side's line as v = a + b·u in its stored coordinates.
     #[inline]
-    fn line(&self, side: usize) -> (f64, f64) {
+    pub(crate) fn line(&self, side: usize) -> (f64, f64) {
         match side {
             TOP => (self.top, self.slope),
             BOTTOM => (self.bottom, self.slope),
@@ -153,6 +153,30 @@ impl FitScratch {
     }
 }
 
+/// The least-squares fit `first` of the sums `all` (of `total` points) as the final one when
+/// the squared residuals sum to less than min_tol²: then no single one exceeds min_tol,
+/// nothing is dropped, and the RMS follows from the sums.
+fn settled(first: RectFit, all: &[SideSums; 4], total: usize, min_tol: f64) -> Option<RectFit> {
+    let ss: f64 = (0..4)
+        .map(|s| {
+            let (a, b) = first.line(s);
+            all[s].squared_residuals(a, b)
+        })
+        .sum();
+    (ss < min_tol * min_tol).then(|| {
+        let mut fit = first;
+        fit.rms = (ss.max(0.0) / total.max(1) as f64).sqrt();
+        fit
+    })
+}
+
+/// The first fit `first` of [`fit_rect`], settled from the sums `all` where they suffice:
+/// `None` when some point may lie beyond `min_tol`.
+pub(crate) fn settled_from_sums(first: RectFit, all: &[SideSums; 4], min_tol: f64) -> Option<RectFit> {
+    let total = all.iter().map(|s| s.n).sum::<f64>() as usize;
+    settled(first, all, total, min_tol)
+}
+
 /// Robust rectangle fit: least squares, then points farther than
 /// max(`min_tol`, 3.5 × the robust residual spread) from their line are dropped and the fit
 /// repeated. Outliers are counted per side against the final fit.
@@ -165,17 +189,7 @@ pub fn fit_rect(p: &SidePoints, min_points: [usize; 4], min_tol: f64, scratch: &
     }
     let first = fit_sums(&all, min_points)?;
     let total: usize = p.sides.iter().map(Vec::len).sum();
-    // When the squared residuals sum to less than min_tol², no single one exceeds min_tol:
-    // nothing to drop, and the RMS follows from the sums.
-    let ss: f64 = (0..4)
-        .map(|s| {
-            let (a, b) = first.line(s);
-            all[s].squared_residuals(a, b)
-        })
-        .sum();
-    if ss < min_tol * min_tol {
-        let mut fit = first;
-        fit.rms = (ss.max(0.0) / total.max(1) as f64).sqrt();
+    if let Some(fit) = settled(first, &all, total, min_tol) {
         return Some(fit);
     }
     // Residuals of the first fit; when none exceeds `min_tol` there is nothing to drop.

@@ -126,13 +126,53 @@ pub(crate) fn interior_anomaly(f: &FrameRef, b: &Blob, sign: f32, contrast: f64,
     let mid = (b.y0 as usize + b.y1 as usize) / 2;
     let w = f.width;
     let n = xb + 1 - xa;
+    let rows = InteriorRows {
+        ya,
+        yb,
+        xa,
+        n,
+        // Rows with the vertical test too.
+        vertical: |y: usize| y + 1 >= mid && y <= mid + 1 && y >= b.y0 as usize + 5 && y + 5 <= b.y1 as usize,
+    };
+    #[cfg(target_arch = "x86_64")]
+    {
+        // Every load of the rows ya − 2 ..= yb + 2, columns xa − 2 ..= xa + n + 1 (and the
+        // 16 bytes from xa − 2 of the last row), inside the frame: all rows at once.
+        if n >= 8 && ya >= 2 && xa >= 3 && (yb + 2) * w + xa + n + 14 <= f.px.len() && xa + n + 2 <= w {
+            // SAFETY: SSE2 is part of the x86_64 baseline; the bounds are checked above.
+            let bad = unsafe { interior_bad_sse2(f.px, w, &rows, [dip, patch, med, s]) };
+            return bad >= 3;
+        }
+    }
+    interior_bad_rows(f.px, w, &rows, [dip, patch, med, s]) >= 3
+}
+
+/// The interior rows of a cup that [`interior_anomaly`] looks at: ya ..= yb, columns
+/// xa .. xa + n with ±2 px differences (and the two pixels past each end with ±1 px ones,
+/// except on rows ya and yb, which end in the rounded corners).
+struct InteriorRows<V: Fn(usize) -> bool> {
+    ya: usize,
+    yb: usize,
+    xa: usize,
+    n: usize,
+    vertical: V,
+}
+
+/// [`interior_anomaly`]'s count of anomalous pixels over its rows, row by row.
+fn interior_bad_rows<V: Fn(usize) -> bool>(
+    px: &[u8],
+    w: usize,
+    rows: &InteriorRows<V>,
+    [dip, patch, med, s]: [i32; 4],
+) -> u32 {
+    let (ya, yb, xa, n) = (rows.ya, rows.yb, rows.xa, rows.n);
     let mut bad = 0u32;
     for y in ya..=yb {
-        let vertical = y + 1 >= mid && y <= mid + 1 && y >= b.y0 as usize + 5 && y + 5 <= b.y1 as usize;
+        let vertical = (rows.vertical)(y);
         // The rows next to the long sides are dimmed by their blur: no level test there.
         let patch_here = if y > ya && y < yb { patch } else { i32::MAX };
-        let row_bad = count_anomalies(
-            f.px,
+        bad += count_anomalies(
+            px,
             [
                 y * w + xa,
                 (y - 2 * vertical as usize) * w + xa,
@@ -141,19 +181,97 @@ pub(crate) fn interior_anomaly(f: &FrameRef, b: &Blob, sign: f32, contrast: f64,
             n,
             [dip, patch_here, med, s],
         );
-        bad += row_bad;
         if y == ya || y == yb {
             continue; // the ends of these rows are in the rounded corners
         }
-        // The two pixels at each end: x0 + 3, x0 + 4 and x1 − 4, x1 − 3.
-        let full = &f.px[y * w..(y + 1) * w];
-        for x in [xa - 2, xa - 1, xb + 1, xb + 2] {
-            let p = full[x] as i32;
-            let d1 = 2 * p - full[x - 1] as i32 - full[x + 1] as i32;
-            bad += ((d1.abs() > dip) | (s * (med - p) > patch_here)) as u32;
+        bad += row_ends(&px[y * w..(y + 1) * w], xa, n, [dip, patch_here, med, s]);
+    }
+    bad
+}
+
+/// The anomalous ones of the two pixels at each end of a row, xa − 2, xa − 1 and
+/// xa + n, xa + n + 1 (3 and 4 px inside the short sides), from ±1 px second differences.
+#[inline]
+fn row_ends(row: &[u8], xa: usize, n: usize, [dip, patch, med, s]: [i32; 4]) -> u32 {
+    let mut bad = 0;
+    for x in [xa - 2, xa - 1, xa + n, xa + n + 1] {
+        let p = row[x] as i32;
+        let d1 = 2 * p - row[x - 1] as i32 - row[x + 1] as i32;
+        bad += ((d1.abs() > dip) | (s * (med - p) > patch)) as u32;
+    }
+    bad
+}
+
+/// [`interior_anomaly`]'s count over all rows: eight pixels at a time as
+/// [`anomalies_sse2`], the counts kept in one vector, the row ends as [`row_ends`].
+///
+/// # Safety
+/// Rows ya − 2 ..= yb + 2 and columns xa − 2 ..= xa + n + 1 are inside the frame of width `w`
+/// (xa ≥ 3, n ≥ 8), and 16 bytes from xa − 2 of row yb + 2 inside `px`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "sse2")]
+unsafe fn interior_bad_sse2<V: Fn(usize) -> bool>(
+    px: &[u8],
+    w: usize,
+    rows: &InteriorRows<V>,
+    [dip, patch, med, s]: [i32; 4],
+) -> u32 {
+    use std::arch::x86_64::*;
+    let (ya, yb, xa, n) = (rows.ya, rows.yb, rows.xa, rows.n);
+    let (dip16, patch16) = (dip.min(i16::MAX as i32) as i16, patch.min(i16::MAX as i32) as i16);
+    let load = |i: usize| -> __m128i {
+        debug_assert!(i + 8 <= px.len());
+        // SAFETY: every offset below lies in the rows and columns the caller vouches for.
+        let v = unsafe { std::ptr::read_unaligned(px.as_ptr().add(i) as *const u64) };
+        _mm_unpacklo_epi8(_mm_cvtsi64_si128(v as i64), _mm_setzero_si128())
+    };
+    let abs = |v: __m128i| _mm_max_epi16(v, _mm_sub_epi16(_mm_setzero_si128(), v));
+    let (dipv, medv) = (_mm_set1_epi16(dip16), _mm_set1_epi16(med as i16));
+    let groups = n.div_ceil(8);
+    // Lanes of the last group that the groups before it counted: the first 8·groups − n.
+    let overlap = 8 * groups - n;
+    let first_lanes = _mm_cmplt_epi16(_mm_setr_epi16(0, 1, 2, 3, 4, 5, 6, 7), _mm_set1_epi16(overlap as i16));
+    let mut count = _mm_setzero_si128();
+    let mut ends = 0u32;
+    for y in ya..=yb {
+        let edge_row = y == ya || y == yb;
+        // The rows next to the long sides are dimmed by their blur: no level test there.
+        let patchv = _mm_set1_epi16(if edge_row { i16::MAX } else { patch16 });
+        let vertical = (rows.vertical)(y);
+        let at = y * w + xa;
+        for g in 0..groups {
+            let last = g + 1 == groups;
+            let o = at + if last { n - 8 } else { 8 * g };
+            let p = load(o);
+            let p2 = _mm_add_epi16(p, p);
+            let dh = _mm_sub_epi16(_mm_sub_epi16(p2, load(o - 2)), load(o + 2));
+            let mut bad = _mm_cmpgt_epi16(abs(dh), dipv);
+            if vertical {
+                let dv = _mm_sub_epi16(_mm_sub_epi16(p2, load(o - 2 * w)), load(o + 2 * w));
+                bad = _mm_or_si128(bad, _mm_cmpgt_epi16(abs(dv), dipv));
+            }
+            // s·(med − p), s = ±1.
+            let lvl = _mm_sub_epi16(medv, p);
+            let lvl = if s < 0 {
+                _mm_sub_epi16(_mm_setzero_si128(), lvl)
+            } else {
+                lvl
+            };
+            bad = _mm_or_si128(bad, _mm_cmpgt_epi16(lvl, patchv));
+            let bad = if last { _mm_andnot_si128(first_lanes, bad) } else { bad };
+            // A bad lane is −1.
+            count = _mm_sub_epi16(count, bad);
+        }
+        if !edge_row {
+            // SAFETY: columns xa − 3 ..= xa + n + 2 of row y are inside the frame.
+            let row = unsafe { std::slice::from_raw_parts(px.as_ptr().add(y * w), w) };
+            ends += row_ends(row, xa, n, [dip, patch, med, s]);
         }
     }
-    bad >= 3
+    let pairs = _mm_madd_epi16(count, _mm_set1_epi16(1));
+    let quad = _mm_add_epi32(pairs, _mm_shuffle_epi32(pairs, 0b01_00_11_10));
+    let sum = _mm_add_epi32(quad, _mm_shuffle_epi32(quad, 0b10_11_00_01));
+    _mm_cvtsi128_si32(sum) as u32 + ends
 }
 
 /// Pixels `px[at + i]`, i < n, that are anomalous: |2·p − p(−2) − p(+2)| along the row, or
@@ -273,6 +391,53 @@ mod tests {
                 let mut w = v;
                 assert_eq!(nth_of_16(&v, k), *w.select_nth_unstable(k).1, "{v:?} k {k}");
             }
+        }
+    }
+
+    #[test]
+    fn interior_counts_of_all_rows_match_row_by_row() {
+        let mut state = 0x0dd_ba11u64;
+        let (w, h) = (64usize, 24usize);
+        for round in 0..3_000 {
+            let px: Vec<u8> = (0..w * h)
+                .map(|_| {
+                    let r = xorshift(&mut state);
+                    if r.is_multiple_of(29) {
+                        (r >> 8) as u8
+                    } else {
+                        100 + ((r >> 8) % 13) as u8
+                    }
+                })
+                .collect();
+            let r = xorshift(&mut state);
+            let (ya, xa) = (2 + (r % 5) as usize, 3 + ((r >> 8) % 20) as usize);
+            let yb = ya + ((r >> 16) % 12) as usize;
+            let n = 8 + ((r >> 24) % 30) as usize;
+            if yb + 2 >= h || xa + n + 3 > w {
+                continue;
+            }
+            let mid = (ya + yb) / 2;
+            let rows = InteriorRows {
+                ya,
+                yb,
+                xa,
+                n,
+                vertical: |y: usize| y + 1 >= mid && y <= mid + 1 && y >= ya + 2,
+            };
+            let params = [
+                8 + (round % 25),
+                if round % 5 == 0 { i32::MAX } else { 10 + (round % 7) },
+                106,
+                if round % 2 == 0 { 1 } else { -1 },
+            ];
+            let want = interior_bad_rows(&px, w, &rows, params);
+            #[cfg(target_arch = "x86_64")]
+            if (yb + 2) * w + xa + n + 14 <= px.len() {
+                // SAFETY: the bounds the fast path asks for, checked above.
+                let got = unsafe { interior_bad_sse2(&px, w, &rows, params) };
+                assert_eq!(got, want, "round {round}");
+            }
+            let _ = want;
         }
     }
 

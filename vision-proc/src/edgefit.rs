@@ -7,7 +7,9 @@ use crate::edges::{
     SideFrame, MAX_DRIFT, MAX_PEAK_OFFSET,
 };
 use crate::frame::FrameRef;
-use crate::rectfit::{fit_rect, fit_sums, settled_from_sums, FitScratch, RectFit, SidePoints, SideSums, BOTTOM, LEFT, RIGHT, TOP};
+use crate::rectfit::{
+    fit_rect, fit_sums, settled_from_sums, FitScratch, RectFit, SidePoints, SideSums, BOTTOM, LEFT, RIGHT, TOP,
+};
 use crate::types::{DetectorConfig, PeakWidth, Rejection};
 
 /// Largest |ln| ratio of the mean gradient steps of opposite sides of a cup (a factor 1.5).
@@ -429,7 +431,14 @@ fn side_residuals(
 }
 
 /// The edge points of a side's slots that count, in order, to `pts` (for the robust fit).
-fn side_points(slots: &PeakSlots, span: &SideSpan, kappa: f32, per_profile: bool, along0: f32, pts: &mut Vec<[f32; 2]>) {
+fn side_points(
+    slots: &PeakSlots,
+    span: &SideSpan,
+    kappa: f32,
+    per_profile: bool,
+    along0: f32,
+    pts: &mut Vec<[f32; 2]>,
+) {
     let cols = SideColumns::new(slots, span);
     for i in 0..span.len {
         let (e, ok) = cols.point(i, kappa, per_profile);
@@ -584,8 +593,16 @@ mod tests {
             slots.k[i] = next(12) as f32 - 6.0;
             slots.g[i] = 20.0 + next(200) as f32;
             slots.lb[i] = slots.g[i].ln();
-            slots.curvature[i] = if next(7) == 0 { f32::NAN } else { -(next(1000) as f32) / 1000.0 };
-            slots.p[i] = if next(11) == 0 { f32::NAN } else { (next(2000) as f32 - 1000.0) / 1500.0 };
+            slots.curvature[i] = if next(7) == 0 {
+                f32::NAN
+            } else {
+                -(next(1000) as f32) / 1000.0
+            };
+            slots.p[i] = if next(11) == 0 {
+                f32::NAN
+            } else {
+                (next(2000) as f32 - 1000.0) / 1500.0
+            };
             slots.q[i] = (next(200) as f32 - 100.0) / 400.0;
             slots.valid[i] = 1;
         }
@@ -617,7 +634,10 @@ mod tests {
                 ] {
                     assert!(close(g, w), "n {n} per_profile {per_profile}: {g} vs {w}");
                 }
-                assert!((got_lb - want_lb).abs() <= 1e-4 * (1.0 + want_lb.abs()), "{got_lb} vs {want_lb}");
+                assert!(
+                    (got_lb - want_lb).abs() <= 1e-4 * (1.0 + want_lb.abs()),
+                    "{got_lb} vs {want_lb}"
+                );
                 if n > 8 {
                     assert!(want.n > 0.0 && want.n < n as f64, "some points count, some do not");
                 }

@@ -114,52 +114,73 @@ fn otsu_small(hist: &[u32]) -> Option<OtsuSplit> {
         sum_sq += t * t * c;
     }
     let (nf, sumf) = (n as f64, sum as f64);
-    // The criterion's numerator and denominator at every split (the highest occupied level
-    // is not one), without a chain from level to level but the class sums' adds.
-    let mut num = [0f64; 64];
-    let mut den = [0f64; 64];
-    let mut w0 = [0f64; 64];
-    let mut s0 = [0f64; 64];
-    let (mut w, mut t0) = (0.0f64, 0.0f64);
-    for i in 0..m - 1 {
-        w += count[i] as f64;
-        t0 += (level[i] as u64 * count[i] as u64) as f64;
-        w0[i] = w;
-        s0[i] = t0;
+    // The criterion's numerator and denominator at a split (the class sums in integers, so
+    // that the only chain from level to level is an integer add), and the first best in
+    // two interleaved scans (even and odd splits), each with the strict comparison of
+    // fractions, so that the two chains of compares overlap; then the better of the two,
+    // the earlier on a tie: the first best of the whole scan.
+    #[derive(Clone, Copy)]
+    struct Best {
+        i: usize,
+        num: f64,
+        den: f64,
+        w0: f64,
+        s0: f64,
     }
-    for i in 0..m - 1 {
-        let d = nf * s0[i] - sumf * w0[i];
-        num[i] = d * d;
-        den[i] = w0[i] * (nf - w0[i]);
-    }
-    // The first best in two interleaved scans (even and odd splits), each with the strict
-    // comparison of fractions, so that the two chains of compares overlap; then the better
-    // of the two, the earlier on a tie: the first best of the whole scan.
+    let crit = |w0: u64, s0: u64| {
+        let (w, s) = (w0 as f64, s0 as f64);
+        let d = nf * s - sumf * w;
+        (d * d, w * (nf - w), w, s)
+    };
+    let take = |b: &mut Best, i: usize, (num, den, w0, s0): (f64, f64, f64, f64)| {
+        if num * b.den > b.num * den {
+            *b = Best { i, num, den, w0, s0 };
+        }
+    };
+    let none = Best {
+        i: usize::MAX,
+        num: -1.0,
+        den: 1.0,
+        w0: 0.0,
+        s0: 0.0,
+    };
+    let (mut even, mut odd) = (none, none);
     let splits = m - 1;
-    let (mut ie, mut io) = (0usize, 1usize);
-    let mut i = 2;
+    let (mut w0, mut s0) = (0u64, 0u64);
+    let mut i = 0;
     while i + 1 < splits {
-        if num[i] * den[ie] > num[ie] * den[i] {
-            ie = i;
-        }
-        if num[i + 1] * den[io] > num[io] * den[i + 1] {
-            io = i + 1;
-        }
+        w0 += count[i] as u64;
+        s0 += level[i] as u64 * count[i] as u64;
+        take(&mut even, i, crit(w0, s0));
+        w0 += count[i + 1] as u64;
+        s0 += level[i + 1] as u64 * count[i + 1] as u64;
+        take(&mut odd, i + 1, crit(w0, s0));
         i += 2;
     }
-    if i < splits && num[i] * den[ie] > num[ie] * den[i] {
-        ie = i;
+    if i < splits {
+        w0 += count[i] as u64;
+        s0 += level[i] as u64 * count[i] as u64;
+        take(&mut even, i, crit(w0, s0));
     }
-    let i = if io >= splits {
-        ie
-    } else if num[io] * den[ie] > num[ie] * den[io] {
-        io
-    } else if num[ie] * den[io] > num[io] * den[ie] {
-        ie
+    let best = if odd.i == usize::MAX || even.num * odd.den > odd.num * even.den {
+        even
+    } else if odd.num * even.den > even.num * odd.den {
+        odd
+    } else if even.i < odd.i {
+        even
     } else {
-        ie.min(io)
+        odd
     };
-    Some(split(level[i] as usize, num[i], den[i], w0[i], s0[i], n, sum, sum_sq))
+    Some(split(
+        level[best.i] as usize,
+        best.num,
+        best.den,
+        best.w0,
+        best.s0,
+        n,
+        sum,
+        sum_sq,
+    ))
 }
 
 /// The split at the best level, from the totals and that level's class sums.

@@ -133,7 +133,7 @@ fn load8(row: &[u8]) -> u64 {
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn group<const R: usize>(
+fn group<const R: usize, const ALL: bool>(
     words: &[u64; 9],
     present: &[bool; 9],
     neg: bool,
@@ -152,9 +152,9 @@ fn group<const R: usize>(
             std::array::from_fn(|j| _mm_unpacklo_epi8(_mm_cvtsi64_si128(words[j] as i64), _mm_setzero_si128()));
         let lanes = LaneFrames::uniform(c, frame);
         if neg {
-            group_sse2::<R, FALLING>(&r, present, min_g, lanes, ln, m, out, at)
+            group_sse2::<R, FALLING, ALL>(&r, present, min_g, lanes, ln, m, out, at)
         } else {
-            group_sse2::<R, RISING>(&r, present, min_g, lanes, ln, m, out, at)
+            group_sse2::<R, RISING, ALL>(&r, present, min_g, lanes, ln, m, out, at)
         }
     }
 }
@@ -167,7 +167,7 @@ fn group<const R: usize>(
 #[target_feature(enable = "sse2")]
 #[inline]
 #[allow(clippy::too_many_arguments)]
-fn group_sse2<const R: usize, const SIGN: u8>(
+fn group_sse2<const R: usize, const SIGN: u8, const ALL: bool>(
     r: &[std::arch::x86_64::__m128i; 9],
     present: &[bool; 9],
     min_g: i16,
@@ -184,7 +184,7 @@ fn group_sse2<const R: usize, const SIGN: u8>(
     let none = _mm_set1_epi16(NONE);
     // A difference with a sample outside the frame is missing.
     let g: [__m128i; 7] = std::array::from_fn(|j| {
-        if !(present[j] && present[j + 2]) {
+        if !(ALL || present[j] && present[j + 2]) {
             none
         } else if SIGN == FALLING {
             _mm_sub_epi16(r[j], r[j + 2])
@@ -271,7 +271,7 @@ fn group_sse2<const R: usize, const SIGN: u8>(
 #[cfg(not(target_arch = "x86_64"))]
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn group<const R: usize>(
+fn group<const R: usize, const ALL: bool>(
     words: &[u64; 9],
     present: &[bool; 9],
     neg: bool,
@@ -388,24 +388,25 @@ pub fn long_side_peaks(
         let m = (n - x).min(LANES);
         // Word j: the eight pixels of row c − 4 + j from column x0 + x.
         let start = |j: usize| (c + j as isize - 4) as usize * width + x0 + x;
-        let words: [u64; 9] = if unchecked {
-            std::array::from_fn(|j| {
+        if unchecked {
+            let words: [u64; 9] = std::array::from_fn(|j| {
                 let i = start(j);
                 debug_assert!(i + LANES <= px.len());
                 // SAFETY: i + 8 ≤ (c + 4)·width + x0 + ⌈n⌉₈ ≤ px.len() (checked above).
                 unsafe { std::ptr::read_unaligned(px.as_ptr().add(i) as *const u64) }
-            })
+            });
+            group::<1, true>(&words, &present, neg, min_g, c, ln, m, out, base + x, frame);
         } else {
-            std::array::from_fn(|j| {
+            let words: [u64; 9] = std::array::from_fn(|j| {
                 if present[j] {
                     let i = start(j);
                     load8(&px[i..(i + LANES).min(px.len())])
                 } else {
                     0
                 }
-            })
-        };
-        group::<1>(&words, &present, neg, min_g, c, ln, m, out, base + x, frame);
+            });
+            group::<1, false>(&words, &present, neg, min_g, c, ln, m, out, base + x, frame);
+        }
         x += m;
     }
 }
@@ -456,7 +457,7 @@ pub fn short_side_peaks(
         };
         #[cfg(not(target_arch = "x86_64"))]
         let words = gather_8x9(px, m, &present, start);
-        group::<2>(&words, &present, neg, min_g, c as isize, ln, m, out, base + y, frame);
+        group::<2, false>(&words, &present, neg, min_g, c as isize, ln, m, out, base + y, frame);
         y += m;
     }
 }
@@ -552,7 +553,7 @@ pub fn short_rows_peaks(
                         _mm_setr_epi16(n(0), n(1), n(2), n(3), n(4), n(5), n(6), n(7))
                     },
                 };
-                group_sse2::<2, MIXED>(&r, &[true; 9], min_g, lanes, ln, m, &out.lanes(), base + i);
+                group_sse2::<2, MIXED, true>(&r, &[true; 9], min_g, lanes, ln, m, &out.lanes(), base + i);
             }
             i += m;
         }

@@ -191,15 +191,19 @@ fn interior_bad_rows<V: Fn(usize) -> bool>(
 
 /// The anomalous ones of the two pixels at each end of a row, xa − 2, xa − 1 and
 /// xa + n, xa + n + 1 (3 and 4 px inside the short sides), from ±1 px second differences.
-#[inline]
+#[inline(always)]
 fn row_ends(row: &[u8], xa: usize, n: usize, [dip, patch, med, s]: [i32; 4]) -> u32 {
-    let mut bad = 0;
-    for x in [xa - 2, xa - 1, xa + n, xa + n + 1] {
-        let p = row[x] as i32;
-        let d1 = 2 * p - row[x - 1] as i32 - row[x + 1] as i32;
-        bad += ((d1.abs() > dip) | (s * (med - p) > patch)) as u32;
-    }
-    bad
+    // Pixels xa − 3 ..= xa and xa + n − 1 ..= xa + n + 2 (one bounds check each).
+    let (l, r): (&[u8; 4], &[u8; 4]) = (
+        row[xa - 3..xa + 1].try_into().expect("four pixels"),
+        row[xa + n - 1..xa + n + 3].try_into().expect("four pixels"),
+    );
+    let one = |a: u8, p: u8, b: u8| {
+        let p = p as i32;
+        let d1 = 2 * p - a as i32 - b as i32;
+        ((d1.abs() > dip) | (s * (med - p) > patch)) as u32
+    };
+    one(l[0], l[1], l[2]) + one(l[1], l[2], l[3]) + one(r[0], r[1], r[2]) + one(r[1], r[2], r[3])
 }
 
 /// [`interior_anomaly`]'s count over all rows: eight pixels at a time as

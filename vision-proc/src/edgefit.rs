@@ -246,6 +246,7 @@ pub(crate) fn collect_edges(
 /// them have no bounds checks).
 struct SideColumns<'a> {
     k: &'a [f32],
+    g: &'a [f32],
     p: &'a [f32],
     q: &'a [f32],
     curvature: &'a [f32],
@@ -258,6 +259,7 @@ impl<'a> SideColumns<'a> {
         let r = span.start..span.start + span.len;
         Self {
             k: &slots.k[r.clone()],
+            g: &slots.g[r.clone()],
             p: &slots.p[r.clone()],
             q: &slots.q[r.clone()],
             curvature: &slots.curvature[r.clone()],
@@ -388,6 +390,7 @@ fn side_sums_sse2(cols: &SideColumns, from: i32, along0: f32, kappa: f32, per_pr
     unsafe { _mm_storeu_ps(lb4.as_mut_ptr(), lbs) };
     let tail = SideColumns {
         k: &cols.k[full..],
+        g: &cols.g[full..],
         p: &cols.p[full..],
         q: &cols.q[full..],
         curvature: &cols.curvature[full..],
@@ -414,20 +417,180 @@ fn side_residuals(
     kappa: f32,
     per_profile: bool,
     along0: f32,
-    (a, b): (f64, f64),
+    line: (f64, f64),
     tol: f64,
 ) -> (f64, bool) {
     let cols = SideColumns::new(slots, span);
+    #[cfg(target_arch = "x86_64")]
+    {
+        // SAFETY: SSE2 is part of the x86_64 baseline.
+        unsafe { side_residuals_sse2(&cols, span.from, along0, kappa, per_profile, line, tol) }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        side_residuals_scalar(&cols, span.from, along0, kappa, per_profile, line, tol)
+    }
+}
+
+/// [`side_residuals`] one profile at a time.
+#[cfg_attr(target_arch = "x86_64", allow(dead_code))]
+fn side_residuals_scalar(
+    cols: &SideColumns,
+    from: i32,
+    along0: f32,
+    kappa: f32,
+    per_profile: bool,
+    (a, b): (f64, f64),
+    tol: f64,
+) -> (f64, bool) {
     let (mut ss, mut big) = (0f64, false);
     for i in 0..cols.k.len() {
         let (e, ok) = cols.point(i, kappa, per_profile);
-        let u = (span.from + i as i32) as f32 - along0;
-        let r = e as f64 - a - b * u as f64;
-        let r = if ok { r } else { 0.0 };
+        let u = (from + i as i32) as f32 - along0;
+        let r = if ok { e as f64 - a - b * u as f64 } else { 0.0 };
         ss += r * r;
         big |= r.abs() > tol;
     }
     (ss, big)
+}
+
+/// [`side_residuals`] four profiles at a time (the points as [`side_sums_sse2`] makes them,
+/// the residuals in f64 lanes).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "sse2")]
+fn side_residuals_sse2(
+    cols: &SideColumns,
+    from: i32,
+    along0: f32,
+    kappa: f32,
+    per_profile: bool,
+    (a, b): (f64, f64),
+    tol: f64,
+) -> (f64, bool) {
+    use std::arch::x86_64::*;
+    let n = cols.k.len();
+    let full = n / 4 * 4;
+    let (kap, own_min, max_off) = (_mm_set1_ps(kappa), _mm_set1_ps(-1e-3), _mm_set1_ps(MAX_PEAK_OFFSET));
+    let (sign, a0) = (_mm_set1_ps(-0.0), _mm_set1_ps(along0));
+    let (av, bv, tolv, abs_mask) = (_mm_set1_pd(a), _mm_set1_pd(b), _mm_set1_pd(tol), _mm_set1_pd(-0.0));
+    let load = |v: &[f32], j: usize| {
+        let v: &[f32; 4] = v[j..j + 4].try_into().expect("four lanes");
+        // SAFETY: four f32 from an array of four.
+        unsafe { _mm_loadu_ps(v.as_ptr()) }
+    };
+    let mut ss = [_mm_setzero_pd(); 2];
+    let mut big = _mm_setzero_pd();
+    for j in (0..full).step_by(4) {
+        let (k, p, q, cv) = (
+            load(cols.k, j),
+            load(cols.p, j),
+            load(cols.q, j),
+            load(cols.curvature, j),
+        );
+        let kk = if per_profile {
+            let m = _mm_cmplt_ps(cv, own_min);
+            _mm_or_ps(_mm_and_ps(m, cv), _mm_andnot_ps(m, kap))
+        } else {
+            kap
+        };
+        let d = _mm_add_ps(_mm_div_ps(_mm_xor_ps(p, sign), kk), q);
+        let e = _mm_add_ps(k, d);
+        let valid = u32::from_le_bytes(cols.valid[j..j + 4].try_into().expect("four bytes"));
+        let vz = _mm_setzero_si128();
+        let v32 = _mm_unpacklo_epi16(_mm_unpacklo_epi8(_mm_cvtsi32_si128(valid as i32), vz), vz);
+        let ok = _mm_and_ps(
+            _mm_castsi128_ps(_mm_cmpgt_epi32(v32, vz)),
+            _mm_cmple_ps(_mm_andnot_ps(sign, d), max_off),
+        );
+        let jj = from + j as i32;
+        let u = _mm_sub_ps(_mm_cvtepi32_ps(_mm_setr_epi32(jj, jj + 1, jj + 2, jj + 3)), a0);
+        // Zero in both where the point does not count: a residual of +0.
+        let (u, e) = (_mm_and_ps(ok, u), _mm_and_ps(ok, e));
+        for h in 0..2 {
+            let half = |x: __m128| {
+                if h == 0 {
+                    _mm_cvtps_pd(x)
+                } else {
+                    _mm_cvtps_pd(_mm_movehl_ps(x, x))
+                }
+            };
+            let okd = half(_mm_and_ps(ok, _mm_set1_ps(1.0)));
+            let r = _mm_sub_pd(_mm_sub_pd(half(e), av), _mm_mul_pd(bv, half(u)));
+            // Lanes that do not count: 0 − a − b·0 = −a, masked to +0.
+            let r = _mm_and_pd(_mm_cmpneq_pd(okd, _mm_setzero_pd()), r);
+            ss[h] = _mm_add_pd(ss[h], _mm_mul_pd(r, r));
+            big = _mm_or_pd(big, _mm_cmpgt_pd(_mm_andnot_pd(abs_mask, r), tolv));
+        }
+    }
+    let s = _mm_add_pd(ss[0], ss[1]);
+    let total = _mm_cvtsd_f64(_mm_add_sd(s, _mm_unpackhi_pd(s, s)));
+    let tail = SideColumns {
+        k: &cols.k[full..],
+        g: &cols.g[full..],
+        p: &cols.p[full..],
+        q: &cols.q[full..],
+        curvature: &cols.curvature[full..],
+        lb: &cols.lb[full..],
+        valid: &cols.valid[full..],
+    };
+    let (ts, tbig) = side_residuals_scalar(&tail, from + full as i32, along0, kappa, per_profile, (a, b), tol);
+    (total + ts, tbig || _mm_movemask_pd(big) != 0)
+}
+
+/// Whether two neighbouring profiles of a side are dips: a peak whose ln g lies below the
+/// side's `level` by more than max(4·σ_g/g, 0.3), σ_g the noise of a difference.
+fn adjacent_dips(cols: &SideColumns, level: f32, sigma_g: f32) -> bool {
+    let dip = |i: usize| (cols.valid[i] != 0) & (cols.lb[i] < level - (4.0 * sigma_g / cols.g[i]).max(0.3));
+    let n = cols.lb.len();
+    // SAFETY: SSE2 is part of the x86_64 baseline.
+    #[cfg(target_arch = "x86_64")]
+    let (found, mut i, mut prev) = unsafe { adjacent_dips_sse2(cols, level, sigma_g) };
+    #[cfg(not(target_arch = "x86_64"))]
+    let (found, mut i, mut prev) = (false, 0, false);
+    if found {
+        return true;
+    }
+    while i < n {
+        let d = dip(i);
+        if d & prev {
+            return true;
+        }
+        prev = d;
+        i += 1;
+    }
+    false
+}
+
+/// [`adjacent_dips`] four profiles at a time over the first ⌊n/4⌋·4: whether it found a pair,
+/// how many profiles it looked at, and whether the last of them is a dip. (The same f32
+/// operations; `max(x, 0.3)` as `_mm_max_ps(x, 0.3)`, which also gives 0.3 for a NaN x.)
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "sse2")]
+fn adjacent_dips_sse2(cols: &SideColumns, level: f32, sigma_g: f32) -> (bool, usize, bool) {
+    use std::arch::x86_64::*;
+    let full = cols.lb.len() / 4 * 4;
+    let (four_sigma, floor, levelv) = (_mm_set1_ps(4.0 * sigma_g), _mm_set1_ps(0.3), _mm_set1_ps(level));
+    let load = |v: &[f32], j: usize| {
+        let v: &[f32; 4] = v[j..j + 4].try_into().expect("four lanes");
+        // SAFETY: four f32 from an array of four.
+        unsafe { _mm_loadu_ps(v.as_ptr()) }
+    };
+    let mut prev = 0u32;
+    for j in (0..full).step_by(4) {
+        let tol = _mm_max_ps(_mm_div_ps(four_sigma, load(cols.g, j)), floor);
+        let faint = _mm_movemask_ps(_mm_cmplt_ps(load(cols.lb, j), _mm_sub_ps(levelv, tol))) as u32;
+        let valid = u32::from_le_bytes(cols.valid[j..j + 4].try_into().expect("four bytes"));
+        // One bit per lane: the valid bytes are 0 or 1.
+        let valid = (valid & 1) | (valid >> 7 & 2) | (valid >> 14 & 4) | (valid >> 21 & 8);
+        let dips = faint & valid;
+        // With the previous group's last lane as bit 0.
+        let run = dips << 1 | prev;
+        if run & (run >> 1) != 0 {
+            return (true, j + 4, false);
+        }
+        prev = dips >> 3 & 1;
+    }
+    (false, full, prev != 0)
 }
 
 /// The edge points of a side's slots that count, in order, to `pts` (for the robust fit).
@@ -482,31 +645,8 @@ pub(crate) fn edgefit_centre(
     // corner at each end, do not count.)
     let sigma_g = (noise * std::f64::consts::SQRT_2) as f32;
     for (side, span) in spans.iter().enumerate() {
-        let slots = slots.of(span);
-        let mut last_dip = f32::NAN;
-        const CHUNK: usize = 64;
-        for c0 in (0..span.len).step_by(CHUNK) {
-            let r = span.start + c0..span.start + (c0 + CHUNK).min(span.len);
-            let (valid, g, lb) = (&slots.valid[r.clone()], &slots.g[r.clone()], &slots.lb[r.clone()]);
-            // The dip test without branches (the divisions four at a time), then the dips
-            // in order.
-            let n = r.len();
-            let mut dip = [false; CHUNK];
-            let (valid, g, lb, dip_) = (&valid[..n], &g[..n], &lb[..n], &mut dip[..n]);
-            let level = step[side];
-            for i in 0..n {
-                let tol = (4.0 * sigma_g / g[i]).max(0.3);
-                dip_[i] = (valid[i] != 0) & (lb[i] < level - tol);
-            }
-            for i in 0..n {
-                if dip[i] {
-                    let a = (span.from + (c0 + i) as i32) as f32 - along0(side);
-                    if (a - last_dip).abs() < 1.5 {
-                        return Err(Rejection::EdgeContrast);
-                    }
-                    last_dip = a;
-                }
-            }
+        if adjacent_dips(&SideColumns::new(slots.of(span), span), step[side], sigma_g) {
+            return Err(Rejection::EdgeContrast);
         }
     }
     let (mx, my) = (3i32, 1i32);
@@ -607,6 +747,34 @@ mod tests {
             slots.valid[i] = 1;
         }
         slots
+    }
+
+    #[test]
+    fn dips_and_residuals_in_lanes_equal_one_by_one() {
+        for round in 0..400u32 {
+            let n = (round % 37) as usize;
+            let slots = random_slots(n, 0xd1b5_0000 + round);
+            let span = SideSpan {
+                start: 0,
+                len: n,
+                from: -7 + (round % 11) as i32,
+                queued: false,
+            };
+            let cols = SideColumns::new(&slots, &span);
+            // Dips: one profile at a time.
+            let (level, sigma_g) = (3.0 + (round % 9) as f32 * 0.4, 2.0 + (round % 5) as f32);
+            let dip = |i: usize| (cols.valid[i] != 0) & (cols.lb[i] < level - (4.0 * sigma_g / cols.g[i]).max(0.3));
+            let want = (1..n).any(|i| dip(i) && dip(i - 1));
+            assert_eq!(adjacent_dips(&cols, level, sigma_g), want, "round {round}");
+            // Residuals against a line.
+            let per_profile = round % 2 == 0;
+            let line = (0.3 - (round % 7) as f64 * 0.1, 0.01 * (round % 3) as f64);
+            let tol = 0.2 + (round % 4) as f64 * 0.3;
+            let (ws, wb) = side_residuals_scalar(&cols, span.from, 2.5, -0.7, per_profile, line, tol);
+            let (gs, gb) = side_residuals(&slots, &span, -0.7, per_profile, 2.5, line, tol);
+            assert!((gs - ws).abs() <= 1e-9 * (1.0 + ws), "round {round}: {gs} vs {ws}");
+            assert_eq!(gb, wb, "round {round}");
+        }
     }
 
     #[test]

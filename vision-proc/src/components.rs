@@ -82,134 +82,36 @@ impl Labeler {
         }
     }
 
-    fn find(&mut self, mut a: u32) -> u32 {
-        while self.parent[a as usize] != a {
-            let p = self.parent[a as usize];
-            self.parent[a as usize] = self.parent[p as usize];
-            a = p;
-        }
-        a
-    }
-
-    fn union(&mut self, a: u32, b: u32) {
-        let (ra, rb) = (self.find(a), self.find(b));
-        if ra != rb {
-            // Keep the smaller label (the earlier, upper-left run) as root.
-            let (lo, hi) = if ra < rb { (ra, rb) } else { (rb, ra) };
-            self.parent[hi as usize] = lo;
-        }
-    }
-
-    /// Appends the run [x0, x1) of row y as its own component; false (and the overflow
-    /// flagged) when the cap is reached.
-    #[inline]
-    fn push_run(&mut self, y: usize, x0: usize, x1: usize) -> bool {
-        if self.runs.len() >= self.max_runs {
-            self.overflow = true;
-            return false;
-        }
-        let id = self.runs.len() as u32;
-        self.runs.push(Run {
-            y: y as u16,
-            x0: x0 as u16,
-            x1: x1 as u16,
-            label: id,
-        });
-        self.parent.push(id);
-        true
-    }
-
     /// Labels the 8-connected components of `img`. Results are in `self.blobs`, in order of
     /// their first run (top to bottom, left to right).
     pub fn label(&mut self, img: &BitImage) {
         self.runs.clear();
         self.parent.clear();
         self.blobs.clear();
-        self.overflow = false;
-        let mut prev = 0..0usize;
-        'rows: for y in 0..img.height {
-            let start = self.runs.len();
-            let row = img.row(y);
-            // Run starts and ends from the bit transitions of each word: a start where a
-            // pixel is set and its left neighbour is not, an end (one past) where a pixel is
-            // clear and its left neighbour set. They alternate along the row.
-            let last = row.len() - 1;
-            let mut carry = 0u64;
-            let mut open: Option<usize> = None;
-            for (wi, &word) in row.iter().enumerate() {
-                // Bits beyond the width count as background.
-                let w = if wi == last && !img.width.is_multiple_of(64) {
-                    word & ((1u64 << (img.width % 64)) - 1)
-                } else {
-                    word
-                };
-                let left = (w << 1) | carry;
-                carry = w >> 63;
-                let (mut starts, mut ends) = (w & !left, !w & left);
-                loop {
-                    match open {
-                        None => {
-                            if starts == 0 {
-                                break;
-                            }
-                            open = Some(wi * 64 + starts.trailing_zeros() as usize);
-                            starts &= starts - 1;
-                        }
-                        Some(s) => {
-                            if ends == 0 {
-                                break;
-                            }
-                            let e = wi * 64 + ends.trailing_zeros() as usize;
-                            ends &= ends - 1;
-                            open = None;
-                            if !self.push_run(y, s, e) {
-                                break 'rows;
-                            }
-                        }
-                    }
-                }
-            }
-            if let Some(s) = open {
-                if !self.push_run(y, s, img.width) {
-                    break 'rows;
-                }
-            }
-            // Join with 8-connected runs of the row above (two-pointer sweep).
-            let cur = start..self.runs.len();
-            let (mut i, mut j) = (prev.start, cur.start);
-            while i < prev.end && j < cur.end {
-                let (p, c) = (self.runs[i], self.runs[j]);
-                if (p.x0 as usize) <= c.x1 as usize && (c.x0 as usize) <= p.x1 as usize {
-                    self.union(p.label, c.label);
-                }
-                if p.x1 < c.x1 {
-                    i += 1;
-                } else {
-                    j += 1;
-                }
-            }
-            prev = cur;
-        }
+        self.overflow = !runs_of(img, self.max_runs, &mut self.runs, &mut self.parent);
         // Second pass: statistics per root. Parents never point forward (a union links the
         // later root under the earlier one; path halving only shortens), so once every run
         // before k points straight at its root, k's root is its parent's parent; and a
         // component's root is its first run, whose blob is made before any other run's.
-        if self.root_blob.len() < self.runs.len() {
-            self.root_blob.resize(self.runs.len(), u32::MAX);
+        let n = self.runs.len();
+        if self.root_blob.len() < n {
+            self.root_blob.resize(n, u32::MAX);
         }
-        for k in 0..self.runs.len() {
-            let root = self.parent[self.parent[k] as usize];
-            self.parent[k] = root;
-            let r = self.runs[k];
-            self.runs[k].label = root;
+        let (runs, parent, root_blob) = (&mut self.runs[..n], &mut self.parent[..n], &mut self.root_blob[..n]);
+        let blobs = &mut self.blobs;
+        for k in 0..n {
+            let root = parent[parent[k] as usize];
+            parent[k] = root;
+            let r = runs[k];
+            runs[k].label = root;
             let bi = if root as usize == k {
-                if self.blobs.len() >= self.max_blobs {
+                if blobs.len() >= self.max_blobs {
                     self.overflow = true;
-                    self.root_blob[k] = u32::MAX;
+                    root_blob[k] = u32::MAX;
                     continue;
                 }
-                self.root_blob[k] = self.blobs.len() as u32;
-                self.blobs.push(Blob {
+                root_blob[k] = blobs.len() as u32;
+                blobs.push(Blob {
                     x0: r.x0,
                     y0: r.y,
                     x1: r.x1 - 1,
@@ -218,26 +120,124 @@ impl Labeler {
                     first_x: r.x0,
                     ..Default::default()
                 });
-                self.blobs.len() - 1
+                blobs.len() - 1
             } else {
-                let slot = self.root_blob[root as usize];
+                let slot = root_blob[root as usize];
                 if slot == u32::MAX {
                     // The component's blob did not fit (the overflow is already flagged).
                     continue;
                 }
                 slot as usize
             };
-            let b = &mut self.blobs[bi];
-            let n = (r.x1 - r.x0) as u64;
+            let b = &mut blobs[bi];
+            let len = (r.x1 - r.x0) as u64;
             b.x0 = b.x0.min(r.x0);
             b.x1 = b.x1.max(r.x1 - 1);
             b.y1 = r.y;
-            b.area += n as u32;
+            b.area += len as u32;
             // Σx over the run x0..x1−1.
-            b.sum_x += n * (r.x0 as u64 + r.x1 as u64 - 1) / 2;
-            b.sum_y += n * r.y as u64;
+            b.sum_x += len * (r.x0 as u64 + r.x1 as u64 - 1) / 2;
+            b.sum_y += len * r.y as u64;
         }
     }
+}
+
+/// The root of `a` in the union–find forest, halving the path on the way.
+#[inline(always)]
+fn find(parent: &mut [u32], mut a: u32) -> u32 {
+    while parent[a as usize] != a {
+        let p = parent[a as usize];
+        parent[a as usize] = parent[p as usize];
+        a = p;
+    }
+    a
+}
+
+/// The first pass of [`Labeler::label`]: the runs of `img` row by row (as their own
+/// components, `parent` their union–find forest), each joined to the 8-connected runs of
+/// the row above. False when there were more than `max_runs` (the runs so far are kept).
+fn runs_of(img: &BitImage, max_runs: usize, runs: &mut Vec<Run>, parent: &mut Vec<u32>) -> bool {
+    let mut prev = 0..0usize;
+    let tail_mask = if img.width.is_multiple_of(64) {
+        !0u64
+    } else {
+        (1u64 << (img.width % 64)) - 1
+    };
+    for y in 0..img.height {
+        let start = runs.len();
+        let row = img.row(y);
+        // Run starts and ends from the bit transitions of each word: a start where a pixel
+        // is set and its left neighbour is not, an end (one past) where a pixel is clear
+        // and its left neighbour set. They alternate along the row.
+        let last = row.len() - 1;
+        let mut carry = 0u64;
+        let mut open = usize::MAX;
+        let mut push = |x0: usize, x1: usize| -> bool {
+            if runs.len() >= max_runs {
+                return false;
+            }
+            let id = runs.len() as u32;
+            runs.push(Run {
+                y: y as u16,
+                x0: x0 as u16,
+                x1: x1 as u16,
+                label: id,
+            });
+            parent.push(id);
+            true
+        };
+        for (wi, &word) in row.iter().enumerate() {
+            // Bits beyond the width count as background.
+            let w = if wi == last { word & tail_mask } else { word };
+            let left = (w << 1) | carry;
+            carry = w >> 63;
+            let (mut starts, mut ends) = (w & !left, !w & left);
+            loop {
+                if open == usize::MAX {
+                    if starts == 0 {
+                        break;
+                    }
+                    open = wi * 64 + starts.trailing_zeros() as usize;
+                    starts &= starts - 1;
+                } else {
+                    if ends == 0 {
+                        break;
+                    }
+                    let e = wi * 64 + ends.trailing_zeros() as usize;
+                    ends &= ends - 1;
+                    if !push(open, e) {
+                        return false;
+                    }
+                    open = usize::MAX;
+                }
+            }
+        }
+        if open != usize::MAX && !push(open, img.width) {
+            return false;
+        }
+        // Join with 8-connected runs of the row above (two-pointer sweep).
+        let cur = start..runs.len();
+        let (mut i, mut j) = (prev.start, cur.start);
+        let parent = &mut parent[..];
+        while i < prev.end && j < cur.end {
+            let (p, c) = (runs[i], runs[j]);
+            if p.x0 <= c.x1 && c.x0 <= p.x1 {
+                let (ra, rb) = (find(parent, i as u32), find(parent, j as u32));
+                if ra != rb {
+                    // Keep the smaller label (the earlier, upper-left run) as root.
+                    let (lo, hi) = if ra < rb { (ra, rb) } else { (rb, ra) };
+                    parent[hi as usize] = lo;
+                }
+            }
+            if p.x1 < c.x1 {
+                i += 1;
+            } else {
+                j += 1;
+            }
+        }
+        prev = cur;
+    }
+    true
 }
 
 /// Moore-neighbour tracing of the outer boundary of the component containing the

@@ -90,28 +90,29 @@ fn otsu_any(hist: &[u32]) -> Option<OtsuSplit> {
 }
 
 /// [`otsu`] for up to 64 bins, with the same result. The occupied levels are compacted
-/// first, in one branch-free pass: empty levels leave (w0, s0),
-/// hence the criterion, unchanged, and the strict comparison never takes such a repeat over
-/// the best, so only the occupied levels need a look. All sums are integers below 2⁴⁵, so
-/// accumulating them in f64 is exact and gives the same values as converting integer sums.
+/// first: empty levels leave (w0, s0), hence the criterion, unchanged, and the strict
+/// comparison never takes such a repeat over the best, so only the occupied levels need a
+/// look. (A tile's histogram is sparse: the bank and the cups fill two narrow peaks.)
 fn otsu_small(hist: &[u32]) -> Option<OtsuSplit> {
     let mut level = [0u32; 64];
     let mut count = [0u32; 64];
-    let mut m = 0usize;
-    for (i, &c) in hist.iter().enumerate().take(64) {
-        level[m] = i as u32;
-        count[m] = c;
-        m += (c != 0) as usize;
-    }
-    if m < 2 {
-        return None;
-    }
     let (mut n, mut sum, mut sum_sq) = (0u64, 0u64, 0u64);
-    for (&t, &c) in level[..m].iter().zip(&count[..m]) {
+    let mut m = 0usize;
+    let mut occupied = occupied_bins(hist);
+    while occupied != 0 {
+        let t = occupied.trailing_zeros() as usize;
+        occupied &= occupied - 1;
+        let c = hist[t];
+        level[m] = t as u32;
+        count[m] = c;
+        m += 1;
         let (c, t) = (c as u64, t as u64);
         n += c;
         sum += t * c;
         sum_sq += t * t * c;
+    }
+    if m < 2 {
+        return None;
     }
     let (nf, sumf) = (n as f64, sum as f64);
     // The criterion's numerator and denominator at a split (the class sums in integers, so
@@ -128,7 +129,8 @@ fn otsu_small(hist: &[u32]) -> Option<OtsuSplit> {
         s0: f64,
     }
     let crit = |w0: u64, s0: u64| {
-        let (w, s) = (w0 as f64, s0 as f64);
+        // Through i64 (the sums are far below 2⁶³): one conversion instruction, the same value.
+        let (w, s) = (w0 as i64 as f64, s0 as i64 as f64);
         let d = nf * s - sumf * w;
         (d * d, w * (nf - w), w, s)
     };
@@ -181,6 +183,32 @@ fn otsu_small(hist: &[u32]) -> Option<OtsuSplit> {
         sum,
         sum_sq,
     ))
+}
+
+/// Bit i set where bin i (< 64) of `hist` is not empty.
+fn occupied_bins(hist: &[u32]) -> u64 {
+    let hist = &hist[..hist.len().min(64)];
+    #[cfg(target_arch = "x86_64")]
+    if hist.len() == 64 {
+        // SAFETY: SSE2 is part of the x86_64 baseline; 64 counts.
+        return unsafe { occupied_bins_sse2(hist.try_into().expect("64 bins")) };
+    }
+    hist.iter().enumerate().fold(0u64, |b, (i, &c)| b | ((c != 0) as u64) << i)
+}
+
+/// [`occupied_bins`] four bins per compare.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "sse2")]
+fn occupied_bins_sse2(hist: &[u32; 64]) -> u64 {
+    use std::arch::x86_64::*;
+    let mut empty = 0u64;
+    for (g, four) in hist.chunks_exact(4).enumerate() {
+        // SAFETY: four u32 from a chunk of four.
+        let v = unsafe { _mm_loadu_si128(four.as_ptr() as *const __m128i) };
+        let zero = _mm_movemask_ps(_mm_castsi128_ps(_mm_cmpeq_epi32(v, _mm_setzero_si128()))) as u64;
+        empty |= zero << (4 * g);
+    }
+    !empty
 }
 
 /// The split at the best level, from the totals and that level's class sums.

@@ -85,11 +85,16 @@ pub(crate) fn noise_scale(f: &FrameRef, blobs: &[Blob]) -> f64 {
         let y = (b.y0 as usize + b.y1 as usize) / 2;
         let row = &f.px[y * f.width..(y + 1) * f.width];
         let (xa, xb) = (b.x0 as usize + 3, (b.x1 as usize).saturating_sub(3));
-        for x in xa..=xb {
-            let d = 2 * row[x] as i32 - row[x - 2] as i32 - row[x + 2] as i32;
-            hist[d.unsigned_abs().min(255) as usize] += 1;
-            n += 1;
+        if xb < xa {
+            continue;
         }
+        // Pixels xa − 2 ..= xb + 2 (one bounds check), and their second differences.
+        let seg = &row[xa - 2..xb + 3];
+        for w in seg.windows(5) {
+            let d = 2 * w[2] as i32 - w[0] as i32 - w[4] as i32;
+            hist[d.unsigned_abs().min(255) as usize] += 1;
+        }
+        n += xb + 1 - xa;
     }
     if n == 0 {
         return 0.0;

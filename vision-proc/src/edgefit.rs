@@ -255,6 +255,7 @@ struct SideColumns<'a> {
 }
 
 impl<'a> SideColumns<'a> {
+    #[inline]
     fn new(slots: &'a PeakSlots, span: &SideSpan) -> Self {
         let r = span.start..span.start + span.len;
         Self {

@@ -199,6 +199,7 @@ impl PeakSlots {
 
     /// Appends `n` slots without peaks and returns the index of the first. Allocates only
     /// when the frame needs more slots than any before.
+    #[inline]
     pub fn extend(&mut self, n: usize) -> usize {
         let start = self.len;
         let need = start + n + SLOT_SLACK;

@@ -268,24 +268,22 @@ pub fn threshold_by_column(
     out.reshape(width, height);
     let wpr = out.words_per_row;
     let mask = out.last_word_mask();
+    #[cfg(target_arch = "x86_64")]
+    if width >= 16 {
+        // Every row of `pixels`, every tile row of `thr` that `row_tile` names, and every
+        // word of `out`, checked once for the whole frame.
+        let tiles = row_tile[..height].iter().map(|&t| t as usize + 1).max().unwrap_or(0);
+        assert!(pixels.len() >= width * height && thr.len() >= tiles * width && out.bits.len() >= wpr * height);
+        // SAFETY: SSE2 is part of the x86_64 baseline; the bounds are checked above.
+        unsafe { threshold_frame_sse2(pixels, width, height, thr, row_tile, above, &mut out.bits, wpr, mask) };
+        return;
+    }
     for y in 0..height {
         let row = &pixels[y * width..(y + 1) * width];
         let t = &thr[row_tile[y] as usize * width..(row_tile[y] as usize + 1) * width];
         let dst = &mut out.bits[y * wpr..(y + 1) * wpr];
-        #[cfg(target_arch = "x86_64")]
-        let simd = width >= 16;
-        #[cfg(not(target_arch = "x86_64"))]
-        let simd = false;
-        if simd {
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: SSE2 is part of the x86_64 baseline; both rows hold `width` ≥ 16 bytes.
-            unsafe {
-                pack_row_sse2(row, t, dst)
-            };
-        } else {
-            for (w, (chunk, tc)) in row.chunks(64).zip(t.chunks(64)).enumerate() {
-                dst[w] = pack_above_each(chunk, tc);
-            }
+        for (w, (chunk, tc)) in row.chunks(64).zip(t.chunks(64)).enumerate() {
+            dst[w] = pack_above_each(chunk, tc);
         }
         if !above {
             for w in dst.iter_mut() {
@@ -296,49 +294,81 @@ pub fn threshold_by_column(
     }
 }
 
-/// Bits of (row[i] > t[i]) for a whole row of at least 16 pixels into its words, sixteen
-/// pixels a compare; the last, partial group is the row's last 16 bytes, shifted.
+/// [`threshold_by_column`] for frames at least 16 px wide: sixteen pixels a compare,
+/// the last, partial group from the row's last 16 bytes, shifted; complemented for `!above`.
+///
+/// # Safety
+/// `pixels` holds `height` rows of `width` ≥ 16, `thr` the tile rows `row_tile` names,
+/// `bits` `height` rows of `wpr` = ⌈width/64⌉ words.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "sse2")]
-fn pack_row_sse2(row: &[u8], t: &[u8], dst: &mut [u64]) {
+#[allow(clippy::too_many_arguments)]
+unsafe fn threshold_frame_sse2(
+    pixels: &[u8],
+    width: usize,
+    height: usize,
+    thr: &[u8],
+    row_tile: &[u8],
+    above: bool,
+    bits: &mut [u64],
+    wpr: usize,
+    mask: u64,
+) {
     use std::arch::x86_64::*;
-    let n = row.len();
-    assert!(n >= 16 && t.len() == n && dst.len() == n.div_ceil(64));
     let bias = _mm_set1_epi8(i8::MIN);
-    let above16 = |i: usize| -> u32 {
-        // SAFETY: i + 16 ≤ n for both rows (callers below).
-        let (v, tv) = unsafe {
+    let words = width / 64;
+    let rem = width - 64 * words;
+    let flip = if above { 0 } else { !0u64 };
+    for y in 0..height {
+        // SAFETY: row y of the pixels, its tile row of thresholds and row y of the words are
+        // inside their slices (the caller's bounds).
+        let (row, t, dst) = unsafe {
             (
-                _mm_loadu_si128(row.as_ptr().add(i) as *const __m128i),
-                _mm_loadu_si128(t.as_ptr().add(i) as *const __m128i),
+                pixels.as_ptr().add(y * width),
+                thr.as_ptr().add(row_tile[y] as usize * width),
+                bits.as_mut_ptr().add(y * wpr),
             )
         };
-        // Unsigned p > t is signed (p ^ 0x80) > (t ^ 0x80).
-        _mm_movemask_epi8(_mm_cmpgt_epi8(_mm_xor_si128(v, bias), _mm_xor_si128(tv, bias))) as u32
-    };
-    let words = n / 64;
-    for (k, d) in dst.iter_mut().enumerate().take(words) {
-        let i = 64 * k;
-        *d = above16(i) as u64
-            | (above16(i + 16) as u64) << 16
-            | (above16(i + 32) as u64) << 32
-            | (above16(i + 48) as u64) << 48;
-    }
-    let rem = n - 64 * words;
-    if rem > 0 {
-        let i = 64 * words;
-        let mut w = 0u64;
-        for j in 0..rem / 16 {
-            w |= (above16(i + 16 * j) as u64) << (16 * j);
+        let above16 = |i: usize| -> u32 {
+            // SAFETY: i + 16 ≤ width for both rows (the calls below).
+            let (v, tv) = unsafe {
+                (
+                    _mm_loadu_si128(row.add(i) as *const __m128i),
+                    _mm_loadu_si128(t.add(i) as *const __m128i),
+                )
+            };
+            // Unsigned p > t is signed (p ^ 0x80) > (t ^ 0x80).
+            _mm_movemask_epi8(_mm_cmpgt_epi8(_mm_xor_si128(v, bias), _mm_xor_si128(tv, bias))) as u32
+        };
+        for k in 0..words {
+            let i = 64 * k;
+            let w = above16(i) as u64
+                | (above16(i + 16) as u64) << 16
+                | (above16(i + 32) as u64) << 32
+                | (above16(i + 48) as u64) << 48;
+            // SAFETY: word k < wpr of row y.
+            unsafe { *dst.add(k) = w ^ flip };
         }
-        if !rem.is_multiple_of(16) {
-            w |= ((above16(n - 16) >> (16 - rem % 16)) as u64) << (16 * (rem / 16));
+        if rem > 0 {
+            let i = 64 * words;
+            let mut w = 0u64;
+            for j in 0..rem / 16 {
+                w |= (above16(i + 16 * j) as u64) << (16 * j);
+            }
+            if !rem.is_multiple_of(16) {
+                // The row's last 16 bytes, shifted down to the missing pixels.
+                w |= ((above16(width - 16) >> (16 - rem % 16)) as u64) << (16 * (rem / 16));
+            }
+            // SAFETY: word `words` < wpr of row y.
+            unsafe { *dst.add(words) = (w ^ flip) & mask };
+        } else if !above {
+            // SAFETY: the row's last word.
+            unsafe { *dst.add(wpr - 1) &= mask };
         }
-        dst[words] = w;
     }
 }
 
-/// Bits of (p[i] > t[i]) for up to 64 pixels (rows too narrow for [`pack_row_sse2`]).
+/// Bits of (p[i] > t[i]) for up to 64 pixels (rows too narrow for [`threshold_frame_sse2`]).
 #[inline]
 fn pack_above_each(chunk: &[u8], t: &[u8]) -> u64 {
     let mut w = 0u64;

@@ -2,7 +2,7 @@
 //!
 //! Components are found on runs (maximal horizontal stretches of foreground): each run is
 //! joined to the 8-connected runs of the row above with union–find, and per-component
-//! statistics (bounding box, area, first moments) are accumulated in the same pass. This
+//! statistics (bounding box, area) are accumulated in a second pass over the runs. This
 //! is the run-based labelling of Rosenfeld and Pfaltz (1966) in the form of He, Chao and
 //! Suzuki, "A run-based two-scan labeling algorithm" (IEEE TIP 17, 2008). Work is bounded
 //! by `max_runs`: a frame with more runs (noise, a checkerboard) is reported as
@@ -28,8 +28,6 @@ pub struct Blob {
     pub x1: u16,
     pub y1: u16,
     pub area: u32,
-    pub sum_x: u64,
-    pub sum_y: u64,
     /// Index into the run list of the component's first (top-left) run.
     pub first_run: u32,
     /// Left end of that run: with `y0`, the component's top-most, left-most pixel, where
@@ -130,14 +128,11 @@ impl Labeler {
                 slot as usize
             };
             let b = &mut blobs[bi];
-            let len = (r.x1 - r.x0) as u64;
+            let len = (r.x1 - r.x0) as u32;
             b.x0 = b.x0.min(r.x0);
             b.x1 = b.x1.max(r.x1 - 1);
             b.y1 = r.y;
-            b.area += len as u32;
-            // Σx over the run x0..x1−1.
-            b.sum_x += len * (r.x0 as u64 + r.x1 as u64 - 1) / 2;
-            b.sum_y += len * r.y as u64;
+            b.area += len;
         }
     }
 }
@@ -320,10 +315,8 @@ mod tests {
         assert_eq!(a.box_centre(), [0.5, 0.5]);
         let b = l.blobs[1]; // 8-connected diagonal chain
         assert_eq!((b.x0, b.y0, b.x1, b.y1, b.area), (4, 0, 6, 2, 4));
-        assert_eq!((b.sum_x, b.sum_y), (6 + 5 + 6 + 4, 1 + 1 + 2));
         let c = l.blobs[2];
         assert_eq!((c.x0, c.y0, c.x1, c.y1, c.area), (1, 4, 3, 4, 3));
-        assert_eq!(c.sum_x, 1 + 2 + 3);
         assert_eq!(c.first_run, l.runs.iter().position(|r| r.y == 4).expect("run") as u32);
     }
 

@@ -193,7 +193,9 @@ fn occupied_bins(hist: &[u32]) -> u64 {
         // SAFETY: SSE2 is part of the x86_64 baseline; 64 counts.
         return unsafe { occupied_bins_sse2(hist.try_into().expect("64 bins")) };
     }
-    hist.iter().enumerate().fold(0u64, |b, (i, &c)| b | ((c != 0) as u64) << i)
+    hist.iter()
+        .enumerate()
+        .fold(0u64, |b, (i, &c)| b | ((c != 0) as u64) << i)
 }
 
 /// [`occupied_bins`] four bins per compare.

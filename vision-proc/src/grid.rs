@@ -37,6 +37,19 @@ pub struct GridLayout {
 /// that have no measured cup. `angle_rad` (the grid's x axis is (cos a, sin a)) orients the
 /// nominal pitch until enough cups are measured to fit it. Needs at least one measured cup;
 /// otherwise nothing is filled.
+/// `x.round() as i32` (halves away from zero, saturating) without the libm call that
+/// `round` is on baseline x86-64.
+#[inline]
+fn round_i32(x: f64) -> i32 {
+    if !(x.abs() < 1e9) {
+        return x.round() as i32;
+    }
+    let i = x as i64;
+    // Exact: |x| < 2⁵², so x − i is computed without rounding.
+    let frac = x - i as f64;
+    (i + (frac >= 0.5) as i64 - (frac <= -0.5) as i64) as i32
+}
+
 pub fn complete(cups: &[GridInput], spec: &GridSpec, angle_rad: f64, frame_centre: [f64; 2], out: &mut GridLayout) {
     out.cell_of.clear();
     out.filled.clear();
@@ -61,7 +74,7 @@ pub fn complete(cups: &[GridInput], spec: &GridSpec, angle_rad: f64, frame_centr
         let det = a[0] * b[1] - a[1] * b[0];
         let u = (d[0] * b[1] - d[1] * b[0]) / det;
         let v = (a[0] * d[1] - a[1] * d[0]) / det;
-        (u.round() as i32, v.round() as i32)
+        (round_i32(u), round_i32(v))
     };
     // Fit origin and pitch vectors p = o + u·a + v·b to the measured cups when they span
     // two rows and two columns (affine: follows rotation, scale and shear of the substrate).
@@ -196,6 +209,20 @@ fn solve3(m: [[f64; 3]; 3], r: [f64; 3]) -> Option<[f64; 3]> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn round_i32_is_round() {
+        let mut x = -7.25f64;
+        while x < 7.3 {
+            for y in [x, x + 1e-12, x - 1e-12, 0.49999999999999994, -0.49999999999999994, 2.5, -2.5] {
+                assert_eq!(round_i32(y), y.round() as i32, "{y}");
+            }
+            x += 0.125;
+        }
+        for y in [f64::NAN, 1e300, -1e300, 3e9] {
+            assert_eq!(round_i32(y), y.round() as i32, "{y}");
+        }
+    }
 
     const SPEC: GridSpec = GridSpec {
         pitch_x_px: 44.0,

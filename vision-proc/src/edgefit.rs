@@ -270,38 +270,39 @@ impl<'a> SideColumns<'a> {
     }
 
     /// The edge point of profile `i`: across the side, from the peak sample's offset with
-    /// the frame's curvature `kappa` (or, with `per_profile`, the profile's own when it has
-    /// one); and whether it counts (a peak, and a vertex near its sample).
+    /// the frame's squared peak width `width2` (or, with `per_profile`, the profile's own
+    /// when it has a curvature); and whether it counts (a peak, and a vertex near its
+    /// sample).
     #[inline(always)]
-    fn point(&self, i: usize, kappa: f32, per_profile: bool) -> (f32, bool) {
+    fn point(&self, i: usize, width2: f32, per_profile: bool) -> (f32, bool) {
         let own = self.curvature[i];
-        let kk = if per_profile && own < -1e-3 { own } else { kappa };
-        let d = peak_offset(self.p[i], self.q[i], kk);
+        let w2 = if per_profile && own < -1e-3 { -1.0 / own } else { width2 };
+        let d = peak_offset(self.p[i], self.q[i], w2);
         (self.k[i] + d, (self.valid[i] != 0) & (d.abs() <= MAX_PEAK_OFFSET))
     }
 }
 
 /// One pass over a side's slots: the sums of its edge points (u along the side from
 /// `along0`, v across it) for the rectangle fit, and the sum of their ln g.
-fn side_sums(slots: &PeakSlots, span: &SideSpan, kappa: f32, per_profile: bool, along0: f32) -> (SideSums, f32) {
+fn side_sums(slots: &PeakSlots, span: &SideSpan, width2: f32, per_profile: bool, along0: f32) -> (SideSums, f32) {
     let cols = SideColumns::new(slots, span);
     #[cfg(target_arch = "x86_64")]
     {
         // SAFETY: SSE2 is part of the x86_64 baseline.
-        unsafe { side_sums_sse2(&cols, span.from, along0, kappa, per_profile) }
+        unsafe { side_sums_sse2(&cols, span.from, along0, width2, per_profile) }
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        side_sums_scalar(&cols, span.from, along0, kappa, per_profile)
+        side_sums_scalar(&cols, span.from, along0, width2, per_profile)
     }
 }
 
 /// [`side_sums`] one profile at a time, in order.
 #[cfg_attr(target_arch = "x86_64", allow(dead_code))]
-fn side_sums_scalar(cols: &SideColumns, from: i32, along0: f32, kappa: f32, per_profile: bool) -> (SideSums, f32) {
+fn side_sums_scalar(cols: &SideColumns, from: i32, along0: f32, width2: f32, per_profile: bool) -> (SideSums, f32) {
     let (mut s, mut lb) = (SideSums::default(), 0f32);
     for i in 0..cols.k.len() {
-        let (e, ok) = cols.point(i, kappa, per_profile);
+        let (e, ok) = cols.point(i, width2, per_profile);
         if ok {
             // Integers and a half-integer below 2²⁴: the f32 difference is the exact one,
             // rounded once.
@@ -322,7 +323,7 @@ fn side_sums_scalar(cols: &SideColumns, from: i32, along0: f32, kappa: f32, per_
 /// [`SideColumns::point`] (so the same points), the sums in f64 lanes.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "sse2")]
-fn side_sums_sse2(cols: &SideColumns, from: i32, along0: f32, kappa: f32, per_profile: bool) -> (SideSums, f32) {
+fn side_sums_sse2(cols: &SideColumns, from: i32, along0: f32, width2: f32, per_profile: bool) -> (SideSums, f32) {
     use std::arch::x86_64::*;
     let n = cols.k.len();
     let full = n / 4 * 4;
@@ -330,7 +331,7 @@ fn side_sums_sse2(cols: &SideColumns, from: i32, along0: f32, kappa: f32, per_pr
     // [n, Σu, Σv, Σu², Σuv, Σv²], low and high lane pairs.
     let mut acc = [[z; 2]; 6];
     let mut lbs = _mm_setzero_ps();
-    let (kap, own_min, max_off) = (_mm_set1_ps(kappa), _mm_set1_ps(-1e-3), _mm_set1_ps(MAX_PEAK_OFFSET));
+    let (w2f, own_min, max_off) = (_mm_set1_ps(width2), _mm_set1_ps(-1e-3), _mm_set1_ps(MAX_PEAK_OFFSET));
     let (sign, one, a0) = (_mm_set1_ps(-0.0), _mm_set1_ps(1.0), _mm_set1_ps(along0));
     let load = |v: &[f32], j: usize| {
         let v: &[f32; 4] = v[j..j + 4].try_into().expect("four lanes");
@@ -345,14 +346,15 @@ fn side_sums_sse2(cols: &SideColumns, from: i32, along0: f32, kappa: f32, per_pr
             load(cols.curvature, j),
             load(cols.lb, j),
         );
-        let kk = if per_profile {
+        let w2 = if per_profile {
             let m = _mm_cmplt_ps(cv, own_min);
-            _mm_or_ps(_mm_and_ps(m, cv), _mm_andnot_ps(m, kap))
+            let own = _mm_div_ps(_mm_set1_ps(-1.0), cv);
+            _mm_or_ps(_mm_and_ps(m, own), _mm_andnot_ps(m, w2f))
         } else {
-            kap
+            w2f
         };
-        // d = −p/κ + q, e = k + d (as peak_offset and SideColumns::point).
-        let d = _mm_add_ps(_mm_div_ps(_mm_xor_ps(p, sign), kk), q);
+        // d = p·s² + q, e = k + d (as peak_offset and SideColumns::point).
+        let d = _mm_add_ps(_mm_mul_ps(p, w2), q);
         let e = _mm_add_ps(k, d);
         let valid = u32::from_le_bytes(cols.valid[j..j + 4].try_into().expect("four bytes"));
         let vz = _mm_setzero_si128();
@@ -398,7 +400,7 @@ fn side_sums_sse2(cols: &SideColumns, from: i32, along0: f32, kappa: f32, per_pr
         lb: &cols.lb[full..],
         valid: &cols.valid[full..],
     };
-    let (t, tlb) = side_sums_scalar(&tail, from + full as i32, along0, kappa, per_profile);
+    let (t, tlb) = side_sums_scalar(&tail, from + full as i32, along0, width2, per_profile);
     let sums = SideSums {
         n: total(acc[0]) + t.n,
         u: total(acc[1]) + t.u,
@@ -415,7 +417,7 @@ fn side_sums_sse2(cols: &SideColumns, from: i32, along0: f32, kappa: f32, per_pr
 fn side_residuals(
     slots: &PeakSlots,
     span: &SideSpan,
-    kappa: f32,
+    width2: f32,
     per_profile: bool,
     along0: f32,
     line: (f64, f64),
@@ -425,11 +427,11 @@ fn side_residuals(
     #[cfg(target_arch = "x86_64")]
     {
         // SAFETY: SSE2 is part of the x86_64 baseline.
-        unsafe { side_residuals_sse2(&cols, span.from, along0, kappa, per_profile, line, tol) }
+        unsafe { side_residuals_sse2(&cols, span.from, along0, width2, per_profile, line, tol) }
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        side_residuals_scalar(&cols, span.from, along0, kappa, per_profile, line, tol)
+        side_residuals_scalar(&cols, span.from, along0, width2, per_profile, line, tol)
     }
 }
 
@@ -439,14 +441,14 @@ fn side_residuals_scalar(
     cols: &SideColumns,
     from: i32,
     along0: f32,
-    kappa: f32,
+    width2: f32,
     per_profile: bool,
     (a, b): (f64, f64),
     tol: f64,
 ) -> (f64, bool) {
     let (mut ss, mut big) = (0f64, false);
     for i in 0..cols.k.len() {
-        let (e, ok) = cols.point(i, kappa, per_profile);
+        let (e, ok) = cols.point(i, width2, per_profile);
         let u = (from + i as i32) as f32 - along0;
         let r = if ok { e as f64 - a - b * u as f64 } else { 0.0 };
         ss += r * r;
@@ -463,7 +465,7 @@ fn side_residuals_sse2(
     cols: &SideColumns,
     from: i32,
     along0: f32,
-    kappa: f32,
+    width2: f32,
     per_profile: bool,
     (a, b): (f64, f64),
     tol: f64,
@@ -471,7 +473,7 @@ fn side_residuals_sse2(
     use std::arch::x86_64::*;
     let n = cols.k.len();
     let full = n / 4 * 4;
-    let (kap, own_min, max_off) = (_mm_set1_ps(kappa), _mm_set1_ps(-1e-3), _mm_set1_ps(MAX_PEAK_OFFSET));
+    let (w2f, own_min, max_off) = (_mm_set1_ps(width2), _mm_set1_ps(-1e-3), _mm_set1_ps(MAX_PEAK_OFFSET));
     let (sign, a0) = (_mm_set1_ps(-0.0), _mm_set1_ps(along0));
     let (av, bv, tolv, abs_mask) = (_mm_set1_pd(a), _mm_set1_pd(b), _mm_set1_pd(tol), _mm_set1_pd(-0.0));
     let load = |v: &[f32], j: usize| {
@@ -488,13 +490,14 @@ fn side_residuals_sse2(
             load(cols.q, j),
             load(cols.curvature, j),
         );
-        let kk = if per_profile {
+        let w2 = if per_profile {
             let m = _mm_cmplt_ps(cv, own_min);
-            _mm_or_ps(_mm_and_ps(m, cv), _mm_andnot_ps(m, kap))
+            let own = _mm_div_ps(_mm_set1_ps(-1.0), cv);
+            _mm_or_ps(_mm_and_ps(m, own), _mm_andnot_ps(m, w2f))
         } else {
-            kap
+            w2f
         };
-        let d = _mm_add_ps(_mm_div_ps(_mm_xor_ps(p, sign), kk), q);
+        let d = _mm_add_ps(_mm_mul_ps(p, w2), q);
         let e = _mm_add_ps(k, d);
         let valid = u32::from_le_bytes(cols.valid[j..j + 4].try_into().expect("four bytes"));
         let vz = _mm_setzero_si128();
@@ -534,14 +537,21 @@ fn side_residuals_sse2(
         lb: &cols.lb[full..],
         valid: &cols.valid[full..],
     };
-    let (ts, tbig) = side_residuals_scalar(&tail, from + full as i32, along0, kappa, per_profile, (a, b), tol);
+    let (ts, tbig) = side_residuals_scalar(&tail, from + full as i32, along0, width2, per_profile, (a, b), tol);
     (total + ts, tbig || _mm_movemask_pd(big) != 0)
 }
 
 /// Whether two neighbouring profiles of a side are dips: a peak whose ln g lies below the
-/// side's `level` by more than max(4·σ_g/g, 0.3), σ_g the noise of a difference.
+/// side's `level` by more than max(4·σ_g/g, 0.3), σ_g the noise of a difference (4·σ_g/g
+/// being the noise of ln g in four widths).
 fn adjacent_dips(cols: &SideColumns, level: f32, sigma_g: f32) -> bool {
-    let dip = |i: usize| (cols.valid[i] != 0) & (cols.lb[i] < level - (4.0 * sigma_g / cols.g[i]).max(0.3));
+    // lb < level − max(4σ/g, 0.3), without the division: the deficit beyond 0.3 and, times
+    // g (> 0 for a peak), beyond 4σ.
+    let four_sigma = 4.0 * sigma_g;
+    let dip = |i: usize| {
+        let deficit = level - cols.lb[i];
+        (cols.valid[i] != 0) & (deficit > 0.3) & (deficit * cols.g[i] > four_sigma)
+    };
     let n = cols.lb.len();
     // SAFETY: SSE2 is part of the x86_64 baseline.
     #[cfg(target_arch = "x86_64")]
@@ -563,8 +573,8 @@ fn adjacent_dips(cols: &SideColumns, level: f32, sigma_g: f32) -> bool {
 }
 
 /// [`adjacent_dips`] four profiles at a time over the first ⌊n/4⌋·4: whether it found a pair,
-/// how many profiles it looked at, and whether the last of them is a dip. (The same f32
-/// operations; `max(x, 0.3)` as `_mm_max_ps(x, 0.3)`, which also gives 0.3 for a NaN x.)
+/// how many profiles it looked at, and whether the last of them is a dip (the same f32
+/// operations).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "sse2")]
 fn adjacent_dips_sse2(cols: &SideColumns, level: f32, sigma_g: f32) -> (bool, usize, bool) {
@@ -578,8 +588,12 @@ fn adjacent_dips_sse2(cols: &SideColumns, level: f32, sigma_g: f32) -> (bool, us
     };
     let mut prev = 0u32;
     for j in (0..full).step_by(4) {
-        let tol = _mm_max_ps(_mm_div_ps(four_sigma, load(cols.g, j)), floor);
-        let faint = _mm_movemask_ps(_mm_cmplt_ps(load(cols.lb, j), _mm_sub_ps(levelv, tol))) as u32;
+        let deficit = _mm_sub_ps(levelv, load(cols.lb, j));
+        let faint = _mm_and_ps(
+            _mm_cmpgt_ps(deficit, floor),
+            _mm_cmpgt_ps(_mm_mul_ps(deficit, load(cols.g, j)), four_sigma),
+        );
+        let faint = _mm_movemask_ps(faint) as u32;
         let valid = u32::from_le_bytes(cols.valid[j..j + 4].try_into().expect("four bytes"));
         // One bit per lane: the valid bytes are 0 or 1.
         let valid = (valid & 1) | (valid >> 7 & 2) | (valid >> 14 & 4) | (valid >> 21 & 8);
@@ -598,14 +612,14 @@ fn adjacent_dips_sse2(cols: &SideColumns, level: f32, sigma_g: f32) -> (bool, us
 fn side_points(
     slots: &PeakSlots,
     span: &SideSpan,
-    kappa: f32,
+    width2: f32,
     per_profile: bool,
     along0: f32,
     pts: &mut Vec<[f32; 2]>,
 ) {
     let cols = SideColumns::new(slots, span);
     for i in 0..span.len {
-        let (e, ok) = cols.point(i, kappa, per_profile);
+        let (e, ok) = cols.point(i, width2, per_profile);
         if ok {
             pts.push([(span.from + i as i32) as f32 - along0, e]);
         }
@@ -626,12 +640,14 @@ pub(crate) fn edgefit_centre(
     let c = b.box_centre();
     let per_profile = width == PeakWidth::PerProfile;
     // Per side: the curvature of its profiles, and the box centre along it.
-    let side_kappa = |side: usize| kappa[usize::from(side >= LEFT)];
+    // The squared peak widths −1/κ of vertical and horizontal profiles.
+    let width2 = kappa.map(|k| -1.0 / k);
+    let side_width2 = |side: usize| width2[usize::from(side >= LEFT)];
     let along0 = |side: usize| if side < LEFT { c[0] } else { c[1] } as f32;
     let mut sums = [SideSums::default(); 4];
     let mut step = [0f32; 4];
     for (side, span) in spans.iter().enumerate() {
-        let (s, lb) = side_sums(slots.of(span), span, side_kappa(side), per_profile, along0(side));
+        let (s, lb) = side_sums(slots.of(span), span, side_width2(side), per_profile, along0(side));
         sums[side] = s;
         step[side] = lb / (s.n as usize).max(1) as f32;
     }
@@ -676,8 +692,8 @@ pub(crate) fn edgefit_centre(
             let (mut ss, mut big) = (0f64, false);
             for (side, span) in spans.iter().enumerate() {
                 let line = first.line(side);
-                let (kappa, along0) = (side_kappa(side), along0(side));
-                let (s, b) = side_residuals(slots.of(span), span, kappa, per_profile, along0, line, MIN_TOL);
+                let (width2, along0) = (side_width2(side), along0(side));
+                let (s, b) = side_residuals(slots.of(span), span, width2, per_profile, along0, line, MIN_TOL);
                 ss += s;
                 big |= b;
             }
@@ -690,8 +706,8 @@ pub(crate) fn edgefit_centre(
             } else {
                 pts.clear();
                 for (side, span) in spans.iter().enumerate() {
-                    let (kappa, along0) = (side_kappa(side), along0(side));
-                    side_points(slots.of(span), span, kappa, per_profile, along0, &mut pts.sides[side]);
+                    let (width2, along0) = (side_width2(side), along0(side));
+                    side_points(slots.of(span), span, width2, per_profile, along0, &mut pts.sides[side]);
                 }
                 fit_rect(pts, min_points, MIN_TOL, scratch).ok_or(Rejection::FewEdgePoints)?
             }
@@ -764,15 +780,21 @@ mod tests {
             let cols = SideColumns::new(&slots, &span);
             // Dips: one profile at a time.
             let (level, sigma_g) = (3.0 + (round % 9) as f32 * 0.4, 2.0 + (round % 5) as f32);
-            let dip = |i: usize| (cols.valid[i] != 0) & (cols.lb[i] < level - (4.0 * sigma_g / cols.g[i]).max(0.3));
+            // lb < level − max(4σ/g, 0.3), without the division: the deficit beyond 0.3 and, times
+            // g (> 0 for a peak), beyond 4σ.
+            let four_sigma = 4.0 * sigma_g;
+            let dip = |i: usize| {
+                let deficit = level - cols.lb[i];
+                (cols.valid[i] != 0) & (deficit > 0.3) & (deficit * cols.g[i] > four_sigma)
+            };
             let want = (1..n).any(|i| dip(i) && dip(i - 1));
             assert_eq!(adjacent_dips(&cols, level, sigma_g), want, "round {round}");
             // Residuals against a line.
             let per_profile = round % 2 == 0;
             let line = (0.3 - (round % 7) as f64 * 0.1, 0.01 * (round % 3) as f64);
             let tol = 0.2 + (round % 4) as f64 * 0.3;
-            let (ws, wb) = side_residuals_scalar(&cols, span.from, 2.5, -0.7, per_profile, line, tol);
-            let (gs, gb) = side_residuals(&slots, &span, -0.7, per_profile, 2.5, line, tol);
+            let (ws, wb) = side_residuals_scalar(&cols, span.from, 2.5, 1.4, per_profile, line, tol);
+            let (gs, gb) = side_residuals(&slots, &span, 1.4, per_profile, 2.5, line, tol);
             assert!((gs - ws).abs() <= 1e-9 * (1.0 + ws), "round {round}: {gs} vs {ws}");
             assert_eq!(gb, wb, "round {round}");
         }
@@ -790,8 +812,8 @@ mod tests {
             };
             for per_profile in [false, true] {
                 let cols = SideColumns::new(&slots, &span);
-                let (want, want_lb) = side_sums_scalar(&cols, span.from, 55.5, -0.6, per_profile);
-                let (got, got_lb) = side_sums(&slots, &span, -0.6, per_profile, 55.5);
+                let (want, want_lb) = side_sums_scalar(&cols, span.from, 55.5, 1.6, per_profile);
+                let (got, got_lb) = side_sums(&slots, &span, 1.6, per_profile, 55.5);
                 let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * (1.0 + a.abs());
                 assert_eq!(got.n, want.n, "n {n}");
                 for (g, w) in [

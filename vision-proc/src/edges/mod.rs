@@ -131,8 +131,9 @@ impl PeakSample {
 /// not describe one peak.
 pub const MAX_PEAK_OFFSET: f32 = 0.75;
 
-/// The vertex's offset from the peak sample, δ = −p/κ + q, from a sample's two terms and the
-/// curvature `kappa` (< 0) of the log-gradient.
+/// The vertex's offset from the peak sample, δ = −p/κ + q = p·s² + q, from a sample's two
+/// terms and the squared width s² = −1/κ of the log-gradient's parabola (κ < 0 its
+/// curvature; the width is known per frame, so the division is made once, not per profile).
 ///
 /// The derivative of a blurred step is the line-spread function, close to a Gaussian,
 /// whose logarithm is a parabola of curvature −1/s². With s known for the frame (all
@@ -140,8 +141,8 @@ pub const MAX_PEAK_OFFSET: f32 = 0.75;
 /// weighted least squares over the samples near the peak. That is less noisy than a
 /// free three-point fit and works with samples missing at the frame's border.
 #[inline(always)]
-pub fn peak_offset(p: f32, q: f32, kappa: f32) -> f32 {
-    -p / kappa + q
+pub fn peak_offset(p: f32, q: f32, width2: f32) -> f32 {
+    p * width2 + q
 }
 
 /// Room past the last slot of a [`PeakSlots`]: the SIMD kernels store whole groups of

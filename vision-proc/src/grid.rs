@@ -41,7 +41,8 @@ pub struct GridLayout {
 /// `round` is on baseline x86-64.
 #[inline]
 fn round_i32(x: f64) -> i32 {
-    if !(x.abs() < 1e9) {
+    // NaN and huge values: the library's rounding (and `as` saturation).
+    if x.is_nan() || x.abs() >= 1e9 {
         return x.round() as i32;
     }
     let i = x as i64;

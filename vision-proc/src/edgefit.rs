@@ -618,12 +618,19 @@ fn side_points(
     pts: &mut Vec<[f32; 2]>,
 ) {
     let cols = SideColumns::new(slots, span);
-    for i in 0..span.len {
+    // The points that count in order, without branches: every slot up to the count is
+    // written, the count only moves past those that count. (The vector keeps the capacity
+    // the detector gave it, so `resize` does not allocate.)
+    let (start, n) = (pts.len(), span.len);
+    pts.resize(start + n, [0.0; 2]);
+    let out = &mut pts[start..];
+    let mut m = 0;
+    for i in 0..n {
         let (e, ok) = cols.point(i, width2, per_profile);
-        if ok {
-            pts.push([(span.from + i as i32) as f32 - along0, e]);
-        }
+        out[m.min(n - 1)] = [(span.from + i as i32) as f32 - along0, e];
+        m += ok as usize;
     }
+    pts.truncate(start + m);
 }
 
 /// Ours: sub-pixel edge points along the whole length of each side, a robust rectangle fit
@@ -689,16 +696,29 @@ pub(crate) fn edgefit_centre(
     let rect = match settled_from_sums(first, &sums, MIN_TOL) {
         Some(rect) => rect,
         None => {
-            let (mut ss, mut big) = (0f64, false);
-            for (side, span) in spans.iter().enumerate() {
-                let line = first.line(side);
-                let (width2, along0) = (side_width2(side), along0(side));
-                let (s, b) = side_residuals(slots.of(span), span, width2, per_profile, along0, line, MIN_TOL);
-                ss += s;
-                big |= b;
+            // The residual pass only where it is likely to settle the fit: with an RMS (from
+            // the sums) above a quarter of the tolerance, some residual of the ~80 is
+            // almost surely beyond it, and the robust fit follows anyway. (Either way the
+            // same fit results, up to the rounding of the sums.)
+            let total = sums.iter().map(|s| s.n).sum::<f64>();
+            let ss_sums: f64 = (0..4)
+                .map(|s| {
+                    let (a, b) = first.line(s);
+                    sums[s].squared_residuals(a, b)
+                })
+                .sum();
+            let likely_settles = ss_sums <= total * (0.25 * MIN_TOL).powi(2);
+            let (mut ss, mut big) = (0f64, !likely_settles);
+            if likely_settles {
+                for (side, span) in spans.iter().enumerate() {
+                    let line = first.line(side);
+                    let (width2, along0) = (side_width2(side), along0(side));
+                    let (s, b) = side_residuals(slots.of(span), span, width2, per_profile, along0, line, MIN_TOL);
+                    ss += s;
+                    big |= b;
+                }
             }
             if !big {
-                let total = sums.iter().map(|s| s.n).sum::<f64>();
                 RectFit {
                     rms: (ss / total.max(1.0)).sqrt(),
                     ..first

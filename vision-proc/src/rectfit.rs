@@ -86,7 +86,7 @@ impl SideSums {
     /// Σ(v − a − b·u)² from the sums. The points are local to the cup (|u|, |v| of tens of
     /// px, residuals of hundredths), so the cancellation costs about 1e−11 of the result.
     #[inline]
-    fn squared_residuals(&self, a: f64, b: f64) -> f64 {
+    pub(crate) fn squared_residuals(&self, a: f64, b: f64) -> f64 {
         self.vv - 2.0 * a * self.v - 2.0 * b * self.uv + self.n * a * a + 2.0 * a * b * self.u + b * b * self.uu
     }
 }

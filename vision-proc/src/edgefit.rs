@@ -269,6 +269,20 @@ impl<'a> SideColumns<'a> {
         }
     }
 
+    /// The profiles from `i` on.
+    #[cfg(target_arch = "x86_64")]
+    fn tail(&self, i: usize) -> SideColumns<'a> {
+        SideColumns {
+            k: &self.k[i..],
+            g: &self.g[i..],
+            p: &self.p[i..],
+            q: &self.q[i..],
+            curvature: &self.curvature[i..],
+            lb: &self.lb[i..],
+            valid: &self.valid[i..],
+        }
+    }
+
     /// The edge point of profile `i`: across the side, from the peak sample's offset with
     /// the frame's squared peak width `width2` (or, with `per_profile`, the profile's own
     /// when it has a curvature); and whether it counts (a peak, and a vertex near its
@@ -319,6 +333,54 @@ fn side_sums_scalar(cols: &SideColumns, from: i32, along0: f32, width2: f32, per
     (s, lb)
 }
 
+/// Four edge points of a side's slots j .. j + 4 in SSE2 lanes, with the operations of
+/// [`SideColumns::point`] (so the same points): the position across the side, whether it
+/// counts (all ones), and the position along it, u = from + j + lane − along0.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "sse2")]
+#[inline]
+fn points4(
+    cols: &SideColumns,
+    j: usize,
+    from: i32,
+    along0: f32,
+    width2: f32,
+    per_profile: bool,
+) -> [std::arch::x86_64::__m128; 3] {
+    use std::arch::x86_64::*;
+    let load = |v: &[f32]| {
+        let v: &[f32; 4] = v[j..j + 4].try_into().expect("four lanes");
+        // SAFETY: four f32 from an array of four.
+        unsafe { _mm_loadu_ps(v.as_ptr()) }
+    };
+    let (k, p, q) = (load(cols.k), load(cols.p), load(cols.q));
+    let w2 = if per_profile {
+        let cv = load(cols.curvature);
+        let m = _mm_cmplt_ps(cv, _mm_set1_ps(-1e-3));
+        let own = _mm_div_ps(_mm_set1_ps(-1.0), cv);
+        _mm_or_ps(_mm_and_ps(m, own), _mm_andnot_ps(m, _mm_set1_ps(width2)))
+    } else {
+        _mm_set1_ps(width2)
+    };
+    // d = p·s² + q, e = k + d (as peak_offset and SideColumns::point).
+    let d = _mm_add_ps(_mm_mul_ps(p, w2), q);
+    let e = _mm_add_ps(k, d);
+    let valid = u32::from_le_bytes(cols.valid[j..j + 4].try_into().expect("four bytes"));
+    let vz = _mm_setzero_si128();
+    let v32 = _mm_unpacklo_epi16(_mm_unpacklo_epi8(_mm_cvtsi32_si128(valid as i32), vz), vz);
+    let ok = _mm_and_ps(
+        _mm_castsi128_ps(_mm_cmpgt_epi32(v32, vz)),
+        _mm_cmple_ps(_mm_andnot_ps(_mm_set1_ps(-0.0), d), _mm_set1_ps(MAX_PEAK_OFFSET)),
+    );
+    // Integers and a half-integer below 2²⁴: the f32 difference is the exact one.
+    let jj = from + j as i32;
+    let u = _mm_sub_ps(
+        _mm_cvtepi32_ps(_mm_setr_epi32(jj, jj + 1, jj + 2, jj + 3)),
+        _mm_set1_ps(along0),
+    );
+    [e, ok, u]
+}
+
 /// [`side_sums`] four profiles at a time: the points in f32 lanes with the operations of
 /// [`SideColumns::point`] (so the same points), the sums in f64 lanes.
 #[cfg(target_arch = "x86_64")]
@@ -331,40 +393,12 @@ fn side_sums_sse2(cols: &SideColumns, from: i32, along0: f32, width2: f32, per_p
     // [n, Σu, Σv, Σu², Σuv, Σv²], low and high lane pairs.
     let mut acc = [[z; 2]; 6];
     let mut lbs = _mm_setzero_ps();
-    let (w2f, own_min, max_off) = (_mm_set1_ps(width2), _mm_set1_ps(-1e-3), _mm_set1_ps(MAX_PEAK_OFFSET));
-    let (sign, one, a0) = (_mm_set1_ps(-0.0), _mm_set1_ps(1.0), _mm_set1_ps(along0));
-    let load = |v: &[f32], j: usize| {
-        let v: &[f32; 4] = v[j..j + 4].try_into().expect("four lanes");
-        // SAFETY: four f32 from an array of four.
-        unsafe { _mm_loadu_ps(v.as_ptr()) }
-    };
+    let one = _mm_set1_ps(1.0);
     for j in (0..full).step_by(4) {
-        let (k, p, q, cv, lb) = (
-            load(cols.k, j),
-            load(cols.p, j),
-            load(cols.q, j),
-            load(cols.curvature, j),
-            load(cols.lb, j),
-        );
-        let w2 = if per_profile {
-            let m = _mm_cmplt_ps(cv, own_min);
-            let own = _mm_div_ps(_mm_set1_ps(-1.0), cv);
-            _mm_or_ps(_mm_and_ps(m, own), _mm_andnot_ps(m, w2f))
-        } else {
-            w2f
-        };
-        // d = p·s² + q, e = k + d (as peak_offset and SideColumns::point).
-        let d = _mm_add_ps(_mm_mul_ps(p, w2), q);
-        let e = _mm_add_ps(k, d);
-        let valid = u32::from_le_bytes(cols.valid[j..j + 4].try_into().expect("four bytes"));
-        let vz = _mm_setzero_si128();
-        let v32 = _mm_unpacklo_epi16(_mm_unpacklo_epi8(_mm_cvtsi32_si128(valid as i32), vz), vz);
-        let ok = _mm_and_ps(
-            _mm_castsi128_ps(_mm_cmpgt_epi32(v32, vz)),
-            _mm_cmple_ps(_mm_andnot_ps(sign, d), max_off),
-        );
-        let jj = from + j as i32;
-        let u = _mm_sub_ps(_mm_cvtepi32_ps(_mm_setr_epi32(jj, jj + 1, jj + 2, jj + 3)), a0);
+        let [e, ok, u] = points4(cols, j, from, along0, width2, per_profile);
+        let lb: &[f32; 4] = cols.lb[j..j + 4].try_into().expect("four lanes");
+        // SAFETY: four f32 from an array of four.
+        let lb = unsafe { _mm_loadu_ps(lb.as_ptr()) };
         let (w, u, v) = (_mm_and_ps(ok, one), _mm_and_ps(ok, u), _mm_and_ps(ok, e));
         lbs = _mm_add_ps(lbs, _mm_and_ps(ok, lb));
         for h in 0..2 {
@@ -391,15 +425,7 @@ fn side_sums_sse2(cols: &SideColumns, from: i32, along0: f32, width2: f32, per_p
     let mut lb4 = [0f32; 4];
     // SAFETY: four f32 into an array of four.
     unsafe { _mm_storeu_ps(lb4.as_mut_ptr(), lbs) };
-    let tail = SideColumns {
-        k: &cols.k[full..],
-        g: &cols.g[full..],
-        p: &cols.p[full..],
-        q: &cols.q[full..],
-        curvature: &cols.curvature[full..],
-        lb: &cols.lb[full..],
-        valid: &cols.valid[full..],
-    };
+    let tail = cols.tail(full);
     let (t, tlb) = side_sums_scalar(&tail, from + full as i32, along0, width2, per_profile);
     let sums = SideSums {
         n: total(acc[0]) + t.n,
@@ -473,41 +499,11 @@ fn side_residuals_sse2(
     use std::arch::x86_64::*;
     let n = cols.k.len();
     let full = n / 4 * 4;
-    let (w2f, own_min, max_off) = (_mm_set1_ps(width2), _mm_set1_ps(-1e-3), _mm_set1_ps(MAX_PEAK_OFFSET));
-    let (sign, a0) = (_mm_set1_ps(-0.0), _mm_set1_ps(along0));
     let (av, bv, tolv, abs_mask) = (_mm_set1_pd(a), _mm_set1_pd(b), _mm_set1_pd(tol), _mm_set1_pd(-0.0));
-    let load = |v: &[f32], j: usize| {
-        let v: &[f32; 4] = v[j..j + 4].try_into().expect("four lanes");
-        // SAFETY: four f32 from an array of four.
-        unsafe { _mm_loadu_ps(v.as_ptr()) }
-    };
     let mut ss = [_mm_setzero_pd(); 2];
     let mut big = _mm_setzero_pd();
     for j in (0..full).step_by(4) {
-        let (k, p, q, cv) = (
-            load(cols.k, j),
-            load(cols.p, j),
-            load(cols.q, j),
-            load(cols.curvature, j),
-        );
-        let w2 = if per_profile {
-            let m = _mm_cmplt_ps(cv, own_min);
-            let own = _mm_div_ps(_mm_set1_ps(-1.0), cv);
-            _mm_or_ps(_mm_and_ps(m, own), _mm_andnot_ps(m, w2f))
-        } else {
-            w2f
-        };
-        let d = _mm_add_ps(_mm_mul_ps(p, w2), q);
-        let e = _mm_add_ps(k, d);
-        let valid = u32::from_le_bytes(cols.valid[j..j + 4].try_into().expect("four bytes"));
-        let vz = _mm_setzero_si128();
-        let v32 = _mm_unpacklo_epi16(_mm_unpacklo_epi8(_mm_cvtsi32_si128(valid as i32), vz), vz);
-        let ok = _mm_and_ps(
-            _mm_castsi128_ps(_mm_cmpgt_epi32(v32, vz)),
-            _mm_cmple_ps(_mm_andnot_ps(sign, d), max_off),
-        );
-        let jj = from + j as i32;
-        let u = _mm_sub_ps(_mm_cvtepi32_ps(_mm_setr_epi32(jj, jj + 1, jj + 2, jj + 3)), a0);
+        let [e, ok, u] = points4(cols, j, from, along0, width2, per_profile);
         // Zero in both where the point does not count: a residual of +0.
         let (u, e) = (_mm_and_ps(ok, u), _mm_and_ps(ok, e));
         for h in 0..2 {
@@ -528,15 +524,7 @@ fn side_residuals_sse2(
     }
     let s = _mm_add_pd(ss[0], ss[1]);
     let total = _mm_cvtsd_f64(_mm_add_sd(s, _mm_unpackhi_pd(s, s)));
-    let tail = SideColumns {
-        k: &cols.k[full..],
-        g: &cols.g[full..],
-        p: &cols.p[full..],
-        q: &cols.q[full..],
-        curvature: &cols.curvature[full..],
-        lb: &cols.lb[full..],
-        valid: &cols.valid[full..],
-    };
+    let tail = cols.tail(full);
     let (ts, tbig) = side_residuals_scalar(&tail, from + full as i32, along0, width2, per_profile, (a, b), tol);
     (total + ts, tbig || _mm_movemask_pd(big) != 0)
 }

@@ -141,11 +141,8 @@ pub(crate) fn interior_anomaly(f: &FrameRef, b: &Blob, sign: f32, contrast: f64,
     };
     #[cfg(target_arch = "x86_64")]
     {
-        // Every load of the rows ya − 2 ..= yb + 2, columns xa − 2 ..= xa + n + 1 (and the
-        // 16 bytes from xa − 2 of the last row), inside the frame: all rows at once.
-        if n >= 8 && ya >= 2 && xa >= 3 && (yb + 2) * w + xa + n + 14 <= f.px.len() && xa + n + 2 <= w {
-            // SAFETY: SSE2 is part of the x86_64 baseline; the bounds are checked above.
-            let bad = unsafe { interior_bad_sse2(f.px, w, &rows, [dip, patch, med, s]) };
+        // SAFETY: SSE2 is part of the x86_64 baseline.
+        if let Some(bad) = unsafe { interior_bad_sse2(f.px, w, &rows, [dip, patch, med, s]) } {
             return bad >= 3;
         }
     }
@@ -212,25 +209,31 @@ fn row_ends(row: &[u8], xa: usize, n: usize, [dip, patch, med, s]: [i32; 4]) -> 
 }
 
 /// [`interior_anomaly`]'s count over all rows: eight pixels at a time as
-/// [`anomalies_sse2`], the counts kept in one vector, the row ends as [`row_ends`].
-///
-/// # Safety
-/// Rows ya − 2 ..= yb + 2 and columns xa − 2 ..= xa + n + 1 are inside the frame of width `w`
-/// (xa ≥ 3, n ≥ 8), and 16 bytes from xa − 2 of row yb + 2 inside `px`.
+/// [`anomalies_sse2`], the row ends as [`row_ends`]; `None` (nothing read) unless every
+/// pixel it reads is inside the frame: the rows ya ..= yb, columns xa − 3 ..= xa + n + 2
+/// (n ≥ 8), and rows y ± 2 of the rows with the vertical test. The bounds are checked once
+/// here, not at every load.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "sse2")]
-unsafe fn interior_bad_sse2<V: Fn(usize) -> bool>(
+fn interior_bad_sse2<V: Fn(usize) -> bool>(
     px: &[u8],
     w: usize,
     rows: &InteriorRows<V>,
     [dip, patch, med, s]: [i32; 4],
-) -> u32 {
+) -> Option<u32> {
     use std::arch::x86_64::*;
     let (ya, yb, xa, n) = (rows.ya, rows.yb, rows.xa, rows.n);
+    let h = px.len() / w.max(1);
+    if !(n >= 8 && xa >= 3 && xa + n + 3 <= w && ya <= yb && yb < h) {
+        return None;
+    }
+    if (ya..=yb).any(|y| (rows.vertical)(y) && (y < 2 || y + 2 >= h)) {
+        return None;
+    }
     let (dip16, patch16) = (dip.min(i16::MAX as i32) as i16, patch.min(i16::MAX as i32) as i16);
     let load = |i: usize| -> __m128i {
         debug_assert!(i + 8 <= px.len());
-        // SAFETY: every offset below lies in the rows and columns the caller vouches for.
+        // SAFETY: every offset below lies in the rows and columns checked above.
         let v = unsafe { std::ptr::read_unaligned(px.as_ptr().add(i) as *const u64) };
         _mm_unpacklo_epi8(_mm_cvtsi64_si128(v as i64), _mm_setzero_si128())
     };
@@ -240,9 +243,11 @@ unsafe fn interior_bad_sse2<V: Fn(usize) -> bool>(
     // Lanes of the last group that the groups before it counted: the first 8·groups − n.
     let overlap = 8 * groups - n;
     let first_lanes = _mm_cmplt_epi16(_mm_setr_epi16(0, 1, 2, 3, 4, 5, 6, 7), _mm_set1_epi16(overlap as i16));
-    let mut count = _mm_setzero_si128();
+    // Lane counts per row in i16 (a row's at most ⌈n/8⌉ ≤ 8192 a lane), added up in i32.
+    let mut total = _mm_setzero_si128();
     let mut ends = 0u32;
     for y in ya..=yb {
+        let mut count = _mm_setzero_si128();
         let edge_row = y == ya || y == yb;
         // The rows next to the long sides are dimmed by their blur: no level test there.
         let patchv = _mm_set1_epi16(if edge_row { i16::MAX } else { patch16 });
@@ -271,16 +276,14 @@ unsafe fn interior_bad_sse2<V: Fn(usize) -> bool>(
             // A bad lane is −1.
             count = _mm_sub_epi16(count, bad);
         }
+        total = _mm_add_epi32(total, _mm_madd_epi16(count, _mm_set1_epi16(1)));
         if !edge_row {
-            // SAFETY: columns xa − 3 ..= xa + n + 2 of row y are inside the frame.
-            let row = unsafe { std::slice::from_raw_parts(px.as_ptr().add(y * w), w) };
-            ends += row_ends(row, xa, n, [dip, patch, med, s]);
+            ends += row_ends(&px[y * w..(y + 1) * w], xa, n, [dip, patch, med, s]);
         }
     }
-    let pairs = _mm_madd_epi16(count, _mm_set1_epi16(1));
-    let quad = _mm_add_epi32(pairs, _mm_shuffle_epi32(pairs, 0b01_00_11_10));
+    let quad = _mm_add_epi32(total, _mm_shuffle_epi32(total, 0b01_00_11_10));
     let sum = _mm_add_epi32(quad, _mm_shuffle_epi32(quad, 0b10_11_00_01));
-    _mm_cvtsi128_si32(sum) as u32 + ends
+    Some(_mm_cvtsi128_si32(sum) as u32 + ends)
 }
 
 /// Pixels `px[at + i]`, i < n, that are anomalous: |2·p − p(−2) − p(+2)| along the row, or
@@ -407,6 +410,7 @@ mod tests {
     fn interior_counts_of_all_rows_match_row_by_row() {
         let mut state = 0x0dd_ba11u64;
         let (w, h) = (64usize, 24usize);
+        let (mut checked, mut declined) = (0, 0);
         for round in 0..3_000 {
             let px: Vec<u8> = (0..w * h)
                 .map(|_| {
@@ -419,10 +423,10 @@ mod tests {
                 })
                 .collect();
             let r = xorshift(&mut state);
-            let (ya, xa) = (2 + (r % 5) as usize, 3 + ((r >> 8) % 20) as usize);
+            let (ya, xa) = (2 + (r % 21) as usize, 3 + ((r >> 8) % 30) as usize);
             let yb = ya + ((r >> 16) % 12) as usize;
             let n = 8 + ((r >> 24) % 30) as usize;
-            if yb + 2 >= h || xa + n + 3 > w {
+            if yb >= h || xa + n + 2 > w {
                 continue;
             }
             let mid = (ya + yb) / 2;
@@ -439,15 +443,28 @@ mod tests {
                 106,
                 if round % 2 == 0 { 1 } else { -1 },
             ];
-            let want = interior_bad_rows(&px, w, &rows, params);
+            // Where the reads would leave the frame (rows ± 2 of a vertical row, the column
+            // past a row end) there is no reference: the fast path must decline.
+            let fits = xa + n + 3 <= w && (ya..=yb).all(|y| !(rows.vertical)(y) || y + 2 < h);
             #[cfg(target_arch = "x86_64")]
-            if (yb + 2) * w + xa + n + 14 <= px.len() {
-                // SAFETY: the bounds the fast path asks for, checked above.
+            {
+                // SAFETY: SSE2 is part of the x86_64 baseline.
                 let got = unsafe { interior_bad_sse2(&px, w, &rows, params) };
-                assert_eq!(got, want, "round {round}");
+                assert_eq!(got.is_some(), fits, "round {round}");
+                if let Some(got) = got {
+                    assert_eq!(got, interior_bad_rows(&px, w, &rows, params), "round {round}");
+                }
             }
-            let _ = want;
+            if fits {
+                checked += 1;
+            } else {
+                declined += 1;
+            }
         }
+        assert!(
+            checked > 1_000 && declined > 10,
+            "compared {checked}, declined {declined}"
+        );
     }
 
     #[test]

@@ -33,10 +33,6 @@ pub struct GridLayout {
     pub fitted: bool,
 }
 
-/// Orders `cups` into a `cols × rows` window around the frame centre and fills the cells
-/// that have no measured cup. `angle_rad` (the grid's x axis is (cos a, sin a)) orients the
-/// nominal pitch until enough cups are measured to fit it. Needs at least one measured cup;
-/// otherwise nothing is filled.
 /// `x.round() as i32` (halves away from zero, saturating) without the libm call that
 /// `round` is on baseline x86-64.
 #[inline]
@@ -51,6 +47,10 @@ fn round_i32(x: f64) -> i32 {
     (i + (frac >= 0.5) as i64 - (frac <= -0.5) as i64) as i32
 }
 
+/// Orders `cups` into a `cols × rows` window around the frame centre and fills the cells
+/// that have no measured cup. `angle_rad` (the grid's x axis is (cos a, sin a)) orients the
+/// nominal pitch until enough cups are measured to fit it. Needs at least one measured cup;
+/// otherwise nothing is filled.
 pub fn complete(cups: &[GridInput], spec: &GridSpec, angle_rad: f64, frame_centre: [f64; 2], out: &mut GridLayout) {
     out.cell_of.clear();
     out.filled.clear();

@@ -208,8 +208,8 @@ fn row_ends(row: &[u8], xa: usize, n: usize, [dip, patch, med, s]: [i32; 4]) -> 
     one(l[0], l[1], l[2]) + one(l[1], l[2], l[3]) + one(r[0], r[1], r[2]) + one(r[1], r[2], r[3])
 }
 
-/// [`interior_anomaly`]'s count over all rows: eight pixels at a time as
-/// [`anomalies_sse2`], the row ends as [`row_ends`]; `None` (nothing read) unless every
+/// [`interior_anomaly`]'s count over all rows: eight pixels at a time (the last group
+/// shifted back to end at the row's end), the row ends as [`row_ends`]; `None` (nothing read) unless every
 /// pixel it reads is inside the frame: the rows ya ..= yb, columns xa − 3 ..= xa + n + 2
 /// (n ≥ 8), and rows y ± 2 of the rows with the vertical test. The bounds are checked once
 /// here, not at every load.
@@ -286,7 +286,8 @@ fn interior_bad_sse2<V: Fn(usize) -> bool>(
     Some(_mm_cvtsi128_si32(sum) as u32 + ends)
 }
 
-/// Pixels `px[at + i]`, i < n, that are anomalous: |2·p − p(−2) − p(+2)| along the row, or
+/// Pixels `px[at + i]`, i < n, that are anomalous (one at a time: the rows that
+/// [`interior_bad_sse2`] declines, and the reference it is tested against): |2·p − p(−2) − p(+2)| along the row, or
 /// |2·p − u − d| with u, d at `up + i`, `down + i` (the same row for no vertical test), beyond
 /// `dip`, or s·(med − p) > `patch`. `[dip, patch, med, s]`; every index from `at − 2` to
 /// `at + n + 1` (and `up`, `down` up to `+ n − 1`) is in the frame.
@@ -298,87 +299,7 @@ fn count_anomalies(px: &[u8], [at, up, down]: [usize; 3], n: usize, [dip, patch,
         let dv = 2 * p - px[up + i] as i16 - px[down + i] as i16;
         ((dh.abs() > dip) | (dv.abs() > dip) | (s as i16 * (med as i16 - p) > patch)) as u32
     };
-    #[cfg(target_arch = "x86_64")]
-    {
-        // Eight pixels at a time while all loads stay inside the frame.
-        // Eight pixels at a time; the last group ends at the segment's end and skips the
-        // lanes the one before it counted. Short segments and segments whose loads would
-        // leave the frame go one pixel at a time.
-        if n < 8 || at + n + 10 > px.len() + 8 {
-            return (0..n).map(one).sum();
-        }
-        let groups = n.div_ceil(8);
-        // SAFETY: SSE2 is part of the x86_64 baseline; the loads are the 8 bytes from
-        // at + i − 2, at + i, at + i + 2, up + i and down + i for i ≤ n − 8, all inside
-        // `px` (checked by the slicing).
-        unsafe { anomalies_sse2(px, [at, up, down], n, groups, [dip, patch, med as i16, s as i16]) }
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        (0..n).map(one).sum()
-    }
-}
-
-/// [`count_anomalies`] for n ≥ 8 pixels from `at` in `groups` = ⌈n/8⌉ groups of eight, the
-/// last one shifted back to end at n (lane counts summed in a vector: the baseline x86_64
-/// has no popcount instruction).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "sse2")]
-fn anomalies_sse2(
-    px: &[u8],
-    [at, up, down]: [usize; 3],
-    n: usize,
-    groups: usize,
-    [dip, patch, med, s]: [i16; 4],
-) -> u32 {
-    use std::arch::x86_64::*;
-    // The segment with its ±2 px margins, and the rows above and below: bounds are checked
-    // here once, so that the loads in the loop need none.
-    let (row, upr, dnr) = (&px[at - 2..at + n + 2], &px[up..up + n], &px[down..down + n]);
-    let load = |r: &[u8], i: usize| -> __m128i {
-        debug_assert!(i + 8 <= r.len());
-        // SAFETY: i + 8 ≤ r.len() for every offset below (o ≤ n − 8).
-        let w = unsafe { std::ptr::read_unaligned(r.as_ptr().add(i) as *const u64) };
-        _mm_unpacklo_epi8(_mm_cvtsi64_si128(w as i64), _mm_setzero_si128())
-    };
-    let abs = |v: __m128i| _mm_max_epi16(v, _mm_sub_epi16(_mm_setzero_si128(), v));
-    let (dipv, patchv, medv) = (_mm_set1_epi16(dip), _mm_set1_epi16(patch), _mm_set1_epi16(med));
-    let mut count = _mm_setzero_si128();
-    // Lanes of the last group that the previous groups counted: the first 8·groups − n.
-    let overlap = 8 * groups - n;
-    let first_lanes = _mm_cmplt_epi16(_mm_setr_epi16(0, 1, 2, 3, 4, 5, 6, 7), _mm_set1_epi16(overlap as i16));
-    for g in 0..groups {
-        let last = g + 1 == groups;
-        let o = if last { n - 8 } else { 8 * g };
-        let (p, a, e, u, d) = (
-            load(row, o + 2),
-            load(row, o),
-            load(row, o + 4),
-            load(upr, o),
-            load(dnr, o),
-        );
-        let p2 = _mm_add_epi16(p, p);
-        let dh = _mm_sub_epi16(_mm_sub_epi16(p2, a), e);
-        let dv = _mm_sub_epi16(_mm_sub_epi16(p2, u), d);
-        // s·(med − p), s = ±1.
-        let lvl = _mm_sub_epi16(medv, p);
-        let lvl = if s < 0 {
-            _mm_sub_epi16(_mm_setzero_si128(), lvl)
-        } else {
-            lvl
-        };
-        let bad = _mm_or_si128(
-            _mm_or_si128(_mm_cmpgt_epi16(abs(dh), dipv), _mm_cmpgt_epi16(abs(dv), dipv)),
-            _mm_cmpgt_epi16(lvl, patchv),
-        );
-        let bad = if last { _mm_andnot_si128(first_lanes, bad) } else { bad };
-        // A bad lane is −1.
-        count = _mm_sub_epi16(count, bad);
-    }
-    let pairs = _mm_madd_epi16(count, _mm_set1_epi16(1));
-    let quad = _mm_add_epi32(pairs, _mm_shuffle_epi32(pairs, 0b01_00_11_10));
-    let sum = _mm_add_epi32(quad, _mm_shuffle_epi32(quad, 0b10_11_00_01));
-    _mm_cvtsi128_si32(sum) as u32
+    (0..n).map(one).sum()
 }
 
 #[cfg(test)]

@@ -344,6 +344,15 @@ impl Detector {
         self.kappa[0].clear();
         self.kappa[1].clear();
         let nominal_area = cfg.cup_w_px * cfg.cup_h_px;
+        // What the edge measurement of pass 1 shares (the noise and curvatures come later).
+        let edges = EdgeContext {
+            sign,
+            contrast,
+            noise: 0.0,
+            kappa: [0.0; 2],
+            cfg: &cfg,
+            ln: &self.ln,
+        };
         for bi in 0..self.labeler.blobs.len() {
             let blob = self.labeler.blobs[bi];
             if (blob.area as f64) < 0.3 * nominal_area {
@@ -379,15 +388,7 @@ impl Detector {
             };
             let mut spans = CupSpans::default();
             if rejection.is_none() && cfg.algorithm == Algorithm::EdgeFit {
-                let ctx = EdgeContext {
-                    sign,
-                    contrast,
-                    noise: 0.0,
-                    kappa: [0.0; 2],
-                    cfg: &cfg,
-                    ln: &self.ln,
-                };
-                spans = collect_edges(&frame, &blob, &ctx, &mut self.slots, &mut self.kappa);
+                spans = collect_edges(&frame, &blob, &edges, &mut self.slots, &mut self.kappa);
             }
             self.spans.push(spans);
             let c = blob.box_centre();
@@ -407,15 +408,7 @@ impl Detector {
             self.candidate_blob.push(bi);
         }
         if cfg.algorithm == Algorithm::EdgeFit {
-            let ctx = EdgeContext {
-                sign,
-                contrast,
-                noise: 0.0,
-                kappa: [0.0; 2],
-                cfg: &cfg,
-                ln: &self.ln,
-            };
-            measure_short_rows(&frame, &ctx, &mut self.slots, &mut self.kappa[1]);
+            measure_short_rows(&frame, &edges, &mut self.slots, &mut self.kappa[1]);
         }
         let kappa = [
             histogram_median(&self.kappa[0], -1.0),

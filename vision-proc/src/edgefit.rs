@@ -8,7 +8,7 @@ use crate::edges::{
 };
 use crate::frame::FrameRef;
 use crate::rectfit::{
-    fit_rect, fit_sums, settled_from_sums, FitScratch, RectFit, SidePoints, SideSums, BOTTOM, LEFT, RIGHT, TOP,
+    fit_rect, fit_sums, settled, squared_residuals, FitScratch, RectFit, SidePoints, SideSums, BOTTOM, LEFT, RIGHT, TOP,
 };
 use crate::types::{DetectorConfig, PeakWidth, Rejection};
 
@@ -49,9 +49,8 @@ pub(crate) struct EdgeContext<'a> {
 pub(crate) struct EdgeSlots {
     pub(crate) long: PeakSlots,
     pub(crate) short: PeakSlots,
+    /// The rows queued, row i for slot i of `short`.
     pub(crate) rows: Vec<ShortRow>,
-    /// Slots of `short` from which `rows` are queued.
-    pub(crate) rows_from: usize,
     /// Queued slots whose curvature is sampled once measured (see [`sample_curvature`]).
     pub(crate) sampled: Vec<u32>,
 }
@@ -62,7 +61,6 @@ impl EdgeSlots {
             long: PeakSlots::with_capacity(n),
             short: PeakSlots::with_capacity(n),
             rows: Vec::with_capacity(n),
-            rows_from: 0,
             sampled: Vec::with_capacity(n),
         }
     }
@@ -71,7 +69,6 @@ impl EdgeSlots {
         self.long.clear();
         self.short.clear();
         self.rows.clear();
-        self.rows_from = 0;
         self.sampled.clear();
     }
 
@@ -103,14 +100,11 @@ fn sample_curvature(out: &PeakSlots, i: usize, kappa: &mut Vec<f32>) {
 /// the curvatures it chose to `kappa` (of horizontal profiles).
 pub(crate) fn measure_short_rows(f: &FrameRef, e: &EdgeContext, slots: &mut EdgeSlots, kappa: &mut Vec<f32>) {
     let min_g = (0.25 * e.contrast) as i32;
-    let base = slots.rows_from;
-    short_rows_peaks(f.px, f.width, &slots.rows, min_g, e.ln, &mut slots.short, base);
+    debug_assert_eq!(slots.short.len(), slots.rows.len(), "one slot per queued row");
+    short_rows_peaks(f.px, f.width, &slots.rows, min_g, e.ln, &mut slots.short, 0);
     for &i in &slots.sampled {
         sample_curvature(&slots.short, i as usize, kappa);
     }
-    slots.sampled.clear();
-    slots.rows.clear();
-    slots.rows_from = slots.short.len();
 }
 
 /// Gradient peaks along the four sides of a blob (away from the rounded corners): columns
@@ -209,10 +203,7 @@ pub(crate) fn collect_edges(
                 frame,
             );
         } else if queue {
-            if slots.rows.is_empty() {
-                slots.rows_from = base;
-            }
-            debug_assert_eq!(base, slots.rows_from + slots.rows.len(), "rows queued in slot order");
+            debug_assert_eq!(base, slots.rows.len(), "rows queued in slot order");
             slots
                 .sampled
                 .extend(sampled_slots(base..base + n, from).map(|i| i as u32));
@@ -681,20 +672,14 @@ pub(crate) fn edgefit_centre(
     // Mostly the sums settle the fit; or else one pass over the residuals; the robust pass
     // needs the points themselves.
     let first = fit_sums(&sums, min_points).ok_or(Rejection::FewEdgePoints)?;
-    let rect = match settled_from_sums(first, &sums, MIN_TOL) {
+    let (ss_sums, total) = (squared_residuals(&first, &sums), sums.iter().map(|s| s.n).sum::<f64>());
+    let rect = match settled(first, ss_sums, total, MIN_TOL) {
         Some(rect) => rect,
         None => {
             // The residual pass only where it is likely to settle the fit: with an RMS (from
             // the sums) above a quarter of the tolerance, some residual of the ~80 is
             // almost surely beyond it, and the robust fit follows anyway. (Either way the
             // same fit results, up to the rounding of the sums.)
-            let total = sums.iter().map(|s| s.n).sum::<f64>();
-            let ss_sums: f64 = (0..4)
-                .map(|s| {
-                    let (a, b) = first.line(s);
-                    sums[s].squared_residuals(a, b)
-                })
-                .sum();
             let likely_settles = ss_sums <= total * (0.25 * MIN_TOL).powi(2);
             let (mut ss, mut big) = (0f64, !likely_settles);
             if likely_settles {

@@ -86,7 +86,7 @@ impl SideSums {
     /// Σ(v − a − b·u)² from the sums. The points are local to the cup (|u|, |v| of tens of
     /// px, residuals of hundredths), so the cancellation costs about 1e−11 of the result.
     #[inline]
-    pub(crate) fn squared_residuals(&self, a: f64, b: f64) -> f64 {
+    fn squared_residuals(&self, a: f64, b: f64) -> f64 {
         self.vv - 2.0 * a * self.v - 2.0 * b * self.uv + self.n * a * a + 2.0 * a * b * self.u + b * b * self.uu
     }
 }
@@ -153,28 +153,24 @@ impl FitScratch {
     }
 }
 
-/// The least-squares fit `first` of the sums `all` (of `total` points) as the final one when
-/// the squared residuals sum to less than min_tol²: then no single one exceeds min_tol,
-/// nothing is dropped, and the RMS follows from the sums.
-fn settled(first: RectFit, all: &[SideSums; 4], total: usize, min_tol: f64) -> Option<RectFit> {
-    let ss: f64 = (0..4)
+/// Σ of the squared residuals of all points against `fit`, from the per-side sums.
+pub(crate) fn squared_residuals(fit: &RectFit, all: &[SideSums; 4]) -> f64 {
+    (0..4)
         .map(|s| {
-            let (a, b) = first.line(s);
+            let (a, b) = fit.line(s);
             all[s].squared_residuals(a, b)
         })
-        .sum();
-    (ss < min_tol * min_tol).then(|| {
-        let mut fit = first;
-        fit.rms = (ss.max(0.0) / total.max(1) as f64).sqrt();
-        fit
-    })
+        .sum()
 }
 
-/// The first fit `first` of [`fit_rect`], settled from the sums `all` where they suffice:
-/// `None` when some point may lie beyond `min_tol`.
-pub(crate) fn settled_from_sums(first: RectFit, all: &[SideSums; 4], min_tol: f64) -> Option<RectFit> {
-    let total = all.iter().map(|s| s.n).sum::<f64>() as usize;
-    settled(first, all, total, min_tol)
+/// The least-squares fit `first` as the final one when the squared residuals of its
+/// `total` points sum to `ss` < min_tol²: then no single one exceeds min_tol, nothing is
+/// dropped, and the RMS follows from the sum.
+pub(crate) fn settled(first: RectFit, ss: f64, total: f64, min_tol: f64) -> Option<RectFit> {
+    (ss < min_tol * min_tol).then(|| RectFit {
+        rms: (ss.max(0.0) / total.max(1.0)).sqrt(),
+        ..first
+    })
 }
 
 /// Robust rectangle fit: least squares, then points farther than
@@ -189,7 +185,7 @@ pub fn fit_rect(p: &SidePoints, min_points: [usize; 4], min_tol: f64, scratch: &
     }
     let first = fit_sums(&all, min_points)?;
     let total: usize = p.sides.iter().map(Vec::len).sum();
-    if let Some(fit) = settled(first, &all, total, min_tol) {
+    if let Some(fit) = settled(first, squared_residuals(&first, &all), total as f64, min_tol) {
         return Some(fit);
     }
     // Residuals of the first fit; when none exceeds `min_tol` there is nothing to drop.

@@ -18,7 +18,7 @@ pub fn parabola_peak(a: f32, b: f32, c: f32) -> Option<f32> {
 /// ln(g) for the integer gradients g = 1 ..= 510 a pair of 8-bit pixels can give (entry 0
 /// is 0: such samples carry no weight).
 #[derive(Debug, Clone)]
-pub struct LnTable(Box<[f32; 512]>);
+pub struct LnTable(pub(crate) Box<[f32; 512]>);
 
 impl Default for LnTable {
     fn default() -> Self {
@@ -147,7 +147,7 @@ pub fn peak_offset(p: f32, q: f32, width2: f32) -> f32 {
 
 /// Room past the last slot of a [`PeakSlots`]: the SIMD kernels store whole groups of
 /// lanes, some past the end of the profiles they were given.
-pub const SLOT_SLACK: usize = 8;
+pub const SLOT_SLACK: usize = 16;
 
 /// Gradient peaks of many profiles as columns (one slot per profile, whether it has a peak
 /// or not), the form in which the SIMD kernels store their lanes. A slot holds a
@@ -438,11 +438,15 @@ mod tests {
                 edge: near,
                 origin: 3.25,
             };
-            for sign in [1, -1] {
+            // Both kernels: eight columns at a time, and sixteen where the CPU has AVX2.
+            for (sign, wide) in [(1, false), (-1, false), (1, true), (-1, true)] {
+                if wide && !side::wide_lanes() {
+                    continue;
+                }
                 let px = step_frame(w, h, edge, 6);
                 let mut slots = PeakSlots::with_capacity(4);
                 let base = slots.extend(60);
-                long_side_peaks(&px, w, h, 3, 60, c, sign, 20, &ln, &mut slots, base, frame);
+                side::long_side_peaks_in(&px, w, h, 3, 60, c, sign, 20, &ln, &mut slots, base, frame, wide);
                 for i in 0..60 {
                     let col = Profile {
                         px: &px,
@@ -455,7 +459,7 @@ mod tests {
                     assert_eq!(
                         format!("{:?}", slots.get(base + i)),
                         format!("{want:?}"),
-                        "edge {edge} near {near} sign {sign} column {}",
+                        "edge {edge} near {near} sign {sign} wide {wide} column {}",
                         3 + i
                     );
                 }

@@ -373,6 +373,43 @@ pub fn long_side_peaks(
     base: usize,
     frame: SideFrame,
 ) {
+    let wide = wide_lanes();
+    long_side_peaks_in(
+        px,
+        width,
+        height,
+        x0,
+        n,
+        c,
+        sign,
+        min_gradient,
+        ln,
+        out,
+        base,
+        frame,
+        wide,
+    )
+}
+
+/// [`long_side_peaks`], with `wide` saying whether the 16-column AVX2 kernel may be used
+/// (it must only be true where [`wide_lanes`] is).
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+pub(super) fn long_side_peaks_in(
+    px: &[u8],
+    width: usize,
+    height: usize,
+    x0: usize,
+    n: usize,
+    c: isize,
+    sign: i32,
+    min_gradient: i32,
+    ln: &LnTable,
+    out: &mut PeakSlots,
+    base: usize,
+    frame: SideFrame,
+    wide: bool,
+) {
     let n = n.min(width.saturating_sub(x0));
     let min_g = min_gradient.max(1) as i16;
     let neg = sign < 0;
@@ -384,6 +421,31 @@ pub fn long_side_peaks(
     #[cfg(target_arch = "x86_64")]
     let out = &out.lanes();
     let mut x = 0;
+    // Sixteen columns at a time where AVX2 is there and every 16-byte load stays inside.
+    #[cfg(target_arch = "x86_64")]
+    let last_row = (0..9).rev().find(|&j| present[j]).map(|j| c - 4 + j as isize);
+    if wide && last_row.is_some_and(|r| r as usize * width + x0 + n.next_multiple_of(WIDE) <= px.len()) {
+        let all = present.iter().all(|&p| p);
+        while x < n {
+            let m = (n - x).min(WIDE);
+            // Where sample j's row of these columns starts, if inside the frame.
+            let rows: [Option<usize>; 9] =
+                std::array::from_fn(|j| present[j].then(|| (c - 4 + j as isize) as usize * width + x0 + x));
+            // SAFETY: AVX2 is present (checked above); the 16-byte loads from the present
+            // rows end by (last row)·width + x0 + ⌈n⌉₁₆ ≤ px.len(); the stores go to slots
+            // base + x .. base + x + 16 ≤ len (the slack of `PeakSlots`).
+            unsafe {
+                match (neg, all) {
+                    (true, true) => long_group_avx2::<true, true>(px, &rows, min_g, c, ln, m, out, base + x, frame),
+                    (false, true) => long_group_avx2::<false, true>(px, &rows, min_g, c, ln, m, out, base + x, frame),
+                    (true, false) => long_group_avx2::<true, false>(px, &rows, min_g, c, ln, m, out, base + x, frame),
+                    (false, false) => long_group_avx2::<false, false>(px, &rows, min_g, c, ln, m, out, base + x, frame),
+                }
+            };
+            x += m;
+        }
+        return;
+    }
     while x < n {
         let m = (n - x).min(LANES);
         // Word j: the eight pixels of row c − 4 + j from column x0 + x.
@@ -408,6 +470,172 @@ pub fn long_side_peaks(
             group::<1, false>(&words, &present, neg, min_g, c, ln, m, out, base + x, frame);
         }
         x += m;
+    }
+}
+
+/// Profiles of the wide kernels (AVX2).
+#[cfg(target_arch = "x86_64")]
+const WIDE: usize = 16;
+
+/// Whether this CPU has the wide kernels' instructions (AVX2; detected once, then a load).
+#[inline]
+pub fn wide_lanes() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Byte i of entry b is bit i of b: eight lane bits as eight `valid` bytes.
+#[cfg(target_arch = "x86_64")]
+const BYTES_OF_BITS: [u64; 256] = {
+    let mut t = [0u64; 256];
+    let mut b = 0;
+    while b < 256 {
+        let mut i = 0;
+        while i < 8 {
+            if (b >> i) & 1 == 1 {
+                t[b] |= 1 << (8 * i);
+            }
+            i += 1;
+        }
+        b += 1;
+    }
+    t
+};
+
+/// [`group`] for sixteen columns of a long side (reach 1, one sign), in AVX2: sample j of
+/// column i is pixel `rows[j] + i`, missing where `rows[j]` is `None` (`ALL`: none is). The
+/// same IEEE operations per lane as [`group_sse2`] with its outer differences +0 (see
+/// [`reach2_terms4`]), so the same results bit for bit; the logarithms come by gathers.
+///
+/// # Safety
+/// AVX2 must be present; `start + 16 ≤ px.len()` for every `Some(start)` of `rows`;
+/// slots `o .. o + 16` of `out` are inside its arrays.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn long_group_avx2<const NEG: bool, const ALL: bool>(
+    px: &[u8],
+    rows: &[Option<usize>; 9],
+    min_g: i16,
+    c: isize,
+    ln: &LnTable,
+    m: usize,
+    out: &Lanes,
+    o: usize,
+    frame: SideFrame,
+) {
+    use std::arch::x86_64::*;
+    assert!(o + WIDE <= out.len, "slot {o} past the lanes");
+    // SAFETY (loads): start + 16 ≤ px.len() for every present row (the caller's contract).
+    let r: [__m256i; 9] = std::array::from_fn(|j| match rows[j] {
+        Some(start) => unsafe {
+            debug_assert!(start + WIDE <= px.len());
+            _mm256_cvtepu8_epi16(_mm_loadu_si128(px.as_ptr().add(start) as *const __m128i))
+        },
+        None => _mm256_setzero_si256(),
+    });
+    // The differences at c − 3 ..= c + 3, of the step's sign; missing (i16::MIN) where a
+    // sample is outside the frame.
+    let g: [__m256i; 7] = std::array::from_fn(|j| {
+        if !(ALL || rows[j].is_some() && rows[j + 2].is_some()) {
+            _mm256_set1_epi16(NONE)
+        } else if NEG {
+            _mm256_sub_epi16(r[j], r[j + 2])
+        } else {
+            _mm256_sub_epi16(r[j + 2], r[j])
+        }
+    });
+    // The first largest of g[1..=5], its index and its two neighbours.
+    let (mut best, mut kk, mut lo, mut hi) = (g[1], _mm256_set1_epi16(1), g[0], g[2]);
+    for j in 2..=5 {
+        let take = _mm256_cmpgt_epi16(g[j], best);
+        best = _mm256_blendv_epi8(best, g[j], take);
+        kk = _mm256_blendv_epi8(kk, _mm256_set1_epi16(j as i16), take);
+        lo = _mm256_blendv_epi8(lo, g[j - 1], take);
+        hi = _mm256_blendv_epi8(hi, g[j + 1], take);
+    }
+    let bad = _mm256_or_si256(
+        _mm256_cmpgt_epi16(_mm256_set1_epi16(min_g), best),
+        _mm256_or_si256(_mm256_cmpgt_epi16(lo, best), _mm256_cmpgt_epi16(hi, best)),
+    );
+    let ok16 = _mm256_andnot_si256(bad, _mm256_set1_epi16(-1));
+    let clamp = |v: __m256i| _mm256_min_epi16(_mm256_max_epi16(v, _mm256_setzero_si256()), _mm256_set1_epi16(510));
+    let gv = [clamp(lo), clamp(best), clamp(hi)];
+    let table = ln.0.as_ptr();
+    let lanes_lo = (1u32 << m.min(8)) - 1;
+    let lanes_hi = (1u32 << m.saturating_sub(8)) - 1;
+    let (edge, origin) = (_mm256_set1_ps(frame.edge), _mm256_set1_ps(frame.origin));
+    let base = _mm256_set1_epi32((c - 3) as i32);
+    for h in 0..2 {
+        let half = |v: __m256i| {
+            if h == 0 {
+                _mm256_cvtepu16_epi32(_mm256_castsi256_si128(v))
+            } else {
+                _mm256_cvtepu16_epi32(_mm256_extracti128_si256::<1>(v))
+            }
+        };
+        let idx = gv.map(half);
+        let f = idx.map(|v| _mm256_cvtepi32_ps(v));
+        // SAFETY: every index is in 0 ..= 510, inside the table of 512.
+        let l = idx.map(|v| unsafe { _mm256_i32gather_ps::<4>(table, v) });
+        let (add, sub, mul) = (
+            |a, b| _mm256_add_ps(a, b),
+            |a, b| _mm256_sub_ps(a, b),
+            |a, b| _mm256_mul_ps(a, b),
+        );
+        let w = f.map(|v| mul(v, v));
+        // The reach-1 sums (the terms of the outer differences are exact +0).
+        let sw = add(add(w[0], w[1]), w[2]);
+        let si = sub(w[2], w[0]);
+        let sii = add(w[2], w[0]);
+        let wl = [mul(w[0], l[0]), mul(w[1], l[1]), mul(w[2], l[2])];
+        let swl = add(add(wl[0], wl[2]), wl[1]);
+        let swil = sub(wl[2], wl[0]);
+        let zero = _mm256_setzero_ps();
+        let nan = _mm256_set1_ps(f32::NAN);
+        let both = _mm256_and_ps(
+            _mm256_cmp_ps::<_CMP_GT_OQ>(f[0], zero),
+            _mm256_cmp_ps::<_CMP_GT_OQ>(f[2], zero),
+        );
+        let curv = _mm256_blendv_ps(nan, add(sub(l[0], mul(_mm256_set1_ps(2.0), l[1])), l[2]), both);
+        let den = sub(mul(sw, sii), mul(si, si));
+        let ok = _mm256_cmp_ps::<_CMP_GT_OQ>(den, mul(mul(_mm256_set1_ps(1e-6), sw), sw));
+        let inv = _mm256_div_ps(_mm256_set1_ps(1.0), den);
+        let p = _mm256_blendv_ps(nan, mul(sub(mul(sw, swil), mul(si, swl)), inv), ok);
+        let q = _mm256_blendv_ps(
+            nan,
+            mul(mul(_mm256_set1_ps(0.5), sub(mul(sw, si), mul(si, sii))), inv),
+            ok,
+        );
+        let kf = _mm256_cvtepi32_ps(_mm256_add_epi32(base, half(kk)));
+        // Passed, and within MAX_DRIFT of the box edge.
+        // (Sign-extended: all ones where passed.)
+        let passed = if h == 0 {
+            _mm256_cvtepi16_epi32(_mm256_castsi256_si128(ok16))
+        } else {
+            _mm256_cvtepi16_epi32(_mm256_extracti128_si256::<1>(ok16))
+        };
+        let dk = sub(kf, edge);
+        let near = _mm256_cmp_ps::<_CMP_LE_OQ>(_mm256_andnot_ps(_mm256_set1_ps(-0.0), dk), _mm256_set1_ps(MAX_DRIFT));
+        let bits = _mm256_movemask_ps(_mm256_and_ps(_mm256_castsi256_ps(passed), near)) as u32
+            & if h == 0 { lanes_lo } else { lanes_hi };
+        let s = o + 8 * h;
+        // SAFETY: s + 8 ≤ o + 16 ≤ len (asserted above), and every array holds len slots.
+        unsafe {
+            std::ptr::write_unaligned(out.valid.add(s) as *mut u64, BYTES_OF_BITS[bits as usize]);
+            _mm256_storeu_ps(out.k.add(s), sub(kf, origin));
+            _mm256_storeu_ps(out.g.add(s), f[1]);
+            _mm256_storeu_ps(out.lb.add(s), l[1]);
+            _mm256_storeu_ps(out.curvature.add(s), curv);
+            _mm256_storeu_ps(out.p.add(s), p);
+            _mm256_storeu_ps(out.q.add(s), q);
+        }
     }
 }
 

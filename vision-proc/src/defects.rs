@@ -141,6 +141,12 @@ pub(crate) fn interior_anomaly(f: &FrameRef, b: &Blob, sign: f32, contrast: f64,
     };
     #[cfg(target_arch = "x86_64")]
     {
+        if n >= 16 && crate::edges::wide_lanes() {
+            // SAFETY: AVX2 is present (checked just now).
+            if let Some(bad) = unsafe { interior_bad_avx2(f.px, w, &rows, [dip, patch, med, s]) } {
+                return bad >= 3;
+            }
+        }
         // SAFETY: SSE2 is part of the x86_64 baseline.
         if let Some(bad) = unsafe { interior_bad_sse2(f.px, w, &rows, [dip, patch, med, s]) } {
             return bad >= 3;
@@ -286,6 +292,93 @@ fn interior_bad_sse2<V: Fn(usize) -> bool>(
     Some(_mm_cvtsi128_si32(sum) as u32 + ends)
 }
 
+/// [`interior_bad_sse2`] sixteen pixels at a time in AVX2 (the same count), for rows of
+/// at least 16 pixels; `None` (nothing read) where that declines.
+///
+/// # Safety
+/// AVX2 must be present.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn interior_bad_avx2<V: Fn(usize) -> bool>(
+    px: &[u8],
+    w: usize,
+    rows: &InteriorRows<V>,
+    [dip, patch, med, s]: [i32; 4],
+) -> Option<u32> {
+    use std::arch::x86_64::*;
+    let (ya, yb, xa, n) = (rows.ya, rows.yb, rows.xa, rows.n);
+    let h = px.len() / w.max(1);
+    if !(n >= 16 && xa >= 3 && xa + n + 3 <= w && ya <= yb && yb < h) {
+        return None;
+    }
+    if (ya..=yb).any(|y| (rows.vertical)(y) && (y < 2 || y + 2 >= h)) {
+        return None;
+    }
+    let (dip16, patch16) = (dip.min(i16::MAX as i32) as i16, patch.min(i16::MAX as i32) as i16);
+    let load = |i: usize| -> __m256i {
+        debug_assert!(i + 16 <= px.len());
+        // SAFETY: every offset below lies in the rows and columns checked above (a group
+        // of 16 from o − 2 … o + 2 stays within xa − 2 ..= xa + n + 1 of a row, or of rows
+        // y ± 2 for the vertical test).
+        unsafe { _mm256_cvtepu8_epi16(_mm_loadu_si128(px.as_ptr().add(i) as *const __m128i)) }
+    };
+    let abs = |v: __m256i| _mm256_abs_epi16(v);
+    let (dipv, medv) = (_mm256_set1_epi16(dip16), _mm256_set1_epi16(med as i16));
+    let groups = n.div_ceil(16);
+    // Lanes of the last group that the groups before it counted: the first 16·groups − n.
+    let overlap = 16 * groups - n;
+    let first_lanes = _mm256_cmpgt_epi16(
+        _mm256_set1_epi16(overlap as i16),
+        _mm256_setr_epi16(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15),
+    );
+    // Lane counts per row in i16 (a row's at most ⌈n/16⌉ a lane), added up in i32.
+    let mut total = _mm256_setzero_si256();
+    let mut ends = 0u32;
+    for y in ya..=yb {
+        let mut count = _mm256_setzero_si256();
+        let edge_row = y == ya || y == yb;
+        // The rows next to the long sides are dimmed by their blur: no level test there.
+        let patchv = _mm256_set1_epi16(if edge_row { i16::MAX } else { patch16 });
+        let vertical = (rows.vertical)(y);
+        let at = y * w + xa;
+        for g in 0..groups {
+            let last = g + 1 == groups;
+            let o = at + if last { n - 16 } else { 16 * g };
+            let p = load(o);
+            let p2 = _mm256_add_epi16(p, p);
+            let dh = _mm256_sub_epi16(_mm256_sub_epi16(p2, load(o - 2)), load(o + 2));
+            let mut bad = _mm256_cmpgt_epi16(abs(dh), dipv);
+            if vertical {
+                let dv = _mm256_sub_epi16(_mm256_sub_epi16(p2, load(o - 2 * w)), load(o + 2 * w));
+                bad = _mm256_or_si256(bad, _mm256_cmpgt_epi16(abs(dv), dipv));
+            }
+            // s·(med − p), s = ±1.
+            let lvl = _mm256_sub_epi16(medv, p);
+            let lvl = if s < 0 {
+                _mm256_sub_epi16(_mm256_setzero_si256(), lvl)
+            } else {
+                lvl
+            };
+            bad = _mm256_or_si256(bad, _mm256_cmpgt_epi16(lvl, patchv));
+            let bad = if last {
+                _mm256_andnot_si256(first_lanes, bad)
+            } else {
+                bad
+            };
+            // A bad lane is −1.
+            count = _mm256_sub_epi16(count, bad);
+        }
+        total = _mm256_add_epi32(total, _mm256_madd_epi16(count, _mm256_set1_epi16(1)));
+        if !edge_row {
+            ends += row_ends(&px[y * w..(y + 1) * w], xa, n, [dip, patch, med, s]);
+        }
+    }
+    let quad = _mm_add_epi32(_mm256_castsi256_si128(total), _mm256_extracti128_si256::<1>(total));
+    let pair = _mm_add_epi32(quad, _mm_shuffle_epi32(quad, 0b01_00_11_10));
+    let sum = _mm_add_epi32(pair, _mm_shuffle_epi32(pair, 0b10_11_00_01));
+    Some(_mm_cvtsi128_si32(sum) as u32 + ends)
+}
+
 /// Pixels `px[at + i]`, i < n, that are anomalous (one at a time: the rows that
 /// [`interior_bad_sse2`] declines, and the reference it is tested against): |2·p − p(−2) − p(+2)| along the row, or
 /// |2·p − u − d| with u, d at `up + i`, `down + i` (the same row for no vertical test), beyond
@@ -374,6 +467,14 @@ mod tests {
                 assert_eq!(got.is_some(), fits, "round {round}");
                 if let Some(got) = got {
                     assert_eq!(got, interior_bad_rows(&px, w, &rows, params), "round {round}");
+                }
+                if crate::edges::wide_lanes() {
+                    // SAFETY: AVX2 is present (checked just now).
+                    let wide = unsafe { interior_bad_avx2(&px, w, &rows, params) };
+                    assert_eq!(wide.is_some(), fits && n >= 16, "round {round}");
+                    if let Some(wide) = wide {
+                        assert_eq!(wide, interior_bad_rows(&px, w, &rows, params), "round {round} (AVX2)");
+                    }
                 }
             }
             if fits {

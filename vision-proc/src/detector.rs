@@ -663,11 +663,18 @@ fn touches_frame_edge(
 fn histogram_median(v: &[f32], default: f32) -> f32 {
     const BINS: usize = 512;
     const PER_UNIT: f32 = 128.0;
+    // Fine bins, and coarse ones of 16 fine bins each: the scan finds the coarse bin that
+    // holds the median first, then the fine one inside it.
+    const FINE: usize = 16;
     let mut h = [0u16; BINS];
+    let mut coarse = [0u32; BINS / FINE];
     let mut n = 0usize;
     for &k in v {
         if k < 0.0 && k > -4.0 {
-            h[((-k * PER_UNIT) as usize).min(BINS - 1)] += 1;
+            // −k·128 is in (0, 512): the truncation through i32 is the saturating one.
+            let b = ((-k * PER_UNIT) as i32 as usize).min(BINS - 1);
+            h[b] += 1;
+            coarse[b / FINE] += 1;
             n += 1;
         }
     }
@@ -676,10 +683,16 @@ fn histogram_median(v: &[f32], default: f32) -> f32 {
     }
     let half = n.div_ceil(2);
     let mut acc = 0usize;
-    for (i, &c) in h.iter().enumerate() {
-        acc += c as usize;
-        if acc >= half {
-            return -((i as f32 + 0.5) / PER_UNIT);
+    for (cb, &cc) in coarse.iter().enumerate() {
+        if acc + (cc as usize) < half {
+            acc += cc as usize;
+            continue;
+        }
+        for (i, &c) in h[cb * FINE..(cb + 1) * FINE].iter().enumerate() {
+            acc += c as usize;
+            if acc >= half {
+                return -(((cb * FINE + i) as f32 + 0.5) / PER_UNIT);
+            }
         }
     }
     default
@@ -693,4 +706,43 @@ fn median_or(v: &mut [f32], default: f32) -> f32 {
     let mid = v.len() / 2;
     let (_, m, _) = v.select_nth_unstable_by(mid, f32::total_cmp);
     *m
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn histogram_median_is_the_median_bin() {
+        let mut state = 0x9e37_79b9u32;
+        for round in 0..500 {
+            let n = round % 300;
+            let v: Vec<f32> = (0..n)
+                .map(|_| {
+                    state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                    // Mostly in (−4, 0), some outside (ignored), some NaN.
+                    match state >> 28 {
+                        0 => f32::NAN,
+                        1 => 0.5,
+                        2 => -4.5,
+                        _ => -(((state >> 8) % 4096) as f32) / 1024.0 - 1e-4,
+                    }
+                })
+                .collect();
+            // The median of the kept values, in bins of 1/128: the bin where the count
+            // reaches half (the upper median for an even count).
+            let mut kept: Vec<usize> = v
+                .iter()
+                .filter(|&&k| k < 0.0 && k > -4.0)
+                .map(|&k| ((-k * 128.0) as usize).min(511))
+                .collect();
+            kept.sort_unstable();
+            let want = if kept.is_empty() {
+                -1.0
+            } else {
+                -((kept[kept.len().div_ceil(2) - 1] as f32 + 0.5) / 128.0)
+            };
+            assert_eq!(histogram_median(&v, -1.0), want, "round {round}");
+        }
+    }
 }

@@ -293,6 +293,10 @@ fn side_sums(slots: &PeakSlots, span: &SideSpan, width2: f32, per_profile: bool,
     let cols = SideColumns::new(slots, span);
     #[cfg(target_arch = "x86_64")]
     {
+        if crate::edges::wide_lanes() {
+            // SAFETY: AVX2 is present (checked just now).
+            return unsafe { side_sums_avx2(&cols, span.from, along0, width2, per_profile) };
+        }
         // SAFETY: SSE2 is part of the x86_64 baseline.
         unsafe { side_sums_sse2(&cols, span.from, along0, width2, per_profile) }
     }
@@ -411,6 +415,128 @@ fn side_sums_sse2(cols: &SideColumns, from: i32, along0: f32, width2: f32, per_p
     }
     let total = |a: [__m128d; 2]| {
         let s = _mm_add_pd(a[0], a[1]);
+        _mm_cvtsd_f64(_mm_add_sd(s, _mm_unpackhi_pd(s, s)))
+    };
+    let mut lb4 = [0f32; 4];
+    // SAFETY: four f32 into an array of four.
+    unsafe { _mm_storeu_ps(lb4.as_mut_ptr(), lbs) };
+    let tail = cols.tail(full);
+    let (t, tlb) = side_sums_scalar(&tail, from + full as i32, along0, width2, per_profile);
+    let sums = SideSums {
+        n: total(acc[0]) + t.n,
+        u: total(acc[1]) + t.u,
+        v: total(acc[2]) + t.v,
+        uu: total(acc[3]) + t.uu,
+        uv: total(acc[4]) + t.uv,
+        vv: total(acc[5]) + t.vv,
+    };
+    (sums, (lb4[0] + lb4[1]) + (lb4[2] + lb4[3]) + tlb)
+}
+
+/// [`points4`] for eight slots j .. j + 8 in AVX lanes (the same operations per lane).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+fn points8(
+    cols: &SideColumns,
+    j: usize,
+    from: i32,
+    along0: f32,
+    width2: f32,
+    per_profile: bool,
+) -> [std::arch::x86_64::__m256; 3] {
+    use std::arch::x86_64::*;
+    let load = |v: &[f32]| {
+        let v: &[f32; 8] = v[j..j + 8].try_into().expect("eight lanes");
+        // SAFETY: eight f32 from an array of eight.
+        unsafe { _mm256_loadu_ps(v.as_ptr()) }
+    };
+    let (k, p, q) = (load(cols.k), load(cols.p), load(cols.q));
+    let w2 = if per_profile {
+        let cv = load(cols.curvature);
+        let m = _mm256_cmp_ps::<_CMP_LT_OQ>(cv, _mm256_set1_ps(-1e-3));
+        let own = _mm256_div_ps(_mm256_set1_ps(-1.0), cv);
+        _mm256_blendv_ps(_mm256_set1_ps(width2), own, m)
+    } else {
+        _mm256_set1_ps(width2)
+    };
+    // d = p·s² + q (a multiply and an add, not fused), e = k + d.
+    let d = _mm256_add_ps(_mm256_mul_ps(p, w2), q);
+    let e = _mm256_add_ps(k, d);
+    let valid = u64::from_le_bytes(cols.valid[j..j + 8].try_into().expect("eight bytes"));
+    let v32 = _mm256_cvtepu8_epi32(_mm_cvtsi64_si128(valid as i64));
+    let ok = _mm256_and_ps(
+        _mm256_castsi256_ps(_mm256_cmpgt_epi32(v32, _mm256_setzero_si256())),
+        _mm256_cmp_ps::<_CMP_LE_OQ>(
+            _mm256_andnot_ps(_mm256_set1_ps(-0.0), d),
+            _mm256_set1_ps(MAX_PEAK_OFFSET),
+        ),
+    );
+    let jj = _mm256_add_epi32(
+        _mm256_set1_epi32(from + j as i32),
+        _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+    );
+    let u = _mm256_sub_ps(_mm256_cvtepi32_ps(jj), _mm256_set1_ps(along0));
+    [e, ok, u]
+}
+
+/// [`side_sums_sse2`] eight profiles at a time in AVX2, with the same results bit for bit:
+/// lane i of the f64 accumulators takes the same points in the same order as lane i of
+/// the SSE2 pairs (lanes 0, 1 of the low pair, 2, 3 of the high one), the lanes are added
+/// up the same way, and ln g goes into the same four f32 lanes in the same order.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn side_sums_avx2(cols: &SideColumns, from: i32, along0: f32, width2: f32, per_profile: bool) -> (SideSums, f32) {
+    use std::arch::x86_64::*;
+    let n = cols.k.len();
+    let (full8, full) = (n / 8 * 8, n / 4 * 4);
+    // [n, Σu, Σv, Σu², Σuv, Σv²], four lanes each.
+    let mut acc = [_mm256_setzero_pd(); 6];
+    let mut lbs = _mm_setzero_ps();
+    let add4 = |acc: &mut [__m256d; 6], w: __m128, u: __m128, v: __m128| {
+        let (w, u, v) = (_mm256_cvtps_pd(w), _mm256_cvtps_pd(u), _mm256_cvtps_pd(v));
+        acc[0] = _mm256_add_pd(acc[0], w);
+        acc[1] = _mm256_add_pd(acc[1], u);
+        acc[2] = _mm256_add_pd(acc[2], v);
+        acc[3] = _mm256_add_pd(acc[3], _mm256_mul_pd(u, u));
+        acc[4] = _mm256_add_pd(acc[4], _mm256_mul_pd(u, v));
+        acc[5] = _mm256_add_pd(acc[5], _mm256_mul_pd(v, v));
+    };
+    for j in (0..full8).step_by(8) {
+        let [e, ok, u] = points8(cols, j, from, along0, width2, per_profile);
+        let lb: &[f32; 8] = cols.lb[j..j + 8].try_into().expect("eight lanes");
+        // SAFETY: eight f32 from an array of eight.
+        let lb = unsafe { _mm256_loadu_ps(lb.as_ptr()) };
+        let (w, u, v) = (
+            _mm256_and_ps(ok, _mm256_set1_ps(1.0)),
+            _mm256_and_ps(ok, u),
+            _mm256_and_ps(ok, e),
+        );
+        let lb = _mm256_and_ps(ok, lb);
+        let (lo, hi) = (
+            |x: __m256| _mm256_castps256_ps128(x),
+            |x: __m256| _mm256_extractf128_ps::<1>(x),
+        );
+        lbs = _mm_add_ps(_mm_add_ps(lbs, lo(lb)), hi(lb));
+        add4(&mut acc, lo(w), lo(u), lo(v));
+        add4(&mut acc, hi(w), hi(u), hi(v));
+    }
+    if full8 < full {
+        let [e, ok, u] = points4(cols, full8, from, along0, width2, per_profile);
+        let lb: &[f32; 4] = cols.lb[full8..full].try_into().expect("four lanes");
+        // SAFETY: four f32 from an array of four.
+        let lb = unsafe { _mm_loadu_ps(lb.as_ptr()) };
+        lbs = _mm_add_ps(lbs, _mm_and_ps(ok, lb));
+        add4(
+            &mut acc,
+            _mm_and_ps(ok, _mm_set1_ps(1.0)),
+            _mm_and_ps(ok, u),
+            _mm_and_ps(ok, e),
+        );
+    }
+    // (l0 + l2) + (l1 + l3), as the SSE2 pairs.
+    let total = |a: __m256d| {
+        let s = _mm_add_pd(_mm256_castpd256_pd128(a), _mm256_extractf128_pd::<1>(a));
         _mm_cvtsd_f64(_mm_add_sd(s, _mm_unpackhi_pd(s, s)))
     };
     let mut lb4 = [0f32; 4];
@@ -825,6 +951,43 @@ mod tests {
                 if n > 8 {
                     assert!(want.n > 0.0 && want.n < n as f64, "some points count, some do not");
                 }
+            }
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn side_sums_in_wide_lanes_equal_narrow_ones() {
+        if !crate::edges::wide_lanes() {
+            return;
+        }
+        for round in 0..600u32 {
+            let n = (round % 75) as usize;
+            let mut slots = random_slots(n, 0xa5a5_0000 + round);
+            // ln g with all its bits, so that any change of the order of the f32 sums shows.
+            for i in 0..n {
+                slots.lb[i] = 1.0 + (slots.g[i] * 0.731).sin().abs() * 5.137;
+            }
+            let span = SideSpan {
+                start: 0,
+                len: n,
+                from: -20 + (round % 41) as i32,
+                queued: false,
+            };
+            let cols = SideColumns::new(&slots, &span);
+            for per_profile in [false, true] {
+                // SAFETY: SSE2 is part of the x86_64 baseline; AVX2 is present.
+                let (narrow, wide) = unsafe {
+                    (
+                        side_sums_sse2(&cols, span.from, 17.5, 1.6, per_profile),
+                        side_sums_avx2(&cols, span.from, 17.5, 1.6, per_profile),
+                    )
+                };
+                assert_eq!(
+                    format!("{narrow:?}"),
+                    format!("{wide:?}"),
+                    "round {round} n {n} per_profile {per_profile}"
+                );
             }
         }
     }

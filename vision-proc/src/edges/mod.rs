@@ -264,7 +264,7 @@ impl PeakSlots {
 }
 
 mod side;
-pub use side::{long_side_peaks, short_rows_peaks, short_side_peaks, ShortRow, SideFrame, MAX_DRIFT};
+pub use side::{long_side_peaks, short_rows_peaks, short_side_peaks, wide_lanes, ShortRow, SideFrame, MAX_DRIFT};
 
 /// A line of pixels: `px[base + i·step]` for integer i in [0, len).
 #[derive(Debug, Clone, Copy)]
@@ -440,7 +440,7 @@ mod tests {
             };
             // Both kernels: eight columns at a time, and sixteen where the CPU has AVX2.
             for (sign, wide) in [(1, false), (-1, false), (1, true), (-1, true)] {
-                if wide && !side::wide_lanes() {
+                if wide && !wide_lanes() {
                     continue;
                 }
                 let px = step_frame(w, h, edge, 6);

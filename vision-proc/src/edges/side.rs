@@ -509,9 +509,7 @@ const BYTES_OF_BITS: [u64; 256] = {
 };
 
 /// [`group`] for sixteen columns of a long side (reach 1, one sign), in AVX2: sample j of
-/// column i is pixel `rows[j] + i`, missing where `rows[j]` is `None` (`ALL`: none is). The
-/// same IEEE operations per lane as [`group_sse2`] with its outer differences +0 (see
-/// [`reach2_terms4`]), so the same results bit for bit; the logarithms come by gathers.
+/// column i is pixel `rows[j] + i`, missing where `rows[j]` is `None` (`ALL`: none is).
 ///
 /// # Safety
 /// AVX2 must be present; `start + 16 ≤ px.len()` for every `Some(start)` of `rows`;
@@ -531,7 +529,6 @@ unsafe fn long_group_avx2<const NEG: bool, const ALL: bool>(
     frame: SideFrame,
 ) {
     use std::arch::x86_64::*;
-    assert!(o + WIDE <= out.len, "slot {o} past the lanes");
     // SAFETY (loads): start + 16 ≤ px.len() for every present row (the caller's contract).
     let r: [__m256i; 9] = std::array::from_fn(|j| match rows[j] {
         Some(start) => unsafe {
@@ -540,38 +537,179 @@ unsafe fn long_group_avx2<const NEG: bool, const ALL: bool>(
         },
         None => _mm256_setzero_si256(),
     });
-    // The differences at c − 3 ..= c + 3, of the step's sign; missing (i16::MIN) where a
-    // sample is outside the frame.
-    let g: [__m256i; 7] = std::array::from_fn(|j| {
-        if !(ALL || rows[j].is_some() && rows[j + 2].is_some()) {
-            _mm256_set1_epi16(NONE)
-        } else if NEG {
-            _mm256_sub_epi16(r[j], r[j + 2])
+    let present: [bool; 9] = std::array::from_fn(|j| rows[j].is_some());
+    let base = _mm256_set1_epi32((c - 3) as i32);
+    let frames = WideFrames {
+        base: [base; 2],
+        edge: [_mm256_set1_ps(frame.edge); 2],
+        origin: [_mm256_set1_ps(frame.origin); 2],
+        neg: _mm256_setzero_si256(),
+    };
+    // SAFETY: AVX2 is present, and the slots are inside `out` (the caller's contract).
+    unsafe {
+        if NEG {
+            group_avx2::<1, FALLING, ALL>(&r, &present, min_g, frames, ln, m, out, o)
         } else {
+            group_avx2::<1, RISING, ALL>(&r, &present, min_g, frames, ln, m, out, o)
+        }
+    }
+}
+
+/// Sixteen queued rows (any sides, signs and frames) in AVX2, into slots `o .. o + 16`.
+///
+/// # Safety
+/// AVX2 must be present; for every row, `y·width + c − 4 + 16 ≤ px.len()` and c ≥ 4; the
+/// slots are inside `out`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn short_rows_avx2(
+    px: &[u8],
+    width: usize,
+    group: &[ShortRow; WIDE],
+    min_g: i16,
+    ln: &LnTable,
+    out: &Lanes,
+    o: usize,
+) {
+    use std::arch::x86_64::*;
+    let starts: [usize; WIDE] = std::array::from_fn(|k| group[k].y as usize * width + group[k].c as usize - 4);
+    let (a, b) = (
+        starts[..LANES].try_into().expect("eight rows"),
+        starts[LANES..].try_into().expect("eight rows"),
+    );
+    // SAFETY: 16 readable bytes from every start (the caller's contract).
+    let (wa, wb) = unsafe { (transpose_8x9_sse2(px, a), transpose_8x9_sse2(px, b)) };
+    let r: [__m256i; 9] = std::array::from_fn(|j| _mm256_cvtepu8_epi16(_mm_set_epi64x(wb[j] as i64, wa[j] as i64)));
+    let i32s = |h: usize, v: fn(&ShortRow) -> i32| {
+        let g = &group[8 * h..8 * h + 8];
+        _mm256_setr_epi32(
+            v(&g[0]),
+            v(&g[1]),
+            v(&g[2]),
+            v(&g[3]),
+            v(&g[4]),
+            v(&g[5]),
+            v(&g[6]),
+            v(&g[7]),
+        )
+    };
+    let f32s = |h: usize, v: fn(&ShortRow) -> f32| {
+        let g = &group[8 * h..8 * h + 8];
+        _mm256_setr_ps(
+            v(&g[0]),
+            v(&g[1]),
+            v(&g[2]),
+            v(&g[3]),
+            v(&g[4]),
+            v(&g[5]),
+            v(&g[6]),
+            v(&g[7]),
+        )
+    };
+    let n = |k: usize| -(group[k].falling as i16);
+    let frames = WideFrames {
+        base: [i32s(0, |r| r.c as i32 - 3), i32s(1, |r| r.c as i32 - 3)],
+        edge: [f32s(0, |r| r.frame.edge), f32s(1, |r| r.frame.edge)],
+        origin: [f32s(0, |r| r.frame.origin), f32s(1, |r| r.frame.origin)],
+        neg: _mm256_setr_epi16(
+            n(0),
+            n(1),
+            n(2),
+            n(3),
+            n(4),
+            n(5),
+            n(6),
+            n(7),
+            n(8),
+            n(9),
+            n(10),
+            n(11),
+            n(12),
+            n(13),
+            n(14),
+            n(15),
+        ),
+    };
+    // SAFETY: AVX2 is present and the slots are inside `out` (the caller's contract).
+    unsafe { group_avx2::<2, MIXED, true>(&r, &[true; 9], min_g, frames, ln, WIDE, out, o) }
+}
+
+/// [`LaneFrames`] for sixteen lanes: the i32 bases and the side frames of lanes 0..8 and
+/// 8..16, and the falling lanes (all ones in that i16 lane, for [`MIXED`]).
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+struct WideFrames {
+    base: [std::arch::x86_64::__m256i; 2],
+    edge: [std::arch::x86_64::__m256; 2],
+    origin: [std::arch::x86_64::__m256; 2],
+    neg: std::arch::x86_64::__m256i,
+}
+
+/// [`group_sse2`] for sixteen profiles in AVX2 (`r[j]`: sample j of every profile as i16
+/// lanes; `present[j]`: inside the frame, for all profiles): per lane the same IEEE
+/// operations, so the same results bit for bit; the logarithms come by gathers.
+///
+/// # Safety
+/// AVX2 must be present; slots `o .. o + 16` of `out` are inside its arrays.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn group_avx2<const R: usize, const SIGN: u8, const ALL: bool>(
+    r: &[std::arch::x86_64::__m256i; 9],
+    present: &[bool; 9],
+    min_g: i16,
+    frames: WideFrames,
+    ln: &LnTable,
+    m: usize,
+    out: &Lanes,
+    o: usize,
+) {
+    use std::arch::x86_64::*;
+    assert!(o + WIDE <= out.len, "slot {o} past the lanes");
+    let none = _mm256_set1_epi16(NONE);
+    // The differences at c − 3 ..= c + 3 of the step's sign; missing where a sample is
+    // outside the frame.
+    let g: [__m256i; 7] = std::array::from_fn(|j| {
+        if !(ALL || present[j] && present[j + 2]) {
+            none
+        } else if SIGN == FALLING {
+            _mm256_sub_epi16(r[j], r[j + 2])
+        } else if SIGN == RISING {
             _mm256_sub_epi16(r[j + 2], r[j])
+        } else {
+            let d = _mm256_sub_epi16(r[j + 2], r[j]);
+            _mm256_sub_epi16(_mm256_xor_si256(d, frames.neg), frames.neg)
         }
     });
-    // The first largest of g[1..=5], its index and its two neighbours.
-    let (mut best, mut kk, mut lo, mut hi) = (g[1], _mm256_set1_epi16(1), g[0], g[2]);
-    for j in 2..=5 {
-        let take = _mm256_cmpgt_epi16(g[j], best);
-        best = _mm256_blendv_epi8(best, g[j], take);
+    // The first largest of g[1..=5]; nb[i] the difference at offset i − 2 from it
+    // (missing outside g[0..7]), only those within R used.
+    let at_g = |i: isize| if (0..7).contains(&i) { g[i as usize] } else { none };
+    let used = |i: usize| i.abs_diff(2) <= R;
+    let mut best = g[1];
+    let mut kk = _mm256_set1_epi16(1);
+    let mut nb: [__m256i; 5] = std::array::from_fn(|i| at_g(i as isize - 1));
+    for j in 2..=5isize {
+        let take = _mm256_cmpgt_epi16(g[j as usize], best);
+        best = _mm256_blendv_epi8(best, g[j as usize], take);
         kk = _mm256_blendv_epi8(kk, _mm256_set1_epi16(j as i16), take);
-        lo = _mm256_blendv_epi8(lo, g[j - 1], take);
-        hi = _mm256_blendv_epi8(hi, g[j + 1], take);
+        for (i, v) in nb.iter_mut().enumerate() {
+            if used(i) && i != 2 {
+                *v = _mm256_blendv_epi8(*v, at_g(j - 2 + i as isize), take);
+            }
+        }
     }
+    nb[2] = best;
     let bad = _mm256_or_si256(
         _mm256_cmpgt_epi16(_mm256_set1_epi16(min_g), best),
-        _mm256_or_si256(_mm256_cmpgt_epi16(lo, best), _mm256_cmpgt_epi16(hi, best)),
+        _mm256_or_si256(_mm256_cmpgt_epi16(nb[1], best), _mm256_cmpgt_epi16(nb[3], best)),
     );
     let ok16 = _mm256_andnot_si256(bad, _mm256_set1_epi16(-1));
+    // Grey levels 0 ..= 510 (a missing difference becomes 0); unused neighbours +0.
     let clamp = |v: __m256i| _mm256_min_epi16(_mm256_max_epi16(v, _mm256_setzero_si256()), _mm256_set1_epi16(510));
-    let gv = [clamp(lo), clamp(best), clamp(hi)];
+    let gv: [__m256i; 5] = std::array::from_fn(|j| if used(j) { clamp(nb[j]) } else { _mm256_setzero_si256() });
     let table = ln.0.as_ptr();
     let lanes_lo = (1u32 << m.min(8)) - 1;
     let lanes_hi = (1u32 << m.saturating_sub(8)) - 1;
-    let (edge, origin) = (_mm256_set1_ps(frame.edge), _mm256_set1_ps(frame.origin));
-    let base = _mm256_set1_epi32((c - 3) as i32);
     for h in 0..2 {
         let half = |v: __m256i| {
             if h == 0 {
@@ -580,48 +718,35 @@ unsafe fn long_group_avx2<const NEG: bool, const ALL: bool>(
                 _mm256_cvtepu16_epi32(_mm256_extracti128_si256::<1>(v))
             }
         };
-        let idx = gv.map(half);
-        let f = idx.map(|v| _mm256_cvtepi32_ps(v));
+        let idx: [__m256i; 5] = std::array::from_fn(|j| if used(j) { half(gv[j]) } else { _mm256_setzero_si256() });
+        let f: [__m256; 5] = std::array::from_fn(|j| {
+            if used(j) {
+                _mm256_cvtepi32_ps(idx[j])
+            } else {
+                _mm256_setzero_ps()
+            }
+        });
         // SAFETY: every index is in 0 ..= 510, inside the table of 512.
-        let l = idx.map(|v| unsafe { _mm256_i32gather_ps::<4>(table, v) });
-        let (add, sub, mul) = (
-            |a, b| _mm256_add_ps(a, b),
-            |a, b| _mm256_sub_ps(a, b),
-            |a, b| _mm256_mul_ps(a, b),
-        );
-        let w = f.map(|v| mul(v, v));
-        // The reach-1 sums (the terms of the outer differences are exact +0).
-        let sw = add(add(w[0], w[1]), w[2]);
-        let si = sub(w[2], w[0]);
-        let sii = add(w[2], w[0]);
-        let wl = [mul(w[0], l[0]), mul(w[1], l[1]), mul(w[2], l[2])];
-        let swl = add(add(wl[0], wl[2]), wl[1]);
-        let swil = sub(wl[2], wl[0]);
-        let zero = _mm256_setzero_ps();
-        let nan = _mm256_set1_ps(f32::NAN);
-        let both = _mm256_and_ps(
-            _mm256_cmp_ps::<_CMP_GT_OQ>(f[0], zero),
-            _mm256_cmp_ps::<_CMP_GT_OQ>(f[2], zero),
-        );
-        let curv = _mm256_blendv_ps(nan, add(sub(l[0], mul(_mm256_set1_ps(2.0), l[1])), l[2]), both);
-        let den = sub(mul(sw, sii), mul(si, si));
-        let ok = _mm256_cmp_ps::<_CMP_GT_OQ>(den, mul(mul(_mm256_set1_ps(1e-6), sw), sw));
-        let inv = _mm256_div_ps(_mm256_set1_ps(1.0), den);
-        let p = _mm256_blendv_ps(nan, mul(sub(mul(sw, swil), mul(si, swl)), inv), ok);
-        let q = _mm256_blendv_ps(
-            nan,
-            mul(mul(_mm256_set1_ps(0.5), sub(mul(sw, si), mul(si, sii))), inv),
-            ok,
-        );
-        let kf = _mm256_cvtepi32_ps(_mm256_add_epi32(base, half(kk)));
-        // Passed, and within MAX_DRIFT of the box edge.
-        // (Sign-extended: all ones where passed.)
+        let l: [__m256; 5] = std::array::from_fn(|j| {
+            if used(j) {
+                unsafe { _mm256_i32gather_ps::<4>(table, idx[j]) }
+            } else {
+                _mm256_setzero_ps()
+            }
+        });
+        let [curv, p, q] = if R == 1 {
+            reach1_terms8([f[1], f[2], f[3]], [l[1], l[2], l[3]])
+        } else {
+            reach2_terms8(f, l)
+        };
+        let kf = _mm256_cvtepi32_ps(_mm256_add_epi32(frames.base[h], half(kk)));
+        // Passed (sign-extended: all ones), and within MAX_DRIFT of the box edge.
         let passed = if h == 0 {
             _mm256_cvtepi16_epi32(_mm256_castsi256_si128(ok16))
         } else {
             _mm256_cvtepi16_epi32(_mm256_extracti128_si256::<1>(ok16))
         };
-        let dk = sub(kf, edge);
+        let dk = _mm256_sub_ps(kf, frames.edge[h]);
         let near = _mm256_cmp_ps::<_CMP_LE_OQ>(_mm256_andnot_ps(_mm256_set1_ps(-0.0), dk), _mm256_set1_ps(MAX_DRIFT));
         let bits = _mm256_movemask_ps(_mm256_and_ps(_mm256_castsi256_ps(passed), near)) as u32
             & if h == 0 { lanes_lo } else { lanes_hi };
@@ -629,14 +754,93 @@ unsafe fn long_group_avx2<const NEG: bool, const ALL: bool>(
         // SAFETY: s + 8 ≤ o + 16 ≤ len (asserted above), and every array holds len slots.
         unsafe {
             std::ptr::write_unaligned(out.valid.add(s) as *mut u64, BYTES_OF_BITS[bits as usize]);
-            _mm256_storeu_ps(out.k.add(s), sub(kf, origin));
-            _mm256_storeu_ps(out.g.add(s), f[1]);
-            _mm256_storeu_ps(out.lb.add(s), l[1]);
+            _mm256_storeu_ps(out.k.add(s), _mm256_sub_ps(kf, frames.origin[h]));
+            _mm256_storeu_ps(out.g.add(s), f[2]);
+            _mm256_storeu_ps(out.lb.add(s), l[2]);
             _mm256_storeu_ps(out.curvature.add(s), curv);
             _mm256_storeu_ps(out.p.add(s), p);
             _mm256_storeu_ps(out.q.add(s), q);
         }
     }
+}
+
+/// [`reach2_terms8`] with the outer two differences +0 (reach 1), without their terms:
+/// each is an exact +0 there (every w and w·ln g is ≥ +0, and x + (+0) = x, (+0)·k = +0),
+/// so the sums, and so the results, are the same bit for bit (as [`PeakSample::new1`]).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+fn reach1_terms8(
+    f: [std::arch::x86_64::__m256; 3],
+    l: [std::arch::x86_64::__m256; 3],
+) -> [std::arch::x86_64::__m256; 3] {
+    use std::arch::x86_64::*;
+    let c = _mm256_set1_ps;
+    let (add, sub, mul) = (
+        |a, b| _mm256_add_ps(a, b),
+        |a, b| _mm256_sub_ps(a, b),
+        |a, b| _mm256_mul_ps(a, b),
+    );
+    let w = f.map(|v| mul(v, v));
+    let sw = add(add(w[0], w[1]), w[2]);
+    let si = sub(w[2], w[0]);
+    let sii = add(w[2], w[0]);
+    let wl = [mul(w[0], l[0]), mul(w[1], l[1]), mul(w[2], l[2])];
+    let swl = add(add(wl[0], wl[2]), wl[1]);
+    let swil = sub(wl[2], wl[0]);
+    let nan = c(f32::NAN);
+    let zero = _mm256_setzero_ps();
+    let both = _mm256_and_ps(
+        _mm256_cmp_ps::<_CMP_GT_OQ>(f[0], zero),
+        _mm256_cmp_ps::<_CMP_GT_OQ>(f[2], zero),
+    );
+    let curv = _mm256_blendv_ps(nan, add(sub(l[0], mul(c(2.0), l[1])), l[2]), both);
+    let den = sub(mul(sw, sii), mul(si, si));
+    let ok = _mm256_cmp_ps::<_CMP_GT_OQ>(den, mul(mul(c(1e-6), sw), sw));
+    let inv = _mm256_div_ps(c(1.0), den);
+    let p = _mm256_blendv_ps(nan, mul(sub(mul(sw, swil), mul(si, swl)), inv), ok);
+    // Σwi³ = Σwi at reach 1.
+    let q = _mm256_blendv_ps(nan, mul(mul(c(0.5), sub(mul(sw, si), mul(si, sii))), inv), ok);
+    [curv, p, q]
+}
+
+/// [`reach2_terms4`] for eight lanes in AVX (the same operations in the same order).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+fn reach2_terms8(
+    f: [std::arch::x86_64::__m256; 5],
+    l: [std::arch::x86_64::__m256; 5],
+) -> [std::arch::x86_64::__m256; 3] {
+    use std::arch::x86_64::*;
+    let w: [__m256; 5] = std::array::from_fn(|j| _mm256_mul_ps(f[j], f[j]));
+    let c = _mm256_set1_ps;
+    let (add, sub, mul) = (
+        |a, b| _mm256_add_ps(a, b),
+        |a, b| _mm256_sub_ps(a, b),
+        |a, b| _mm256_mul_ps(a, b),
+    );
+    let sw = add(add(add(add(w[0], w[1]), w[2]), w[3]), w[4]);
+    let si = add(mul(c(2.0), sub(w[4], w[0])), sub(w[3], w[1]));
+    let sii = add(mul(c(4.0), add(w[4], w[0])), add(w[3], w[1]));
+    let siii = add(mul(c(8.0), sub(w[4], w[0])), sub(w[3], w[1]));
+    let wl: [__m256; 5] = std::array::from_fn(|j| mul(w[j], l[j]));
+    let swl = add(add(add(wl[0], wl[4]), add(wl[1], wl[3])), wl[2]);
+    let swil = add(mul(c(2.0), sub(wl[4], wl[0])), sub(wl[3], wl[1]));
+    let nan = c(f32::NAN);
+    let zero = _mm256_setzero_ps();
+    // g1 > 0 && g3 > 0 (as floats, exactly the same test).
+    let both = _mm256_and_ps(
+        _mm256_cmp_ps::<_CMP_GT_OQ>(f[1], zero),
+        _mm256_cmp_ps::<_CMP_GT_OQ>(f[3], zero),
+    );
+    let curv = _mm256_blendv_ps(nan, add(sub(l[1], mul(c(2.0), l[2])), l[3]), both);
+    let den = sub(mul(sw, sii), mul(si, si));
+    let ok = _mm256_cmp_ps::<_CMP_GT_OQ>(den, mul(mul(c(1e-6), sw), sw));
+    let inv = _mm256_div_ps(c(1.0), den);
+    let p = _mm256_blendv_ps(nan, mul(sub(mul(sw, swil), mul(si, swl)), inv), ok);
+    let q = _mm256_blendv_ps(nan, mul(mul(c(0.5), sub(mul(sw, siii), mul(si, sii))), inv), ok);
+    [curv, p, q]
 }
 
 /// The gradient peaks of a vertical side (the left or right of a cup) for the rows
@@ -736,6 +940,25 @@ pub fn short_rows_peaks(
     {
         let min_g = min_gradient.max(1) as i16;
         let mut i = 0;
+        // Sixteen rows at a time where the CPU has AVX2 (as many as fill whole groups and
+        // lie inside; the rest eight at a time).
+        if wide_lanes() {
+            while i + WIDE <= rows.len() {
+                let group: &[ShortRow; WIDE] = rows[i..i + WIDE].try_into().expect("sixteen rows");
+                let inside = group.iter().all(|r| {
+                    let (c, y) = (r.c as usize, r.y as usize);
+                    c >= 4 && c + 4 < width && y * width + c + 12 <= px.len()
+                });
+                if !inside {
+                    break;
+                }
+                // SAFETY: AVX2 is present; every start + 16 ≤ px.len() (checked above); the
+                // slots base + i .. base + i + 16 are inside `out` (one per row, and the
+                // slack).
+                unsafe { short_rows_avx2(px, width, group, min_g, ln, &out.lanes(), base + i) };
+                i += WIDE;
+            }
+        }
         while i < rows.len() {
             let group = &rows[i..(i + LANES).min(rows.len())];
             let m = group.len();

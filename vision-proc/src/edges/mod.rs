@@ -264,7 +264,9 @@ impl PeakSlots {
 }
 
 mod side;
-pub use side::{long_side_peaks, short_rows_peaks, short_side_peaks, wide_lanes, ShortRow, SideFrame, MAX_DRIFT};
+pub use side::{
+    long_side_peaks, short_rows_peaks, short_side_peaks, simd, wide_lanes, ShortRow, SideFrame, Simd, MAX_DRIFT,
+};
 
 /// A line of pixels: `px[base + i·step]` for integer i in [0, len).
 #[derive(Debug, Clone, Copy)]
@@ -439,8 +441,8 @@ mod tests {
                 origin: 3.25,
             };
             // Both kernels: eight columns at a time, and sixteen where the CPU has AVX2.
-            for (sign, wide) in [(1, false), (-1, false), (1, true), (-1, true)] {
-                if wide && !wide_lanes() {
+            for (sign, wide) in [Simd::Narrow, Simd::Avx2].into_iter().flat_map(|w| [(1, w), (-1, w)]) {
+                if wide > simd() {
                     continue;
                 }
                 let px = step_frame(w, h, edge, 6);
@@ -459,7 +461,7 @@ mod tests {
                     assert_eq!(
                         format!("{:?}", slots.get(base + i)),
                         format!("{want:?}"),
-                        "edge {edge} near {near} sign {sign} wide {wide} column {}",
+                        "edge {edge} near {near} sign {sign} {wide:?} column {}",
                         3 + i
                     );
                 }
@@ -557,35 +559,41 @@ mod tests {
                 },
             });
         }
-        let mut packed = PeakSlots::with_capacity(4);
-        let base = packed.extend(rows.len());
-        short_rows_peaks(&px, w, &rows, 20, &ln, &mut packed, base);
-        let mut found = 0;
-        for (i, r) in rows.iter().enumerate() {
-            let mut one = PeakSlots::with_capacity(4);
-            let b = one.extend(1);
-            let sign = if r.falling { -1 } else { 1 };
-            short_side_peaks(
-                &px,
-                w,
-                r.y as usize,
-                1,
-                r.c as usize,
-                sign,
-                20,
-                &ln,
-                &mut one,
-                b,
-                r.frame,
-            );
-            assert_eq!(
-                format!("{:?}", packed.get(base + i)),
-                format!("{:?}", one.get(b)),
-                "row {i}: {r:?}"
-            );
-            found += one.get(b).is_some() as usize;
+        // Every kernel width the CPU has (groups of 8 or 16 rows).
+        for level in [Simd::Narrow, Simd::Avx2] {
+            if level > simd() {
+                continue;
+            }
+            let mut packed = PeakSlots::with_capacity(4);
+            let base = packed.extend(rows.len());
+            side::short_rows_peaks_in(&px, w, &rows, 20, &ln, &mut packed, base, level);
+            let mut found = 0;
+            for (i, r) in rows.iter().enumerate() {
+                let mut one = PeakSlots::with_capacity(4);
+                let b = one.extend(1);
+                let sign = if r.falling { -1 } else { 1 };
+                short_side_peaks(
+                    &px,
+                    w,
+                    r.y as usize,
+                    1,
+                    r.c as usize,
+                    sign,
+                    20,
+                    &ln,
+                    &mut one,
+                    b,
+                    r.frame,
+                );
+                assert_eq!(
+                    format!("{:?}", packed.get(base + i)),
+                    format!("{:?}", one.get(b)),
+                    "{level:?} row {i}: {r:?}"
+                );
+                found += one.get(b).is_some() as usize;
+            }
+            assert!(found > 10, "peaks found: {found}");
         }
-        assert!(found > 10, "peaks found: {found}");
     }
 
     /// Bits of a sample, so that NaNs compare equal.

@@ -373,7 +373,6 @@ pub fn long_side_peaks(
     base: usize,
     frame: SideFrame,
 ) {
-    let wide = wide_lanes();
     long_side_peaks_in(
         px,
         width,
@@ -387,12 +386,12 @@ pub fn long_side_peaks(
         out,
         base,
         frame,
-        wide,
+        simd(),
     )
 }
 
-/// [`long_side_peaks`], with `wide` saying whether the 16-column AVX2 kernel may be used
-/// (it must only be true where [`wide_lanes`] is).
+/// [`long_side_peaks`] with the kernels of `simd` at most (which must not be above what
+/// [`simd`] detected).
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 pub(super) fn long_side_peaks_in(
@@ -408,7 +407,7 @@ pub(super) fn long_side_peaks_in(
     out: &mut PeakSlots,
     base: usize,
     frame: SideFrame,
-    wide: bool,
+    simd: Simd,
 ) {
     let n = n.min(width.saturating_sub(x0));
     let min_g = min_gradient.max(1) as i16;
@@ -421,31 +420,44 @@ pub(super) fn long_side_peaks_in(
     #[cfg(target_arch = "x86_64")]
     let out = &out.lanes();
     let mut x = 0;
-    // Sixteen columns at a time where AVX2 is there and every 16-byte load stays inside.
+    // Sixteen columns at a time with AVX2, where every 16-byte load stays inside.
     #[cfg(target_arch = "x86_64")]
-    let last_row = (0..9).rev().find(|&j| present[j]).map(|j| c - 4 + j as isize);
-    if wide && last_row.is_some_and(|r| r as usize * width + x0 + n.next_multiple_of(WIDE) <= px.len()) {
+    {
+        let last_row = (0..9).rev().find(|&j| present[j]).map(|j| c - 4 + j as isize);
+        let fits = |g: usize| last_row.is_some_and(|r| r as usize * width + x0 + n.next_multiple_of(g) <= px.len());
         let all = present.iter().all(|&p| p);
-        while x < n {
-            let m = (n - x).min(WIDE);
-            // Where sample j's row of these columns starts, if inside the frame.
-            let rows: [Option<usize>; 9] =
-                std::array::from_fn(|j| present[j].then(|| (c - 4 + j as isize) as usize * width + x0 + x));
-            // SAFETY: AVX2 is present (checked above); the 16-byte loads from the present
-            // rows end by (last row)·width + x0 + ⌈n⌉₁₆ ≤ px.len(); the stores go to slots
-            // base + x .. base + x + 16 ≤ len (the slack of `PeakSlots`).
-            unsafe {
-                match (neg, all) {
-                    (true, true) => long_group_avx2::<true, true>(px, &rows, min_g, c, ln, m, out, base + x, frame),
-                    (false, true) => long_group_avx2::<false, true>(px, &rows, min_g, c, ln, m, out, base + x, frame),
-                    (true, false) => long_group_avx2::<true, false>(px, &rows, min_g, c, ln, m, out, base + x, frame),
-                    (false, false) => long_group_avx2::<false, false>(px, &rows, min_g, c, ln, m, out, base + x, frame),
-                }
-            };
-            x += m;
+        // Where sample j's row of the columns from x starts, if inside the frame.
+        let rows = |x: usize| -> [Option<usize>; 9] {
+            std::array::from_fn(|j| present[j].then(|| (c - 4 + j as isize) as usize * width + x0 + x))
+        };
+        if simd >= Simd::Avx2 && fits(WIDE) {
+            while x < n {
+                let m = (n - x).min(WIDE);
+                let rows = rows(x);
+                // SAFETY: AVX2 is present (`simd`); the 16-byte loads from the present rows
+                // end by (last row)·width + x0 + ⌈n⌉₁₆ ≤ px.len(); the stores go to slots
+                // base + x .. base + x + 16 ≤ len (the slack of `PeakSlots`).
+                unsafe {
+                    match (neg, all) {
+                        (true, true) => long_group_avx2::<true, true>(px, &rows, min_g, c, ln, m, out, base + x, frame),
+                        (false, true) => {
+                            long_group_avx2::<false, true>(px, &rows, min_g, c, ln, m, out, base + x, frame)
+                        }
+                        (true, false) => {
+                            long_group_avx2::<true, false>(px, &rows, min_g, c, ln, m, out, base + x, frame)
+                        }
+                        (false, false) => {
+                            long_group_avx2::<false, false>(px, &rows, min_g, c, ln, m, out, base + x, frame)
+                        }
+                    }
+                };
+                x += m;
+            }
+            return;
         }
-        return;
     }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = simd;
     while x < n {
         let m = (n - x).min(LANES);
         // Word j: the eight pixels of row c − 4 + j from column x0 + x.
@@ -477,17 +489,49 @@ pub(super) fn long_side_peaks_in(
 #[cfg(target_arch = "x86_64")]
 const WIDE: usize = 16;
 
-/// Whether this CPU has the wide kernels' instructions (AVX2; detected once, then a load).
+/// The vector instructions a kernel may use, in increasing order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Simd {
+    /// SSE2 on x86_64 (its baseline), scalar code elsewhere.
+    Narrow,
+    Avx2,
+}
+
+/// The kernels in use: what this CPU has, capped by the environment variable
+/// `VISION_SIMD` (`sse2` or `avx2`; to compare the kernels on one machine, or to rule the
+/// wide ones out). Found once, then a load.
 #[inline]
-pub fn wide_lanes() -> bool {
+pub fn simd() -> Simd {
+    static LEVEL: std::sync::OnceLock<Simd> = std::sync::OnceLock::new();
+    *LEVEL.get_or_init(|| {
+        let cap = match std::env::var("VISION_SIMD").as_deref() {
+            Ok("sse2") => Simd::Narrow,
+            _ => Simd::Avx2,
+        };
+        detected_simd().min(cap)
+    })
+}
+
+/// What this CPU has.
+fn detected_simd() -> Simd {
     #[cfg(target_arch = "x86_64")]
     {
-        std::arch::is_x86_feature_detected!("avx2")
+        if std::arch::is_x86_feature_detected!("avx2") {
+            Simd::Avx2
+        } else {
+            Simd::Narrow
+        }
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        false
+        Simd::Narrow
     }
+}
+
+/// Whether this CPU has the wide kernels' instructions (AVX2 at least).
+#[inline]
+pub fn wide_lanes() -> bool {
+    simd() >= Simd::Avx2
 }
 
 /// Byte i of entry b is bit i of b: eight lane bits as eight `valid` bytes.
@@ -919,6 +963,22 @@ pub fn short_rows_peaks(
     out: &mut PeakSlots,
     base: usize,
 ) {
+    short_rows_peaks_in(px, width, rows, min_gradient, ln, out, base, simd())
+}
+
+/// [`short_rows_peaks`] with the kernels of `simd` at most (which must not be above what
+/// [`simd`] detected).
+#[allow(clippy::too_many_arguments)]
+pub(super) fn short_rows_peaks_in(
+    px: &[u8],
+    width: usize,
+    rows: &[ShortRow],
+    min_gradient: i32,
+    ln: &LnTable,
+    out: &mut PeakSlots,
+    base: usize,
+    simd: Simd,
+) {
     let one = |out: &mut PeakSlots, i: usize| {
         let r = rows[i];
         let sign = if r.falling { -1 } else { 1 };
@@ -942,14 +1002,14 @@ pub fn short_rows_peaks(
         let mut i = 0;
         // Sixteen rows at a time where the CPU has AVX2 (as many as fill whole groups and
         // lie inside; the rest eight at a time).
-        if wide_lanes() {
+        let inside = |r: &ShortRow| {
+            let (c, y) = (r.c as usize, r.y as usize);
+            c >= 4 && c + 4 < width && y * width + c + 12 <= px.len()
+        };
+        if simd >= Simd::Avx2 {
             while i + WIDE <= rows.len() {
                 let group: &[ShortRow; WIDE] = rows[i..i + WIDE].try_into().expect("sixteen rows");
-                let inside = group.iter().all(|r| {
-                    let (c, y) = (r.c as usize, r.y as usize);
-                    c >= 4 && c + 4 < width && y * width + c + 12 <= px.len()
-                });
-                if !inside {
+                if !group.iter().all(inside) {
                     break;
                 }
                 // SAFETY: AVX2 is present; every start + 16 ≤ px.len() (checked above); the
@@ -964,11 +1024,7 @@ pub fn short_rows_peaks(
             let m = group.len();
             // Columns c − 4 ..= c + 4 inside the frame, and 16 bytes from c − 4 inside the
             // pixels, for every row of the group; otherwise one row at a time.
-            let inside = group.iter().all(|r| {
-                let (c, y) = (r.c as usize, r.y as usize);
-                c >= 4 && c + 4 < width && y * width + c + 12 <= px.len()
-            });
-            if !inside {
+            if !group.iter().all(inside) {
                 for k in i..i + m {
                     one(out, k);
                 }

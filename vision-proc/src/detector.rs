@@ -669,6 +669,9 @@ fn histogram_median(v: &[f32], default: f32) -> f32 {
     const GROUPS: usize = BINS / FINE;
     // −k·128 is in (0, 512) for a kept k: the truncation through i32 is the saturating one.
     let bin = |k: f32| ((k < 0.0) & (k > -4.0)).then(|| ((-k * PER_UNIT) as i32 as usize).min(BINS - 1));
+    if v.is_empty() {
+        return default; // (the methods other than edgefit have no curvatures)
+    }
     // The curvatures of a frame fall into a few bins, so the counts go into four histograms
     // in turn: with one, every increment would wait for the store of the one before.
     let mut fine = [[0u32; BINS]; 4];

@@ -913,7 +913,6 @@ pub fn short_side_peaks(
     let neg = sign < 0;
     // Columns c − 4 ..= c + 4 inside the frame (the same for every row).
     let present: [bool; 9] = std::array::from_fn(|j| (0..width as isize).contains(&(c as isize - 4 + j as isize)));
-    let all = present.iter().all(|&p| p);
     #[cfg(target_arch = "x86_64")]
     let out = &out.lanes();
     let mut y = 0;
@@ -921,8 +920,11 @@ pub fn short_side_peaks(
         let m = (n - y).min(LANES);
         // Word j holds pixel c − 4 + j of rows y0 + y + i in byte i.
         let start = |i: usize| (y0 + y + i) * width + c;
+        // The 16 bytes from c − 4 of every row, where they are inside the pixels (past the
+        // frame's left or right edge they belong to the row before or after: the missing
+        // samples, which the kernel does not use).
         #[cfg(target_arch = "x86_64")]
-        let words = if all && start(m - 1) + 12 <= px.len() {
+        let words = if start(0) >= 4 && start(m - 1) + 12 <= px.len() {
             // Lanes past m repeat the first row (their results are not kept).
             let starts: [usize; LANES] = std::array::from_fn(|i| start(if i < m { i } else { 0 }) - 4);
             // SAFETY: SSE2 is part of the x86_64 baseline; every start + 16 ≤ px.len()

@@ -742,6 +742,20 @@ fn median_or(v: &mut [f32], default: f32) -> f32 {
         return default;
     }
     let mid = v.len() / 2;
+    if v.len() <= 24 {
+        // A frame's few cups: insertion sort (the same order statistic, without the
+        // general selection's set-up).
+        for i in 1..v.len() {
+            let x = v[i];
+            let mut j = i;
+            while j > 0 && v[j - 1].total_cmp(&x).is_gt() {
+                v[j] = v[j - 1];
+                j -= 1;
+            }
+            v[j] = x;
+        }
+        return v[mid];
+    }
     let (_, m, _) = v.select_nth_unstable_by(mid, f32::total_cmp);
     *m
 }
@@ -751,10 +765,33 @@ mod tests {
     use super::*;
 
     #[test]
+    fn median_or_is_the_middle_order_statistic() {
+        let mut state = 0x2545_f491u32;
+        for n in 0..60usize {
+            for _ in 0..20 {
+                let v: Vec<f32> = (0..n)
+                    .map(|_| {
+                        state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                        ((state >> 20) % 17) as f32 * 0.25 - 2.0
+                    })
+                    .collect();
+                let mut sorted = v.clone();
+                sorted.sort_by(f32::total_cmp);
+                let want = if n == 0 { -9.0 } else { sorted[n / 2] };
+                assert_eq!(median_or(&mut v.clone(), -9.0), want, "{v:?}");
+            }
+        }
+    }
+
+    #[test]
     fn histogram_median_is_the_median_bin() {
         let mut state = 0x9e37_79b9u32;
         for round in 0..500 {
-            let n = if round == 7 { 4 * u16::MAX as usize + 5 } else { round % 300 };
+            let n = if round == 7 {
+                4 * u16::MAX as usize + 5
+            } else {
+                round % 300
+            };
             let v: Vec<f32> = (0..n)
                 .map(|_| {
                     state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);

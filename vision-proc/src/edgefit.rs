@@ -701,7 +701,8 @@ fn adjacent_dips_sse2(cols: &SideColumns, level: f32, sigma_g: f32) -> (bool, us
         let faint = _mm_movemask_ps(faint) as u32;
         let valid = u32::from_le_bytes(cols.valid[j..j + 4].try_into().expect("four bytes"));
         // One bit per lane: the valid bytes are 0 or 1.
-        let valid = (valid & 1) | (valid >> 7 & 2) | (valid >> 14 & 4) | (valid >> 21 & 8);
+        let valid =
+            _mm_movemask_epi8(_mm_cmpgt_epi8(_mm_cvtsi32_si128(valid as i32), _mm_setzero_si128())) as u32 & 0xf;
         let dips = faint & valid;
         // With the previous group's last lane as bit 0.
         let run = dips << 1 | prev;

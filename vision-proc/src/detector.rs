@@ -663,51 +663,38 @@ fn touches_frame_edge(
 fn histogram_median(v: &[f32], default: f32) -> f32 {
     const BINS: usize = 512;
     const PER_UNIT: f32 = 128.0;
-    // Groups of 16 bins, counted too, so that the scan for the median looks at the groups
-    // first and then at the 16 bins of one.
+    // Fine bins, and coarse ones of 16 fine bins each: the scan finds the coarse bin that
+    // holds the median first, then the fine one inside it.
     const FINE: usize = 16;
-    const GROUPS: usize = BINS / FINE;
-    // −k·128 is in (0, 512) for a kept k: the truncation through i32 is the saturating one.
-    let bin = |k: f32| ((k < 0.0) & (k > -4.0)).then(|| ((-k * PER_UNIT) as i32 as usize).min(BINS - 1));
     if v.is_empty() {
         return default; // (the methods other than edgefit have no curvatures)
     }
-    // The curvatures of a frame fall into a few bins, so the counts go into four histograms
-    // in turn: with one, every increment would wait for the store of the one before.
-    let mut fine = [[0u32; BINS]; 4];
-    let mut groups = [[0u32; GROUPS]; 4];
+    let mut h = [0u16; BINS];
+    let mut coarse = [0u32; BINS / FINE];
     let mut n = 0usize;
-    let mut count = |s: usize, k: f32| {
-        if let Some(b) = bin(k) {
-            fine[s][b] += 1;
-            groups[s][b / FINE] += 1;
+    for &k in v {
+        if k < 0.0 && k > -4.0 {
+            // −k·128 is in (0, 512): the truncation through i32 is the saturating one.
+            let b = ((-k * PER_UNIT) as i32 as usize).min(BINS - 1);
+            h[b] += 1;
+            coarse[b / FINE] += 1;
             n += 1;
         }
-    };
-    let mut quads = v.chunks_exact(4);
-    for q in &mut quads {
-        for (s, &k) in q.iter().enumerate() {
-            count(s, k);
-        }
-    }
-    for &k in quads.remainder() {
-        count(0, k);
     }
     if n == 0 {
         return default;
     }
     let half = n.div_ceil(2);
     let mut acc = 0usize;
-    for g in 0..GROUPS {
-        let in_group = groups.iter().map(|s| s[g] as usize).sum::<usize>();
-        if acc + in_group < half {
-            acc += in_group;
+    for (cb, &cc) in coarse.iter().enumerate() {
+        if acc + (cc as usize) < half {
+            acc += cc as usize;
             continue;
         }
-        for b in g * FINE..(g + 1) * FINE {
-            acc += fine.iter().map(|s| s[b] as usize).sum::<usize>();
+        for (i, &c) in h[cb * FINE..(cb + 1) * FINE].iter().enumerate() {
+            acc += c as usize;
             if acc >= half {
-                return -((b as f32 + 0.5) / PER_UNIT);
+                return -(((cb * FINE + i) as f32 + 0.5) / PER_UNIT);
             }
         }
     }

@@ -207,7 +207,11 @@ impl PeakSlots {
         if self.k.len() < need {
             self.grow(need.max(2 * self.k.len()));
         }
-        self.valid[start..start + n].fill(0);
+        // In words of eight (into the slack past the slots): a side's few dozen slots, for
+        // which a call to memset costs more than the stores.
+        for w in self.valid[start..start + n.next_multiple_of(8)].chunks_exact_mut(8) {
+            w.copy_from_slice(&[0; 8]);
+        }
         self.len += n;
         start
     }

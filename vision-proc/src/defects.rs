@@ -45,7 +45,8 @@ fn nth_of_16(v: &[u8; 16], k: usize) -> u8 {
     }
 }
 
-/// [`nth_of_16`]: the ranks of all 16 values, each from one compare of the whole vector.
+/// [`nth_of_16`]: the ranks of all 16 values at once, a lane each (one pass of compares
+/// per value), then the value whose rank is `k`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "sse2")]
 fn nth_of_16_sse2(v: &[u8; 16], k: usize) -> u8 {
@@ -53,26 +54,22 @@ fn nth_of_16_sse2(v: &[u8; 16], k: usize) -> u8 {
     let bytes = u128::from_le_bytes(*v);
     let all = _mm_set_epi64x((bytes >> 64) as i64, bytes as i64);
     // Unsigned order as signed order of the values with the top bit flipped.
-    let bias = _mm_set1_epi8(i8::MIN);
-    let flipped = _mm_xor_si128(all, bias);
+    let flipped = _mm_xor_si128(all, _mm_set1_epi8(i8::MIN));
     let index = _mm_setr_epi8(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
-    let one = _mm_set1_epi8(1);
-    let mut out = 0u8;
+    // rank[j] = #{i : v[i] < v[j]} + #{i < j : v[i] = v[j]}, as −(sum of all-ones lanes).
+    let mut rank = _mm_setzero_si128();
     for (i, &x) in v.iter().enumerate() {
         let xi = _mm_set1_epi8((x ^ 0x80) as i8);
-        let below = _mm_cmpgt_epi8(xi, flipped);
-        let before = _mm_and_si128(
-            _mm_cmpeq_epi8(xi, flipped),
-            _mm_cmpgt_epi8(_mm_set1_epi8(i as i8), index),
+        let above = _mm_cmpgt_epi8(flipped, xi);
+        let equal_after = _mm_and_si128(
+            _mm_cmpeq_epi8(flipped, xi),
+            _mm_cmpgt_epi8(index, _mm_set1_epi8(i as i8)),
         );
-        let counted = _mm_and_si128(_mm_or_si128(below, before), one);
-        let sums = _mm_sad_epu8(counted, _mm_setzero_si128());
-        let rank = (_mm_cvtsi128_si32(sums) + _mm_cvtsi128_si32(_mm_unpackhi_epi64(sums, sums))) as usize;
-        if rank == k {
-            out = x;
-        }
+        rank = _mm_sub_epi8(rank, _mm_or_si128(above, equal_after));
     }
-    out
+    // The ranks are 0 ..= 15, each once: exactly one lane has rank k.
+    let hit = _mm_movemask_epi8(_mm_cmpeq_epi8(rank, _mm_set1_epi8(k as i8))) as u32;
+    v[(hit.trailing_zeros() as usize).min(15)]
 }
 
 /// Robust noise scale of the frame, grey levels: the median absolute second difference
@@ -141,7 +138,7 @@ pub(crate) fn interior_anomaly(f: &FrameRef, b: &Blob, sign: f32, contrast: f64,
     };
     #[cfg(target_arch = "x86_64")]
     {
-        if n >= 16 && crate::edges::wide_lanes() {
+        if crate::edges::wide_lanes() {
             // SAFETY: AVX2 is present (checked just now).
             if let Some(bad) = unsafe { interior_bad_avx2(f.px, w, &rows, [dip, patch, med, s]) } {
                 return bad >= 3;
@@ -292,8 +289,11 @@ fn interior_bad_sse2<V: Fn(usize) -> bool>(
     Some(_mm_cvtsi128_si32(sum) as u32 + ends)
 }
 
-/// [`interior_bad_sse2`] sixteen pixels at a time in AVX2 (the same count), for rows of
-/// at least 16 pixels; `None` (nothing read) where that declines.
+/// [`interior_bad_sse2`] sixteen pixels at a time in AVX2 (the same count), the row ends
+/// included: each row is taken from xa − 2 to xa + n + 1, the two pixels at each end with
+/// their ±1 px differences (and no vertical test, and not on rows ya and yb) as
+/// [`row_ends`], the others as before. `None` (nothing read) for rows of fewer than 12
+/// pixels or where a read would leave the frame.
 ///
 /// # Safety
 /// AVX2 must be present.
@@ -308,50 +308,69 @@ unsafe fn interior_bad_avx2<V: Fn(usize) -> bool>(
     use std::arch::x86_64::*;
     let (ya, yb, xa, n) = (rows.ya, rows.yb, rows.xa, rows.n);
     let h = px.len() / w.max(1);
-    if !(n >= 16 && xa >= 3 && xa + n + 3 <= w && ya <= yb && yb < h) {
+    // The row from xs = xa − 2, m pixels; loads reach 2 px further on each side.
+    let m = n + 4;
+    if !(n >= 12 && xa >= 4 && xa + n + 4 <= w && ya <= yb && yb < h) {
         return None;
     }
     if (ya..=yb).any(|y| (rows.vertical)(y) && (y < 2 || y + 2 >= h)) {
         return None;
     }
+    let xs = xa - 2;
     let (dip16, patch16) = (dip.min(i16::MAX as i32) as i16, patch.min(i16::MAX as i32) as i16);
     let load = |i: usize| -> __m256i {
         debug_assert!(i + 16 <= px.len());
         // SAFETY: every offset below lies in the rows and columns checked above (a group
-        // of 16 from o − 2 … o + 2 stays within xa − 2 ..= xa + n + 1 of a row, or of rows
+        // of 16 from o − 2 … o + 2 stays within xa − 4 ..= xa + n + 3 of a row, or of rows
         // y ± 2 for the vertical test).
         unsafe { _mm256_cvtepu8_epi16(_mm_loadu_si128(px.as_ptr().add(i) as *const __m128i)) }
     };
     let abs = |v: __m256i| _mm256_abs_epi16(v);
     let (dipv, medv) = (_mm256_set1_epi16(dip16), _mm256_set1_epi16(med as i16));
-    let groups = n.div_ceil(16);
-    // Lanes of the last group that the groups before it counted: the first 16·groups − n.
-    let overlap = 16 * groups - n;
-    let first_lanes = _mm256_cmpgt_epi16(
-        _mm256_set1_epi16(overlap as i16),
-        _mm256_setr_epi16(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15),
-    );
-    // Lane counts per row in i16 (a row's at most ⌈n/16⌉ a lane), added up in i32.
+    let lane = _mm256_setr_epi16(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+    let groups = m.div_ceil(16);
+    // Per group: where it starts in the row, the lanes that are row ends, and the lanes
+    // that count (the last group, shifted back to end at the row's end, skips those the
+    // groups before it counted).
+    let group = |g: usize| {
+        let last = g + 1 == groups;
+        let at = if last { m - 16 } else { 16 * g };
+        let i = _mm256_add_epi16(lane, _mm256_set1_epi16(at as i16));
+        let ends = _mm256_or_si256(
+            _mm256_cmpgt_epi16(_mm256_set1_epi16(2), i),
+            _mm256_cmpgt_epi16(i, _mm256_set1_epi16(m as i16 - 3)),
+        );
+        let counted = if last {
+            _mm256_cmpgt_epi16(lane, _mm256_set1_epi16((16 * groups - m) as i16 - 1))
+        } else {
+            _mm256_set1_epi16(-1)
+        };
+        (at, ends, counted)
+    };
+    // Lane counts per row in i16 (a row's at most ⌈m/16⌉ a lane), added up in i32.
     let mut total = _mm256_setzero_si256();
-    let mut ends = 0u32;
     for y in ya..=yb {
         let mut count = _mm256_setzero_si256();
         let edge_row = y == ya || y == yb;
-        // The rows next to the long sides are dimmed by their blur: no level test there.
+        // The rows next to the long sides are dimmed by their blur: no level test there,
+        // and their ends are in the rounded corners.
         let patchv = _mm256_set1_epi16(if edge_row { i16::MAX } else { patch16 });
         let vertical = (rows.vertical)(y);
-        let at = y * w + xa;
+        let row = y * w + xs;
         for g in 0..groups {
-            let last = g + 1 == groups;
-            let o = at + if last { n - 16 } else { 16 * g };
+            let (at, ends, counted) = group(g);
+            let o = row + at;
             let p = load(o);
             let p2 = _mm256_add_epi16(p, p);
-            let dh = _mm256_sub_epi16(_mm256_sub_epi16(p2, load(o - 2)), load(o + 2));
-            let mut bad = _mm256_cmpgt_epi16(abs(dh), dipv);
+            let d2 = _mm256_sub_epi16(_mm256_sub_epi16(p2, load(o - 2)), load(o + 2));
+            let mut inner = _mm256_cmpgt_epi16(abs(d2), dipv);
             if vertical {
                 let dv = _mm256_sub_epi16(_mm256_sub_epi16(p2, load(o - 2 * w)), load(o + 2 * w));
-                bad = _mm256_or_si256(bad, _mm256_cmpgt_epi16(abs(dv), dipv));
+                inner = _mm256_or_si256(inner, _mm256_cmpgt_epi16(abs(dv), dipv));
             }
+            let d1 = _mm256_sub_epi16(_mm256_sub_epi16(p2, load(o - 1)), load(o + 1));
+            let end = _mm256_cmpgt_epi16(abs(d1), dipv);
+            let mut bad = _mm256_blendv_epi8(inner, end, ends);
             // s·(med − p), s = ±1.
             let lvl = _mm256_sub_epi16(medv, p);
             let lvl = if s < 0 {
@@ -360,23 +379,19 @@ unsafe fn interior_bad_avx2<V: Fn(usize) -> bool>(
                 lvl
             };
             bad = _mm256_or_si256(bad, _mm256_cmpgt_epi16(lvl, patchv));
-            let bad = if last {
-                _mm256_andnot_si256(first_lanes, bad)
-            } else {
-                bad
-            };
+            let mut keep = counted;
+            if edge_row {
+                keep = _mm256_andnot_si256(ends, keep);
+            }
             // A bad lane is −1.
-            count = _mm256_sub_epi16(count, bad);
+            count = _mm256_sub_epi16(count, _mm256_and_si256(bad, keep));
         }
         total = _mm256_add_epi32(total, _mm256_madd_epi16(count, _mm256_set1_epi16(1)));
-        if !edge_row {
-            ends += row_ends(&px[y * w..(y + 1) * w], xa, n, [dip, patch, med, s]);
-        }
     }
     let quad = _mm_add_epi32(_mm256_castsi256_si128(total), _mm256_extracti128_si256::<1>(total));
     let pair = _mm_add_epi32(quad, _mm_shuffle_epi32(quad, 0b01_00_11_10));
     let sum = _mm_add_epi32(pair, _mm_shuffle_epi32(pair, 0b10_11_00_01));
-    Some(_mm_cvtsi128_si32(sum) as u32 + ends)
+    Some(_mm_cvtsi128_si32(sum) as u32)
 }
 
 /// Pixels `px[at + i]`, i < n, that are anomalous (one at a time: the rows that
@@ -424,7 +439,7 @@ mod tests {
     fn interior_counts_of_all_rows_match_row_by_row() {
         let mut state = 0x0dd_ba11u64;
         let (w, h) = (64usize, 24usize);
-        let (mut checked, mut declined) = (0, 0);
+        let (mut checked, mut declined, mut wide_checked) = (0, 0, 0usize);
         for round in 0..3_000 {
             let px: Vec<u8> = (0..w * h)
                 .map(|_| {
@@ -471,7 +486,9 @@ mod tests {
                 if crate::edges::wide_lanes() {
                     // SAFETY: AVX2 is present (checked just now).
                     let wide = unsafe { interior_bad_avx2(&px, w, &rows, params) };
-                    assert_eq!(wide.is_some(), fits && n >= 16, "round {round}");
+                    let wide_fits = fits && n >= 12 && xa >= 4 && xa + n + 4 <= w;
+                    assert_eq!(wide.is_some(), wide_fits, "round {round}");
+                    wide_checked += wide_fits as usize;
                     if let Some(wide) = wide {
                         assert_eq!(wide, interior_bad_rows(&px, w, &rows, params), "round {round} (AVX2)");
                     }
@@ -486,6 +503,10 @@ mod tests {
         assert!(
             checked > 1_000 && declined > 10,
             "compared {checked}, declined {declined}"
+        );
+        assert!(
+            !crate::edges::wide_lanes() || wide_checked > 500,
+            "compared {wide_checked} in AVX2"
         );
     }
 

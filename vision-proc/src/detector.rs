@@ -212,6 +212,8 @@ impl Detector {
         }
         // Rows of a tile row form a contiguous band (the tile index is monotone in y).
         let step = if height > 1 { 2 } else { 1 };
+        // Three more histograms for each tile's counts (see below).
+        let mut more = [[0u32; BINS]; 3];
         let mut band_start = 0usize;
         for ty in 0..nty {
             let mut band_end = band_start;
@@ -230,7 +232,6 @@ impl Detector {
                 // dust-cut cup pass as a whole one. Four interleaved counts, because runs of
                 // equal bins (a flat cup) would otherwise wait on each other's store.
                 let hist = &mut self.hist[ty * ntx + tx];
-                let mut more = [[0u32; BINS]; 3];
                 for y in (first..band_end).step_by(step) {
                     let seg = &pixels[y * width + c0..y * width + c1];
                     if quarter {
@@ -239,8 +240,10 @@ impl Detector {
                         count_bins::<1>(seg, hist, &mut more);
                     }
                 }
+                // (Cleared here for the next tile, rather than made anew for each.)
                 for (i, h) in hist.iter_mut().enumerate() {
                     *h += more[0][i] + more[1][i] + more[2][i];
+                    (more[0][i], more[1][i], more[2][i]) = (0, 0, 0);
                 }
             }
             band_start = band_end;

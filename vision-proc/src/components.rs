@@ -1,10 +1,12 @@
 //! Connected components of a binary image, and boundary following.
 //!
 //! Components are found on runs (maximal horizontal stretches of foreground): each run is
-//! joined to the 8-connected runs of the row above with union–find, and per-component
-//! statistics (bounding box, area) are accumulated in a second pass over the runs. This
-//! is the run-based labelling of Rosenfeld and Pfaltz (1966) in the form of He, Chao and
-//! Suzuki, "A run-based two-scan labeling algorithm" (IEEE TIP 17, 2008). Work is bounded
+//! joined to the 8-connected runs of the row above with union–find over provisional
+//! labels (a run that touches a run above takes its label), the statistics (bounding box,
+//! area) are gathered per label as the runs are found, and a second pass over the labels,
+//! far fewer than the runs, adds them up per component. This is the run-based labelling of
+//! Rosenfeld and Pfaltz (1966) in the form of He, Chao and Suzuki, "A run-based two-scan
+//! labeling algorithm" (IEEE TIP 17, 2008), with its second scan over labels. Work is bounded
 //! by `max_runs`: a frame with more runs (noise, a checkerboard) is reported as
 //! overflowing instead of being labelled slowly.
 
@@ -58,7 +60,10 @@ impl Blob {
 #[derive(Debug, Clone)]
 pub struct Labeler {
     runs: Vec<Run>,
+    /// The union–find forest of the provisional labels (one per run that joined nothing
+    /// above it), and each label's statistics over its own runs.
     parent: Vec<u32>,
+    stats: Vec<Blob>,
     root_blob: Vec<u32>,
     pub blobs: Vec<Blob>,
     pub max_runs: usize,
@@ -67,11 +72,15 @@ pub struct Labeler {
     pub overflow: bool,
 }
 
+/// A run's label before the sweep has joined it to the row above.
+const NO_LABEL: u32 = u32::MAX;
+
 impl Labeler {
     pub fn new(max_runs: usize, max_blobs: usize) -> Self {
         Self {
             runs: Vec::with_capacity(max_runs),
             parent: Vec::with_capacity(max_runs),
+            stats: Vec::with_capacity(max_runs),
             root_blob: Vec::with_capacity(max_runs),
             blobs: Vec::with_capacity(max_blobs),
             max_runs,
@@ -85,54 +94,44 @@ impl Labeler {
     pub fn label(&mut self, img: &BitImage) {
         self.runs.clear();
         self.parent.clear();
+        self.stats.clear();
         self.blobs.clear();
-        self.overflow = !runs_of(img, self.max_runs, &mut self.runs, &mut self.parent);
-        // Second pass: statistics per root. Parents never point forward (a union links the
-        // later root under the earlier one; path halving only shortens), so once every run
-        // before k points straight at its root, k's root is its parent's parent; and a
-        // component's root is its first run, whose blob is made before any other run's.
-        let n = self.runs.len();
+        self.overflow = !runs_of(img, self.max_runs, &mut self.runs, &mut self.parent, &mut self.stats);
+        // Second pass, over the labels (far fewer than the runs): each label's statistics
+        // into its root's blob. Parents never point forward (a union links the later root
+        // under the earlier one; path halving only shortens), so once every label before l
+        // points straight at its root, l's root is its parent's parent; and a component's
+        // root is the label of its first run, whose blob is made before any other label's.
+        let n = self.parent.len();
         if self.root_blob.len() < n {
             self.root_blob.resize(n, u32::MAX);
         }
-        let (runs, parent, root_blob) = (&mut self.runs[..n], &mut self.parent[..n], &mut self.root_blob[..n]);
+        let (parent, stats, root_blob) = (&mut self.parent[..n], &self.stats[..n], &mut self.root_blob[..n]);
         let blobs = &mut self.blobs;
-        for k in 0..n {
-            let root = parent[parent[k] as usize];
-            parent[k] = root;
-            let r = runs[k];
-            runs[k].label = root;
-            let bi = if root as usize == k {
+        for l in 0..n {
+            let root = parent[parent[l] as usize];
+            parent[l] = root;
+            let s = stats[l];
+            if root as usize == l {
                 if blobs.len() >= self.max_blobs {
                     self.overflow = true;
-                    root_blob[k] = u32::MAX;
+                    root_blob[l] = u32::MAX;
                     continue;
                 }
-                root_blob[k] = blobs.len() as u32;
-                blobs.push(Blob {
-                    x0: r.x0,
-                    y0: r.y,
-                    x1: r.x1 - 1,
-                    y1: r.y,
-                    first_run: k as u32,
-                    first_x: r.x0,
-                    ..Default::default()
-                });
-                blobs.len() - 1
-            } else {
-                let slot = root_blob[root as usize];
-                if slot == u32::MAX {
-                    // The component's blob did not fit (the overflow is already flagged).
-                    continue;
-                }
-                slot as usize
-            };
-            let b = &mut blobs[bi];
-            let len = (r.x1 - r.x0) as u32;
-            b.x0 = b.x0.min(r.x0);
-            b.x1 = b.x1.max(r.x1 - 1);
-            b.y1 = r.y;
-            b.area += len;
+                root_blob[l] = blobs.len() as u32;
+                blobs.push(s);
+                continue;
+            }
+            let slot = root_blob[root as usize];
+            if slot == u32::MAX {
+                // The component's blob did not fit (the overflow is already flagged).
+                continue;
+            }
+            let b = &mut blobs[slot as usize];
+            b.x0 = b.x0.min(s.x0);
+            b.x1 = b.x1.max(s.x1);
+            b.y1 = b.y1.max(s.y1);
+            b.area += s.area;
         }
     }
 }
@@ -148,10 +147,13 @@ fn find(parent: &mut [u32], mut a: u32) -> u32 {
     a
 }
 
-/// The first pass of [`Labeler::label`]: the runs of `img` row by row (as their own
-/// components, `parent` their union–find forest), each joined to the 8-connected runs of
-/// the row above. False when there were more than `max_runs` (the runs so far are kept).
-fn runs_of(img: &BitImage, max_runs: usize, runs: &mut Vec<Run>, parent: &mut Vec<u32>) -> bool {
+/// The first pass of [`Labeler::label`]: the runs of `img` row by row, each joined to the
+/// 8-connected runs of the row above: it takes the label of the first it touches (uniting
+/// the labels of the others with it); a run that touches none starts a label of its own
+/// (`parent` the labels' union–find forest). Every run's pixels go to its label's
+/// statistics (`stats`). False when there were more than `max_runs` runs (the runs so far
+/// are kept; those of the row that overflowed are not joined).
+fn runs_of(img: &BitImage, max_runs: usize, runs: &mut Vec<Run>, parent: &mut Vec<u32>, stats: &mut Vec<Blob>) -> bool {
     let mut prev = 0..0usize;
     let tail_mask = if img.width.is_multiple_of(64) {
         !0u64
@@ -167,21 +169,20 @@ fn runs_of(img: &BitImage, max_runs: usize, runs: &mut Vec<Run>, parent: &mut Ve
         let last = row.len() - 1;
         let mut carry = 0u64;
         let mut open = usize::MAX;
+        let mut full = false;
         let mut push = |x0: usize, x1: usize| -> bool {
             if runs.len() >= max_runs {
                 return false;
             }
-            let id = runs.len() as u32;
             runs.push(Run {
                 y: y as u16,
                 x0: x0 as u16,
                 x1: x1 as u16,
-                label: id,
+                label: NO_LABEL,
             });
-            parent.push(id);
             true
         };
-        for (wi, &word) in row.iter().enumerate() {
+        'words: for (wi, &word) in row.iter().enumerate() {
             // Bits beyond the width count as background.
             let w = if wi == last { word & tail_mask } else { word };
             let left = (w << 1) | carry;
@@ -201,34 +202,67 @@ fn runs_of(img: &BitImage, max_runs: usize, runs: &mut Vec<Run>, parent: &mut Ve
                     let e = wi * 64 + ends.trailing_zeros() as usize;
                     ends &= ends - 1;
                     if !push(open, e) {
-                        return false;
+                        full = true;
+                        break 'words;
                     }
                     open = usize::MAX;
                 }
             }
         }
-        if open != usize::MAX && !push(open, img.width) {
-            return false;
+        if !full && open != usize::MAX && !push(open, img.width) {
+            full = true;
         }
-        // Join with 8-connected runs of the row above (two-pointer sweep).
         let cur = start..runs.len();
-        let (mut i, mut j) = (prev.start, cur.start);
-        let parent = &mut parent[..];
-        while i < prev.end && j < cur.end {
-            let (p, c) = (runs[i], runs[j]);
-            if p.x0 <= c.x1 && c.x0 <= p.x1 {
-                let (ra, rb) = (find(parent, i as u32), find(parent, j as u32));
-                if ra != rb {
-                    // Keep the smaller label (the earlier, upper-left run) as root.
-                    let (lo, hi) = if ra < rb { (ra, rb) } else { (rb, ra) };
-                    parent[hi as usize] = lo;
+        if !full {
+            // Join with 8-connected runs of the row above (two-pointer sweep).
+            let (mut i, mut j) = (prev.start, cur.start);
+            let parent = &mut parent[..];
+            while i < prev.end && j < cur.end {
+                let (p, c) = (runs[i], runs[j]);
+                if p.x0 <= c.x1 && c.x0 <= p.x1 {
+                    let rp = find(parent, p.label);
+                    runs[j].label = if c.label == NO_LABEL {
+                        rp
+                    } else {
+                        let rc = find(parent, c.label);
+                        // Keep the smaller label (the earlier, upper-left run's) as root.
+                        let (lo, hi) = if rp < rc { (rp, rc) } else { (rc, rp) };
+                        parent[hi as usize] = lo;
+                        lo
+                    };
+                }
+                if p.x1 < c.x1 {
+                    i += 1;
+                } else {
+                    j += 1;
                 }
             }
-            if p.x1 < c.x1 {
-                i += 1;
+        }
+        // Labels for the runs that joined nothing; every run's pixels to its label.
+        for (k, r) in runs[cur.clone()].iter_mut().enumerate() {
+            let len = (r.x1 - r.x0) as u32;
+            if r.label == NO_LABEL {
+                r.label = parent.len() as u32;
+                parent.push(r.label);
+                stats.push(Blob {
+                    x0: r.x0,
+                    y0: r.y,
+                    x1: r.x1 - 1,
+                    y1: r.y,
+                    area: len,
+                    first_run: (cur.start + k) as u32,
+                    first_x: r.x0,
+                });
             } else {
-                j += 1;
+                let s = &mut stats[r.label as usize];
+                s.x0 = s.x0.min(r.x0);
+                s.x1 = s.x1.max(r.x1 - 1);
+                s.y1 = r.y;
+                s.area += len;
             }
+        }
+        if full {
+            return false;
         }
         prev = cur;
     }
@@ -364,6 +398,74 @@ mod tests {
                     assert_eq!(area as usize, img.count_ones());
                 }
             }
+        }
+    }
+
+    /// Components by flood fill, 8-connected, in order of their first pixel (raster order).
+    fn flood_blobs(img: &BitImage) -> Vec<(u16, u16, u16, u16, u32, u16)> {
+        let (w, h) = (img.width, img.height);
+        let mut seen = vec![false; w * h];
+        let mut out = Vec::new();
+        for y0 in 0..h {
+            for x0 in 0..w {
+                if !img.get(x0, y0) || seen[y0 * w + x0] {
+                    continue;
+                }
+                let (mut bx0, mut bx1, mut by1, mut area) = (x0, x0, y0, 0u32);
+                let mut stack = vec![(x0, y0)];
+                seen[y0 * w + x0] = true;
+                while let Some((x, y)) = stack.pop() {
+                    area += 1;
+                    (bx0, bx1, by1) = (bx0.min(x), bx1.max(x), by1.max(y));
+                    for dy in -1i32..=1 {
+                        for dx in -1i32..=1 {
+                            let (nx, ny) = (x as i32 + dx, y as i32 + dy);
+                            if nx < 0 || ny < 0 || nx >= w as i32 || ny >= h as i32 {
+                                continue;
+                            }
+                            let (nx, ny) = (nx as usize, ny as usize);
+                            if img.get(nx, ny) && !seen[ny * w + nx] {
+                                seen[ny * w + nx] = true;
+                                stack.push((nx, ny));
+                            }
+                        }
+                    }
+                }
+                out.push((bx0 as u16, y0 as u16, bx1 as u16, by1 as u16, area, x0 as u16));
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn components_match_a_flood_fill() {
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        for round in 0..400 {
+            let (w, h) = (1 + (round * 7) % 140, 1 + (round * 3) % 40);
+            let density = [2u64, 4, 5, 6][round % 4];
+            let px: Vec<u8> = (0..w * h)
+                .map(|_| {
+                    state ^= state << 13;
+                    state ^= state >> 7;
+                    state ^= state << 17;
+                    if state % 10 < density {
+                        255
+                    } else {
+                        0
+                    }
+                })
+                .collect();
+            let mut img = BitImage::with_capacity(w, h);
+            threshold(&px, w, h, 127, true, &mut img);
+            let mut l = Labeler::new(1 << 16, 1 << 16);
+            l.label(&img);
+            assert!(!l.overflow);
+            let got: Vec<_> = l
+                .blobs
+                .iter()
+                .map(|b| (b.x0, b.y0, b.x1, b.y1, b.area, b.first_x))
+                .collect();
+            assert_eq!(got, flood_blobs(&img), "round {round} ({w} × {h})");
         }
     }
 

@@ -599,6 +599,53 @@ unsafe fn long_group_avx2<const NEG: bool, const ALL: bool>(
     }
 }
 
+/// Sixteen rows of one short side in AVX2, into slots `o .. o + 16`: `starts[i]` is the
+/// index of pixel c − 4 of row i, `present[j]` whether column c − 4 + j is inside the
+/// frame (the samples that are not are not used).
+///
+/// # Safety
+/// AVX2 must be present; every `starts[i] + 16 ≤ px.len()`; the slots are inside `out`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn short_side_avx2(
+    px: &[u8],
+    starts: &[usize; WIDE],
+    present: &[bool; 9],
+    neg: bool,
+    min_g: i16,
+    c: usize,
+    ln: &LnTable,
+    m: usize,
+    out: &Lanes,
+    o: usize,
+    frame: SideFrame,
+) {
+    use std::arch::x86_64::*;
+    let (a, b) = (
+        starts[..LANES].try_into().expect("eight rows"),
+        starts[LANES..].try_into().expect("eight rows"),
+    );
+    // SAFETY: 16 readable bytes from every start (the caller's contract).
+    let (wa, wb) = unsafe { (transpose_8x9_sse2(px, a), transpose_8x9_sse2(px, b)) };
+    let r: [__m256i; 9] = std::array::from_fn(|j| _mm256_cvtepu8_epi16(_mm_set_epi64x(wb[j] as i64, wa[j] as i64)));
+    let base = _mm256_set1_epi32(c as i32 - 3);
+    let frames = WideFrames {
+        base: [base; 2],
+        edge: [_mm256_set1_ps(frame.edge); 2],
+        origin: [_mm256_set1_ps(frame.origin); 2],
+        neg: _mm256_setzero_si256(),
+    };
+    // SAFETY: AVX2 is present and the slots are inside `out` (the caller's contract).
+    unsafe {
+        if neg {
+            group_avx2::<2, FALLING, false>(&r, present, min_g, frames, ln, m, out, o)
+        } else {
+            group_avx2::<2, RISING, false>(&r, present, min_g, frames, ln, m, out, o)
+        }
+    }
+}
+
 /// Sixteen queued rows (any sides, signs and frames) in AVX2, into slots `o .. o + 16`.
 ///
 /// # Safety
@@ -916,7 +963,25 @@ pub fn short_side_peaks(
     #[cfg(target_arch = "x86_64")]
     let out = &out.lanes();
     let mut y = 0;
+    #[cfg(target_arch = "x86_64")]
+    let wide = simd() >= Simd::Avx2;
     while y < n {
+        // Sixteen rows at a time in AVX2, where more than eight are left.
+        #[cfg(target_arch = "x86_64")]
+        if wide && n - y > LANES {
+            let m = (n - y).min(WIDE);
+            let start = |i: usize| (y0 + y + i) * width + c;
+            if start(0) >= 4 && start(m - 1) + 12 <= px.len() {
+                // Lanes past m repeat the first row (their results are not kept).
+                let starts: [usize; WIDE] = std::array::from_fn(|i| start(if i < m { i } else { 0 }) - 4);
+                // SAFETY: AVX2 is present; every start + 16 ≤ px.len() (the rows increase,
+                // and the last one was checked); slots base + y .. base + y + 16 are inside
+                // `out` (the slack).
+                unsafe { short_side_avx2(px, &starts, &present, neg, min_g, c, ln, m, out, base + y, frame) };
+                y += m;
+                continue;
+            }
+        }
         let m = (n - y).min(LANES);
         // Word j holds pixel c − 4 + j of rows y0 + y + i in byte i.
         let start = |i: usize| (y0 + y + i) * width + c;

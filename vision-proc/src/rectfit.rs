@@ -139,7 +139,10 @@ impl RectFit {
 /// Scratch for the robust fit.
 #[derive(Debug, Clone, Default)]
 pub struct FitScratch {
-    abs_res: Vec<f32>,
+    /// |residual| per point, and the same as the bits of the f32 (for the median: the
+    /// order of non-negative floats is the order of their bits as integers, and integer
+    /// compares are cheaper than `total_cmp`).
+    abs_res: Vec<u32>,
     residual_of: Vec<f32>,
 }
 
@@ -189,7 +192,7 @@ pub fn fit_rect(p: &SidePoints, min_points: [usize; 4], min_tol: f64, scratch: &
         return Some(fit);
     }
     // Residuals of the first fit; when none exceeds `min_tol` there is nothing to drop.
-    scratch.abs_res.clear();
+    scratch.residual_of.clear();
     // Whether some residual exceeds `min_tol` (a flag rather than the largest residual: no
     // NaN-aware maximum in the loop; NaNs exceed nothing either way).
     let (mut ss, mut big) = (0.0f64, false);
@@ -199,7 +202,7 @@ pub fn fit_rect(p: &SidePoints, min_points: [usize; 4], min_tol: f64, scratch: &
             let r = q[1] as f64 - a - b * q[0] as f64;
             ss += r * r;
             big |= r.abs() > min_tol;
-            scratch.abs_res.push(r.abs() as f32);
+            scratch.residual_of.push(r.abs() as f32);
         }
     }
     if !big {
@@ -209,10 +212,11 @@ pub fn fit_rect(p: &SidePoints, min_points: [usize; 4], min_tol: f64, scratch: &
     }
     // Robust spread: the median absolute residual.
     let mid = total / 2;
-    scratch.residual_of.clear();
-    scratch.residual_of.extend_from_slice(&scratch.abs_res);
-    let (_, med, _) = scratch.abs_res.select_nth_unstable_by(mid, f32::total_cmp);
-    let med = *med;
+    scratch.abs_res.clear();
+    scratch.abs_res.extend(scratch.residual_of.iter().map(|r| r.to_bits()));
+    // (Non-negative, so the bits' order is total_cmp's: the same median.)
+    let (_, med, _) = scratch.abs_res.select_nth_unstable(mid);
+    let med = f32::from_bits(*med);
     let tol = (3.5 * 1.4826 * med as f64).max(min_tol);
     let mut kept = [SideSums::default(); 4];
     let mut i = 0;

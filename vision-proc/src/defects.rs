@@ -310,7 +310,8 @@ unsafe fn interior_bad_avx2<V: Fn(usize) -> bool>(
     let h = px.len() / w.max(1);
     // The row from xs = xa − 2, m pixels; loads reach 2 px further on each side.
     let m = n + 4;
-    if !(n >= 12 && xa >= 4 && xa + n + 4 <= w && ya <= yb && yb < h) {
+    // (Lane indices are i16: rows of up to 32 767 pixels.)
+    if !(n >= 12 && m <= i16::MAX as usize && xa >= 4 && xa + n + 4 <= w && ya <= yb && yb < h) {
         return None;
     }
     if (ya..=yb).any(|y| (rows.vertical)(y) && (y < 2 || y + 2 >= h)) {

@@ -672,7 +672,7 @@ fn histogram_median(v: &[f32], default: f32) -> f32 {
     if v.is_empty() {
         return default; // (the methods other than edgefit have no curvatures)
     }
-    let mut h = [0u16; BINS];
+    let mut h = [0u32; BINS];
     let mut coarse = [0u32; BINS / FINE];
     let mut n = 0usize;
     for &k in v {
@@ -787,6 +787,8 @@ mod tests {
                     state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
                     // Mostly in (−4, 0), some outside (ignored), some NaN.
                     match state >> 28 {
+                        // One round with most samples in one bin, more than a u16 holds.
+                        _ if round == 7 && !state.is_multiple_of(8) => -2.0,
                         0 => f32::NAN,
                         1 => 0.5,
                         2 => -4.5,

@@ -219,17 +219,20 @@ impl PeakSlots {
     /// Raw pointers to the arrays for the SIMD stores (all arrays have the same length).
     #[cfg(target_arch = "x86_64")]
     pub(crate) fn lanes(&mut self) -> side::Lanes {
-        let len = self.k.len();
-        debug_assert!([
+        // The shortest array (all have the same length unless a caller changed one of the
+        // public vectors): every store the kernels check against `len` is then inside all.
+        let len = [
+            self.k.len(),
             self.g.len(),
             self.lb.len(),
             self.curvature.len(),
             self.p.len(),
             self.q.len(),
-            self.valid.len()
+            self.valid.len(),
         ]
-        .iter()
-        .all(|&l| l == len));
+        .into_iter()
+        .min()
+        .unwrap_or(0);
         side::Lanes {
             k: self.k.as_mut_ptr(),
             g: self.g.as_mut_ptr(),
@@ -497,11 +500,13 @@ mod tests {
             };
             let col_major = step_frame(h, w, edge, 6);
             let px: Vec<u8> = (0..w * h).map(|i| col_major[(i % w) * h + i / w]).collect();
-            for sign in [1, -1] {
+            // Every kernel width the CPU has.
+            let levels = [Simd::Narrow, Simd::Avx2].into_iter().filter(|&l| l <= simd());
+            for (sign, level) in levels.flat_map(|l| [(1, l), (-1, l)]) {
                 for n in [1usize, 7, 8, 9, 17] {
                     let mut slots = PeakSlots::with_capacity(4);
                     let base = slots.extend(n);
-                    short_side_peaks(&px, w, 2, n, c, sign, 20, &ln, &mut slots, base, frame);
+                    side::short_side_peaks_in(&px, w, 2, n, c, sign, 20, &ln, &mut slots, base, frame, level);
                     for i in 0..n {
                         let row = Profile {
                             px: &px,
@@ -513,7 +518,7 @@ mod tests {
                         assert_eq!(
                             format!("{:?}", slots.get(base + i)),
                             format!("{want:?}"),
-                            "edge {edge} near {near} sign {sign} n {n} row {}",
+                            "edge {edge} near {near} sign {sign} n {n} {level:?} row {}",
                             2 + i
                         );
                     }
@@ -638,6 +643,32 @@ mod tests {
                         PeakSample::new::<1>(ks[i], gs[i], &ln)
                     };
                     assert_eq!(bits(&got), bits(&want), "reach {reach}, {:?}", gs[i]);
+                }
+            }
+            // The AVX2 arithmetic, eight peaks at a time (these four and four more).
+            #[cfg(target_arch = "x86_64")]
+            if simd() >= Simd::Avx2 {
+                let more: [[u16; 5]; 4] = std::array::from_fn(|_| std::array::from_fn(|_| next(m) as u16));
+                let eight: [[u16; 5]; 8] = std::array::from_fn(|i| if i < 4 { gs[i] } else { more[i - 4] });
+                for reach in [1, 2] {
+                    // SAFETY: AVX2 is present (checked above).
+                    let [gv, lb, curvature, p, q] = unsafe { side::peak_parts8(eight, &ln, reach) };
+                    for i in 0..8 {
+                        let got = PeakSample {
+                            k: 3.0,
+                            g: gv[i],
+                            lb: lb[i],
+                            curvature: curvature[i],
+                            p: p[i],
+                            q: q[i],
+                        };
+                        let want = if reach == 2 {
+                            PeakSample::new::<2>(3.0, eight[i], &ln)
+                        } else {
+                            PeakSample::new::<1>(3.0, eight[i], &ln)
+                        };
+                        assert_eq!(bits(&got), bits(&want), "AVX2 reach {reach}, {:?}", eight[i]);
+                    }
                 }
             }
             for i in 0..4 {

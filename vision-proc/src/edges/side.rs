@@ -409,6 +409,8 @@ pub(super) fn long_side_peaks_in(
     frame: SideFrame,
     simd: Simd,
 ) {
+    // Never above what the CPU has.
+    let simd = simd.min(self::simd());
     let n = n.min(width.saturating_sub(x0));
     let min_g = min_gradient.max(1) as i16;
     let neg = sign < 0;
@@ -504,7 +506,8 @@ pub enum Simd {
 pub fn simd() -> Simd {
     static LEVEL: std::sync::OnceLock<Simd> = std::sync::OnceLock::new();
     *LEVEL.get_or_init(|| {
-        let cap = match std::env::var("VISION_SIMD").as_deref() {
+        // (Any other value, or none: what the CPU has.)
+        let cap = match std::env::var("VISION_SIMD").map(|v| v.to_ascii_lowercase()).as_deref() {
             Ok("sse2") => Simd::Narrow,
             _ => Simd::Avx2,
         };
@@ -956,6 +959,31 @@ pub fn short_side_peaks(
     base: usize,
     frame: SideFrame,
 ) {
+    short_side_peaks_in(px, width, y0, n, c, sign, min_gradient, ln, out, base, frame, simd())
+}
+
+/// [`short_side_peaks`] with the kernels of `simd` at most.
+#[allow(clippy::too_many_arguments)]
+#[inline]
+pub(super) fn short_side_peaks_in(
+    px: &[u8],
+    width: usize,
+    y0: usize,
+    n: usize,
+    c: usize,
+    sign: i32,
+    min_gradient: i32,
+    ln: &LnTable,
+    out: &mut PeakSlots,
+    base: usize,
+    frame: SideFrame,
+    simd: Simd,
+) {
+    // Never above what the CPU has.
+    #[cfg(target_arch = "x86_64")]
+    let simd = simd.min(self::simd());
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = simd;
     let min_g = min_gradient.max(1) as i16;
     let neg = sign < 0;
     // Columns c − 4 ..= c + 4 inside the frame (the same for every row).
@@ -964,7 +992,7 @@ pub fn short_side_peaks(
     let out = &out.lanes();
     let mut y = 0;
     #[cfg(target_arch = "x86_64")]
-    let wide = simd() >= Simd::Avx2;
+    let wide = simd >= Simd::Avx2;
     while y < n {
         // Sixteen rows at a time in AVX2, where more than eight are left.
         #[cfg(target_arch = "x86_64")]
@@ -1046,6 +1074,8 @@ pub(super) fn short_rows_peaks_in(
     base: usize,
     simd: Simd,
 ) {
+    // Never above what the CPU has.
+    let simd = simd.min(self::simd());
     let one = |out: &mut PeakSlots, i: usize| {
         let r = rows[i];
         let sign = if r.falling { -1 } else { 1 };
@@ -1224,6 +1254,39 @@ fn peak_parts4_sse2(g: [[u16; 5]; 4], ln: &LnTable) -> [[f32; 4]; 5] {
         std::array::from_fn(|j| _mm_setr_ps(ln.ln(g[0][j]), ln.ln(g[1][j]), ln.ln(g[2][j]), ln.ln(g[3][j])));
     let [curv, p, q] = reach2_terms4(f, l);
     [lanes4(f[2]), lanes4(l[2]), lanes4(curv), lanes4(p), lanes4(q)]
+}
+
+/// [`peak_parts4`] for eight peaks in AVX2 ([`reach2_terms8`], or [`reach1_terms8`] on
+/// the middle three differences for `reach` 1).
+///
+/// # Safety
+/// AVX2 must be present.
+#[cfg(all(test, target_arch = "x86_64"))]
+#[target_feature(enable = "avx2")]
+pub(super) unsafe fn peak_parts8(g: [[u16; 5]; 8], ln: &LnTable, reach: usize) -> [[f32; 8]; 5] {
+    use std::arch::x86_64::*;
+    let f: [__m256; 5] = std::array::from_fn(|j| {
+        let v: [f32; 8] = std::array::from_fn(|i| g[i][j] as f32);
+        // SAFETY: eight f32 from an array of eight.
+        unsafe { _mm256_loadu_ps(v.as_ptr()) }
+    });
+    let l: [__m256; 5] = std::array::from_fn(|j| {
+        let v: [f32; 8] = std::array::from_fn(|i| ln.ln(g[i][j]));
+        // SAFETY: eight f32 from an array of eight.
+        unsafe { _mm256_loadu_ps(v.as_ptr()) }
+    });
+    let [curv, p, q] = if reach == 1 {
+        reach1_terms8([f[1], f[2], f[3]], [l[1], l[2], l[3]])
+    } else {
+        reach2_terms8(f, l)
+    };
+    let lanes = |v: __m256| {
+        let mut out = [0f32; 8];
+        // SAFETY: eight f32 into an array of eight.
+        unsafe { _mm256_storeu_ps(out.as_mut_ptr(), v) };
+        out
+    };
+    [lanes(f[2]), lanes(l[2]), lanes(curv), lanes(p), lanes(q)]
 }
 
 /// The four lanes of a vector.

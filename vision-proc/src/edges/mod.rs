@@ -623,26 +623,30 @@ mod tests {
             let m = if round % 3 == 0 { 4 } else { 511 };
             let gs: [[u16; 5]; 4] = std::array::from_fn(|_| std::array::from_fn(|_| next(m) as u16));
             let ks: [f32; 4] = std::array::from_fn(|_| next(40) as f32);
+            // Lane i of a kernel's [g, ln g, curvature, p, q] against the reference peak.
+            let check = |parts: &[&[f32]; 5], i: usize, k: f32, g: [u16; 5], reach: usize, what: &str| {
+                let got = PeakSample {
+                    k,
+                    g: parts[0][i],
+                    lb: parts[1][i],
+                    curvature: parts[2][i],
+                    p: parts[3][i],
+                    q: parts[4][i],
+                };
+                let want = if reach == 2 {
+                    PeakSample::new::<2>(k, g, &ln)
+                } else {
+                    PeakSample::new::<1>(k, g, &ln)
+                };
+                assert_eq!(bits(&got), bits(&want), "{what} reach {reach}, {g:?}");
+            };
             // The kernels' arithmetic: reach 2, and reach 1 as reach 2 with the outer two
             // differences zero.
             #[cfg(target_arch = "x86_64")]
             for (reach, gs) in [(2, gs), (1, gs.map(|g| [0, g[1], g[2], g[3], 0]))] {
-                let [gv, lb, curvature, p, q] = side::peak_parts4(gs, &ln);
+                let parts = side::peak_parts4(gs, &ln);
                 for i in 0..4 {
-                    let got = PeakSample {
-                        k: ks[i],
-                        g: gv[i],
-                        lb: lb[i],
-                        curvature: curvature[i],
-                        p: p[i],
-                        q: q[i],
-                    };
-                    let want = if reach == 2 {
-                        PeakSample::new::<2>(ks[i], gs[i], &ln)
-                    } else {
-                        PeakSample::new::<1>(ks[i], gs[i], &ln)
-                    };
-                    assert_eq!(bits(&got), bits(&want), "reach {reach}, {:?}", gs[i]);
+                    check(&parts.each_ref().map(|v| &v[..]), i, ks[i], gs[i], reach, "SSE2");
                 }
             }
             // The AVX2 arithmetic, eight peaks at a time (these four and four more).
@@ -652,22 +656,9 @@ mod tests {
                 let eight: [[u16; 5]; 8] = std::array::from_fn(|i| if i < 4 { gs[i] } else { more[i - 4] });
                 for reach in [1, 2] {
                     // SAFETY: AVX2 is present (checked above).
-                    let [gv, lb, curvature, p, q] = unsafe { side::peak_parts8(eight, &ln, reach) };
+                    let parts = unsafe { side::peak_parts8(eight, &ln, reach) };
                     for i in 0..8 {
-                        let got = PeakSample {
-                            k: 3.0,
-                            g: gv[i],
-                            lb: lb[i],
-                            curvature: curvature[i],
-                            p: p[i],
-                            q: q[i],
-                        };
-                        let want = if reach == 2 {
-                            PeakSample::new::<2>(3.0, eight[i], &ln)
-                        } else {
-                            PeakSample::new::<1>(3.0, eight[i], &ln)
-                        };
-                        assert_eq!(bits(&got), bits(&want), "AVX2 reach {reach}, {:?}", eight[i]);
+                        check(&parts.each_ref().map(|v| &v[..]), i, 3.0, eight[i], reach, "AVX2");
                     }
                 }
             }

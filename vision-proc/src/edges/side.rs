@@ -602,6 +602,24 @@ unsafe fn long_group_avx2<const NEG: bool, const ALL: bool>(
     }
 }
 
+/// Sample j (pixel `starts[i] + j`, j < 9) of sixteen rows i in the i16 lanes of vector j:
+/// two 8 × 16 byte transposes, widened.
+///
+/// # Safety
+/// AVX2 must be present; every `starts[i] + 16 ≤ px.len()`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn rows_16x9_avx2(px: &[u8], starts: &[usize; WIDE]) -> [std::arch::x86_64::__m256i; 9] {
+    use std::arch::x86_64::*;
+    let (a, b) = (
+        starts[..LANES].try_into().expect("eight rows"),
+        starts[LANES..].try_into().expect("eight rows"),
+    );
+    // SAFETY: 16 readable bytes from every start (the caller's contract).
+    let (wa, wb) = unsafe { (transpose_8x9_sse2(px, a), transpose_8x9_sse2(px, b)) };
+    std::array::from_fn(|j| _mm256_cvtepu8_epi16(_mm_set_epi64x(wb[j] as i64, wa[j] as i64)))
+}
+
 /// Sixteen rows of one short side in AVX2, into slots `o .. o + 16`: `starts[i]` is the
 /// index of pixel c − 4 of row i, `present[j]` whether column c − 4 + j is inside the
 /// frame (the samples that are not are not used).
@@ -625,13 +643,8 @@ unsafe fn short_side_avx2(
     frame: SideFrame,
 ) {
     use std::arch::x86_64::*;
-    let (a, b) = (
-        starts[..LANES].try_into().expect("eight rows"),
-        starts[LANES..].try_into().expect("eight rows"),
-    );
     // SAFETY: 16 readable bytes from every start (the caller's contract).
-    let (wa, wb) = unsafe { (transpose_8x9_sse2(px, a), transpose_8x9_sse2(px, b)) };
-    let r: [__m256i; 9] = std::array::from_fn(|j| _mm256_cvtepu8_epi16(_mm_set_epi64x(wb[j] as i64, wa[j] as i64)));
+    let r = unsafe { rows_16x9_avx2(px, starts) };
     let base = _mm256_set1_epi32(c as i32 - 3);
     let frames = WideFrames {
         base: [base; 2],
@@ -667,13 +680,8 @@ unsafe fn short_rows_avx2(
 ) {
     use std::arch::x86_64::*;
     let starts: [usize; WIDE] = std::array::from_fn(|k| group[k].y as usize * width + group[k].c as usize - 4);
-    let (a, b) = (
-        starts[..LANES].try_into().expect("eight rows"),
-        starts[LANES..].try_into().expect("eight rows"),
-    );
     // SAFETY: 16 readable bytes from every start (the caller's contract).
-    let (wa, wb) = unsafe { (transpose_8x9_sse2(px, a), transpose_8x9_sse2(px, b)) };
-    let r: [__m256i; 9] = std::array::from_fn(|j| _mm256_cvtepu8_epi16(_mm_set_epi64x(wb[j] as i64, wa[j] as i64)));
+    let r = unsafe { rows_16x9_avx2(px, &starts) };
     let i32s = |h: usize, v: fn(&ShortRow) -> i32| {
         let g = &group[8 * h..8 * h + 8];
         _mm256_setr_epi32(

@@ -74,9 +74,16 @@ fn nth_of_16_sse2(v: &[u8; 16], k: usize) -> u8 {
 
 /// Robust noise scale of the frame, grey levels: the median absolute second difference
 /// 2·l(x) − l(x−2) − l(x+2) along the middle row of each candidate cup, over 0.6745·√6.
-/// Smooth reflectance changes contribute little to it; noise does.
-pub(crate) fn noise_scale(f: &FrameRef, blobs: &[Blob]) -> f64 {
-    let mut hist = [0u16; 256];
+/// Smooth reflectance changes contribute little to it; noise does. `d` holds the
+/// differences (scratch, reused from frame to frame; it grows only for more than the
+/// detector sized it for).
+///
+/// The median level is found by bisection over counts, not from a histogram: noise
+/// differences cluster in a few levels, and incrementing the same counter over and over
+/// chains every sample on the last one's store.
+pub(crate) fn noise_scale(f: &FrameRef, blobs: &[Blob], d: &mut Vec<u8>) -> f64 {
+    // The differences, then level 255 up to a whole number of 32-byte groups: never
+    // counted by the bisection, which asks for the levels up to 254 only.
     let mut n = 0usize;
     for b in blobs {
         let y = (b.y0 as usize + b.y1 as usize) / 2;
@@ -87,24 +94,117 @@ pub(crate) fn noise_scale(f: &FrameRef, blobs: &[Blob]) -> f64 {
         }
         // Pixels xa − 2 ..= xb + 2 (one bounds check), and their second differences.
         let seg = &row[xa - 2..xb + 3];
-        for w in seg.windows(5) {
-            let d = 2 * w[2] as i32 - w[0] as i32 - w[4] as i32;
-            hist[d.unsigned_abs().min(255) as usize] += 1;
+        let m = xb + 1 - xa;
+        if d.len() < (n + m).next_multiple_of(32) {
+            d.resize((n + m).next_multiple_of(32), 0);
         }
-        n += xb + 1 - xa;
+        second_differences(seg, &mut d[n..n + m]);
+        n += m;
     }
     if n == 0 {
         return 0.0;
     }
+    let padded = n.next_multiple_of(32);
+    d[n..padded].fill(u8::MAX);
+    let d = &d[..padded];
     let half = n.div_ceil(2);
-    let mut acc = 0usize;
-    for (v, &c) in hist.iter().enumerate() {
-        acc += c as usize;
-        if acc >= half {
-            return v as f64 / (0.6745 * 6f64.sqrt());
+    // The smallest level whose count reaches half (count(255) = n does).
+    let (mut lo, mut hi) = (0u8, 255u8);
+    while lo < hi {
+        let mid = lo + (hi - lo) / 2;
+        if count_at_most(d, mid) >= half {
+            hi = mid;
+        } else {
+            lo = mid + 1;
         }
     }
-    255.0 / (0.6745 * 6f64.sqrt())
+    lo as f64 / (0.6745 * 6f64.sqrt())
+}
+
+/// out[i] = min(|2·seg[i + 2] − seg[i] − seg[i + 4]|, 255) for every i of `out`
+/// (`seg.len() = out.len() + 4`).
+fn second_differences(seg: &[u8], out: &mut [u8]) {
+    let m = out.len();
+    assert_eq!(seg.len(), m + 4, "four more pixels than differences");
+    #[cfg(target_arch = "x86_64")]
+    {
+        if m >= 16 && crate::edges::wide_lanes() {
+            // SAFETY: AVX2 is present (checked just now); m ≥ 16.
+            unsafe { second_differences_avx2(seg, out) };
+            return;
+        }
+    }
+    for (o, ((&l, &c), &r)) in out.iter_mut().zip(seg.iter().zip(&seg[2..]).zip(&seg[4..])) {
+        *o = (2 * c as i16 - l as i16 - r as i16).unsigned_abs().min(255) as u8;
+    }
+}
+
+/// [`second_differences`] sixteen at a time (the last group shifted back to end at the
+/// last difference).
+///
+/// # Safety
+/// AVX2 must be present; `out.len() ≥ 16` and `seg.len() = out.len() + 4`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn second_differences_avx2(seg: &[u8], out: &mut [u8]) {
+    use std::arch::x86_64::*;
+    let m = out.len();
+    debug_assert!(m >= 16 && seg.len() == m + 4);
+    let load = |i: usize| {
+        debug_assert!(i + 16 <= seg.len());
+        // SAFETY: i + 16 ≤ m + 4 = seg.len() for every i below (i ≤ m − 16 + 4).
+        unsafe { _mm256_cvtepu8_epi16(_mm_loadu_si128(seg.as_ptr().add(i) as *const __m128i)) }
+    };
+    let mut i = 0;
+    loop {
+        let at = i.min(m - 16);
+        let c = load(at + 2);
+        let d = _mm256_abs_epi16(_mm256_sub_epi16(_mm256_sub_epi16(_mm256_add_epi16(c, c), load(at)), load(at + 4)));
+        // 0 ..= 510 to bytes, saturated at 255 (the two 128-bit halves back in order).
+        let bytes = _mm256_packus_epi16(d, d);
+        let bytes = _mm256_castsi256_si128(_mm256_permute4x64_epi64::<0b00_00_10_00>(bytes));
+        // SAFETY: at + 16 ≤ m = out.len().
+        unsafe { _mm_storeu_si128(out.as_mut_ptr().add(at) as *mut __m128i, bytes) };
+        i += 16;
+        if i >= m {
+            break;
+        }
+    }
+}
+
+/// How many of `d` (a whole number of 32-byte groups on x86_64) are ≤ `v`.
+fn count_at_most(d: &[u8], v: u8) -> usize {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if crate::edges::wide_lanes() && d.len().is_multiple_of(32) {
+            // SAFETY: AVX2 is present (checked just now).
+            return unsafe { count_at_most_avx2(d, v) };
+        }
+    }
+    d.iter().filter(|&&x| x <= v).count()
+}
+
+/// [`count_at_most`] 32 bytes at a time.
+///
+/// # Safety
+/// AVX2 must be present.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn count_at_most_avx2(d: &[u8], v: u8) -> usize {
+    use std::arch::x86_64::*;
+    let (vv, one) = (_mm256_set1_epi8(v as i8), _mm256_set1_epi8(1));
+    let mut acc = _mm256_setzero_si256();
+    for c in d.chunks_exact(32) {
+        // SAFETY: 32 bytes from a chunk of 32.
+        let x = unsafe { _mm256_loadu_si256(c.as_ptr() as *const __m256i) };
+        // x ≤ v exactly where min(x, v) = x; 1 per such byte, summed into four u64.
+        let le = _mm256_and_si256(_mm256_cmpeq_epi8(_mm256_min_epu8(x, vv), x), one);
+        acc = _mm256_add_epi64(acc, _mm256_sad_epu8(le, _mm256_setzero_si256()));
+    }
+    let mut lanes = [0u64; 4];
+    // SAFETY: four u64 into an array of four.
+    unsafe { _mm256_storeu_si256(lanes.as_mut_ptr() as *mut __m256i, acc) };
+    lanes.iter().sum::<u64>() as usize
 }
 
 /// Dust or a scratch inside the cup: at least three interior pixels that are either a
@@ -420,6 +520,76 @@ mod tests {
         *state ^= *state >> 7;
         *state ^= *state << 17;
         *state
+    }
+
+    #[test]
+    fn noise_scale_is_the_median_difference() {
+        let mut state = 0x51ed_270bu64;
+        let (w, h) = (140usize, 40usize);
+        let mut scratch = vec![0u8; 64];
+        for round in 0..400 {
+            // Noise of a few levels, sometimes large spikes (differences beyond 255).
+            let px: Vec<u8> = (0..w * h)
+                .map(|_| {
+                    let r = xorshift(&mut state);
+                    if r % 17 == 0 {
+                        (r >> 8) as u8
+                    } else {
+                        120 + ((r >> 8) % (1 + round % 9)) as u8
+                    }
+                })
+                .collect();
+            let f = FrameRef { px: &px, width: w, height: h };
+            let blobs: Vec<Blob> = (0..round % 12)
+                .map(|_| {
+                    let r = xorshift(&mut state);
+                    let (x0, y0) = (2 + (r % 60) as u16, (r >> 8) as u16 % 30);
+                    Blob {
+                        x0,
+                        y0,
+                        x1: x0 + 3 + ((r >> 16) % 70) as u16,
+                        y1: y0 + ((r >> 24) % 10) as u16,
+                        area: 1,
+                        first_run: 0,
+                        first_x: x0,
+                    }
+                })
+                .collect();
+            let mut d: Vec<u8> = Vec::new();
+            for b in &blobs {
+                let y = (b.y0 as usize + b.y1 as usize) / 2;
+                let (xa, xb) = (b.x0 as usize + 3, (b.x1 as usize).saturating_sub(3));
+                for x in xa..=xb {
+                    let p = |x: usize| px[y * w + x] as i32;
+                    d.push((2 * p(x) - p(x - 2) - p(x + 2)).unsigned_abs().min(255) as u8);
+                }
+            }
+            d.sort_unstable();
+            let want = if d.is_empty() {
+                0.0
+            } else {
+                d[d.len().div_ceil(2) - 1] as f64 / (0.6745 * 6f64.sqrt())
+            };
+            assert_eq!(noise_scale(&f, &blobs, &mut scratch), want, "round {round}");
+        }
+    }
+
+    #[test]
+    fn differences_and_counts_in_lanes_equal_one_by_one() {
+        let mut state = 0x0bad_cafeu64;
+        for m in 0..100usize {
+            let seg: Vec<u8> = (0..m + 4).map(|_| xorshift(&mut state) as u8).collect();
+            let mut got = vec![0u8; m];
+            second_differences(&seg, &mut got);
+            let want: Vec<u8> = (0..m)
+                .map(|i| (2 * seg[i + 2] as i32 - seg[i] as i32 - seg[i + 4] as i32).unsigned_abs().min(255) as u8)
+                .collect();
+            assert_eq!(got, want, "m {m}");
+            let d: Vec<u8> = (0..32 * (m % 7)).map(|_| xorshift(&mut state) as u8).collect();
+            for v in [0u8, 1, 17, 128, 254, 255] {
+                assert_eq!(count_at_most(&d, v), d.iter().filter(|&&x| x <= v).count(), "m {m} v {v}");
+            }
+        }
     }
 
     #[test]

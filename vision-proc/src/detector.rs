@@ -50,6 +50,8 @@ pub struct Detector {
     kappa: [Vec<f32>; 2],
     ln: LnTable,
     blob_scratch: Vec<Blob>,
+    /// The second differences of [`noise_scale`].
+    noise_scratch: Vec<u8>,
     spare_cups: Vec<CupResult>,
     last_polarity: Polarity,
     detection: Detection,
@@ -104,6 +106,7 @@ impl Detector {
             ],
             ln: LnTable::default(),
             blob_scratch: Vec::with_capacity(MAX_CUPS),
+            noise_scratch: vec![0; MAX_CUPS * w],
             spare_cups: Vec::with_capacity(MAX_CUPS * 2),
             last_polarity: Polarity::Bright,
             detection: Detection {
@@ -429,7 +432,7 @@ impl Detector {
                     .filter(|(c, _)| c.rejection.is_none())
                     .map(|(_, &bi)| self.labeler.blobs[bi]),
             );
-            noise_scale(&frame, &self.blob_scratch)
+            noise_scale(&frame, &self.blob_scratch, &mut self.noise_scratch)
         };
         // Pass 2: a centre per candidate.
         for ci in 0..self.candidates.len() {
@@ -661,47 +664,89 @@ fn touches_frame_edge(
         || (x1 + 1 == width && (y0..=y1).any(|y| fg(width - 1, y)))
 }
 
-/// Median of curvatures in [−4, 0) from a 512-bin histogram (resolution 1/128), or
-/// `default` when there are none.
+/// Median of curvatures in [−4, 0) in bins of 1/128 (the bin where the count of values in
+/// it and the bins below reaches half), or `default` when there are none.
+///
+/// Found by bisection over counts rather than from a histogram: a frame's curvatures
+/// cluster in a few bins, and incrementing the same counter over and over chains every
+/// sample on the last one's store. Each count is one branch-free pass that vectorises.
 fn histogram_median(v: &[f32], default: f32) -> f32 {
-    const BINS: usize = 512;
+    #[cfg(target_arch = "x86_64")]
+    {
+        if crate::edges::wide_lanes() {
+            // SAFETY: AVX2 is present (checked just now).
+            return unsafe { median_bin_avx2(v, default) };
+        }
+    }
+    median_bin(v, default, |bound| {
+        v.iter().filter(|&&k| (k < 0.0) & (k > bound)).count()
+    })
+}
+
+/// [`histogram_median`]'s bisection, with `count(bound)` the number of values in
+/// (bound, 0).
+#[inline(always)]
+fn median_bin(v: &[f32], default: f32, count: impl Fn(f32) -> usize) -> f32 {
     const PER_UNIT: f32 = 128.0;
-    // Fine bins, and coarse ones of 16 fine bins each: the scan finds the coarse bin that
-    // holds the median first, then the fine one inside it.
-    const FINE: usize = 16;
-    if v.is_empty() {
+    // Bin b holds the k with ⌊−k·128⌋ = b; so bins 0 ..= b hold −(b + 1)/128 < k < 0 (the
+    // bound is exact in f32, and −k·128 only scales the exponent). Bin 511 ends at −4.
+    let in_bins_to = |b: u32| count(-((b + 1) as f32) / PER_UNIT);
+    let n = in_bins_to(511);
+    if v.is_empty() || n == 0 {
         return default; // (the methods other than edgefit have no curvatures)
     }
-    let mut h = [0u32; BINS];
-    let mut coarse = [0u32; BINS / FINE];
-    let mut n = 0usize;
-    for &k in v {
-        if k < 0.0 && k > -4.0 {
-            // −k·128 is in (0, 512): the truncation through i32 is the saturating one.
-            let b = ((-k * PER_UNIT) as i32 as usize).min(BINS - 1);
-            h[b] += 1;
-            coarse[b / FINE] += 1;
-            n += 1;
-        }
-    }
-    if n == 0 {
-        return default;
-    }
     let half = n.div_ceil(2);
-    let mut acc = 0usize;
-    for (cb, &cc) in coarse.iter().enumerate() {
-        if acc + (cc as usize) < half {
-            acc += cc as usize;
-            continue;
-        }
-        for (i, &c) in h[cb * FINE..(cb + 1) * FINE].iter().enumerate() {
-            acc += c as usize;
-            if acc >= half {
-                return -(((cb * FINE + i) as f32 + 0.5) / PER_UNIT);
-            }
+    // The smallest bin whose count reaches half (bin 511's, n, does).
+    let (mut lo, mut hi) = (0u32, 511u32);
+    while lo < hi {
+        let mid = (lo + hi) / 2;
+        if in_bins_to(mid) >= half {
+            hi = mid;
+        } else {
+            lo = mid + 1;
         }
     }
-    default
+    -((lo as f32 + 0.5) / PER_UNIT)
+}
+
+/// [`histogram_median`] with its counts eight values at a time (the last group by a masked
+/// load, whose other lanes read as +0: in no interval).
+///
+/// # Safety
+/// AVX2 must be present.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn median_bin_avx2(v: &[f32], default: f32) -> f32 {
+    use std::arch::x86_64::*;
+    let chunks = v.chunks_exact(8);
+    let rest = chunks.remainder();
+    let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    let rest_mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(rest.len() as i32), lane);
+    let zero = _mm256_setzero_ps();
+    median_bin(v, default, |bound| {
+        let lo = _mm256_set1_ps(bound);
+        // Lanes inside (bound, 0) are all ones: −1 per value, in i32 lanes.
+        let inside = |x: __m256| {
+            _mm256_castps_si256(_mm256_and_ps(
+                _mm256_cmp_ps::<_CMP_LT_OQ>(x, zero),
+                _mm256_cmp_ps::<_CMP_GT_OQ>(x, lo),
+            ))
+        };
+        let mut acc = _mm256_setzero_si256();
+        for c in chunks.clone() {
+            // SAFETY: eight f32 from a chunk of eight.
+            acc = _mm256_add_epi32(acc, inside(unsafe { _mm256_loadu_ps(c.as_ptr()) }));
+        }
+        if !rest.is_empty() {
+            // SAFETY: the mask loads lanes 0 .. rest.len() only, all inside `rest`.
+            acc = _mm256_add_epi32(acc, inside(unsafe { _mm256_maskload_ps(rest.as_ptr(), rest_mask) }));
+        }
+        let mut lanes = [0i32; 8];
+        // SAFETY: eight i32 into an array of eight.
+        unsafe { _mm256_storeu_si256(lanes.as_mut_ptr() as *mut __m256i, acc) };
+        // (A lane counts at most ⌈len/8⌉ values: no overflow below 2³¹·8 values.)
+        lanes.iter().map(|&c| c.unsigned_abs() as usize).sum()
+    })
 }
 
 /// [`histogram_median`] in one histogram, bin by bin (the reference for the tests).
@@ -810,6 +855,8 @@ mod tests {
                 -((kept[kept.len().div_ceil(2) - 1] as f32 + 0.5) / 128.0)
             };
             assert_eq!(histogram_median(&v, -1.0), want, "round {round}");
+            let one_by_one = |bound: f32| v.iter().filter(|&&k| (k < 0.0) & (k > bound)).count();
+            assert_eq!(median_bin(&v, -1.0, one_by_one), want, "round {round} (one by one)");
             assert_eq!(histogram_median_one(&v, -1.0), want, "round {round}");
         }
     }

@@ -260,20 +260,6 @@ impl<'a> SideColumns<'a> {
         }
     }
 
-    /// The profiles from `i` on.
-    #[cfg(target_arch = "x86_64")]
-    fn tail(&self, i: usize) -> SideColumns<'a> {
-        SideColumns {
-            k: &self.k[i..],
-            g: &self.g[i..],
-            p: &self.p[i..],
-            q: &self.q[i..],
-            curvature: &self.curvature[i..],
-            lb: &self.lb[i..],
-            valid: &self.valid[i..],
-        }
-    }
-
     /// The edge point of profile `i`: across the side, from the peak sample's offset with
     /// the frame's squared peak width `width2` (or, with `per_profile`, the profile's own
     /// when it has a curvature); and whether it counts (a peak, and a vertex near its
@@ -328,74 +314,120 @@ fn side_sums_scalar(cols: &SideColumns, from: i32, along0: f32, width2: f32, per
     (s, lb)
 }
 
-/// Four edge points of a side's slots j .. j + 4 in SSE2 lanes, with the operations of
-/// [`SideColumns::point`] (so the same points): the position across the side, whether it
-/// counts (all ones), and the position along it, u = from + j + lane − along0.
+/// A side's slots j .. j + 4 in SSE2 lanes (k, p, q, curvature, ln g, and the valid bytes).
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "sse2")]
-#[inline]
-fn points4(
-    cols: &SideColumns,
-    j: usize,
-    from: i32,
-    along0: f32,
-    width2: f32,
-    per_profile: bool,
-) -> [std::arch::x86_64::__m128; 3] {
-    use std::arch::x86_64::*;
-    let load = |v: &[f32]| {
-        let v: &[f32; 4] = v[j..j + 4].try_into().expect("four lanes");
-        // SAFETY: four f32 from an array of four.
-        unsafe { _mm_loadu_ps(v.as_ptr()) }
-    };
-    let (k, p, q) = (load(cols.k), load(cols.p), load(cols.q));
-    let w2 = if per_profile {
-        let cv = load(cols.curvature);
-        let m = _mm_cmplt_ps(cv, _mm_set1_ps(-1e-3));
-        let own = _mm_div_ps(_mm_set1_ps(-1.0), cv);
-        _mm_or_ps(_mm_and_ps(m, own), _mm_andnot_ps(m, _mm_set1_ps(width2)))
-    } else {
-        _mm_set1_ps(width2)
-    };
-    // d = p·s² + q, e = k + d (as peak_offset and SideColumns::point).
-    let d = _mm_add_ps(_mm_mul_ps(p, w2), q);
-    let e = _mm_add_ps(k, d);
-    let valid = u32::from_le_bytes(cols.valid[j..j + 4].try_into().expect("four bytes"));
-    let vz = _mm_setzero_si128();
-    let v32 = _mm_unpacklo_epi16(_mm_unpacklo_epi8(_mm_cvtsi32_si128(valid as i32), vz), vz);
-    let ok = _mm_and_ps(
-        _mm_castsi128_ps(_mm_cmpgt_epi32(v32, vz)),
-        _mm_cmple_ps(_mm_andnot_ps(_mm_set1_ps(-0.0), d), _mm_set1_ps(MAX_PEAK_OFFSET)),
-    );
-    // Integers and a half-integer below 2²⁴: the f32 difference is the exact one.
-    let jj = from + j as i32;
-    let u = _mm_sub_ps(
-        _mm_cvtepi32_ps(_mm_setr_epi32(jj, jj + 1, jj + 2, jj + 3)),
-        _mm_set1_ps(along0),
-    );
-    [e, ok, u]
+struct Slots4 {
+    k: std::arch::x86_64::__m128,
+    p: std::arch::x86_64::__m128,
+    q: std::arch::x86_64::__m128,
+    curvature: std::arch::x86_64::__m128,
+    lb: std::arch::x86_64::__m128,
+    valid: u32,
 }
 
-/// [`side_sums`] four profiles at a time: the points in f32 lanes with the operations of
+#[cfg(target_arch = "x86_64")]
+impl Slots4 {
+    /// Slots j .. j + 4 (all inside the side).
+    #[inline(always)]
+    fn load(cols: &SideColumns, j: usize) -> Self {
+        use std::arch::x86_64::*;
+        let load = |v: &[f32]| {
+            let v: &[f32; 4] = v[j..j + 4].try_into().expect("four lanes");
+            // SAFETY: four f32 from an array of four.
+            unsafe { _mm_loadu_ps(v.as_ptr()) }
+        };
+        Self {
+            k: load(cols.k),
+            p: load(cols.p),
+            q: load(cols.q),
+            curvature: load(cols.curvature),
+            lb: load(cols.lb),
+            valid: u32::from_le_bytes(cols.valid[j..j + 4].try_into().expect("four bytes")),
+        }
+    }
+
+    /// The fewer than four slots from j to the side's end, the other lanes +0 and not
+    /// valid (points that do not count, and add +0 to every sum).
+    #[inline(always)]
+    fn tail(cols: &SideColumns, j: usize) -> Self {
+        use std::arch::x86_64::*;
+        let r = cols.k.len() - j;
+        debug_assert!(r < 4);
+        let load = |v: &[f32]| {
+            let mut t = [0f32; 4];
+            t[..r].copy_from_slice(&v[j..]);
+            // SAFETY: four f32 from an array of four.
+            unsafe { _mm_loadu_ps(t.as_ptr()) }
+        };
+        let mut valid = [0u8; 4];
+        valid[..r].copy_from_slice(&cols.valid[j..]);
+        Self {
+            k: load(cols.k),
+            p: load(cols.p),
+            q: load(cols.q),
+            curvature: load(cols.curvature),
+            lb: load(cols.lb),
+            valid: u32::from_le_bytes(valid),
+        }
+    }
+
+    /// The four edge points, with the operations of [`SideColumns::point`] (so the same
+    /// points): the position across the side, whether it counts (all ones), and the
+    /// position along it, u = from + j + lane − along0.
+    #[inline(always)]
+    fn points(&self, j: usize, from: i32, along0: f32, width2: f32, per_profile: bool) -> [std::arch::x86_64::__m128; 3] {
+        use std::arch::x86_64::*;
+        // SAFETY (all the intrinsics): SSE2 is part of the x86_64 baseline.
+        unsafe {
+            let w2 = if per_profile {
+                let m = _mm_cmplt_ps(self.curvature, _mm_set1_ps(-1e-3));
+                let own = _mm_div_ps(_mm_set1_ps(-1.0), self.curvature);
+                _mm_or_ps(_mm_and_ps(m, own), _mm_andnot_ps(m, _mm_set1_ps(width2)))
+            } else {
+                _mm_set1_ps(width2)
+            };
+            // d = p·s² + q, e = k + d (as peak_offset and SideColumns::point).
+            let d = _mm_add_ps(_mm_mul_ps(self.p, w2), self.q);
+            let e = _mm_add_ps(self.k, d);
+            let vz = _mm_setzero_si128();
+            let v32 = _mm_unpacklo_epi16(_mm_unpacklo_epi8(_mm_cvtsi32_si128(self.valid as i32), vz), vz);
+            let ok = _mm_and_ps(
+                _mm_castsi128_ps(_mm_cmpgt_epi32(v32, vz)),
+                _mm_cmple_ps(_mm_andnot_ps(_mm_set1_ps(-0.0), d), _mm_set1_ps(MAX_PEAK_OFFSET)),
+            );
+            // Integers and a half-integer below 2²⁴: the f32 difference is the exact one.
+            let jj = from + j as i32;
+            let u = _mm_sub_ps(
+                _mm_cvtepi32_ps(_mm_setr_epi32(jj, jj + 1, jj + 2, jj + 3)),
+                _mm_set1_ps(along0),
+            );
+            [e, ok, u]
+        }
+    }
+}
+
+/// [`side_sums`] four profiles at a time (the last, shorter group with its missing lanes
+/// as points that do not count): the points in f32 lanes with the operations of
 /// [`SideColumns::point`] (so the same points), the sums in f64 lanes.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "sse2")]
 fn side_sums_sse2(cols: &SideColumns, from: i32, along0: f32, width2: f32, per_profile: bool) -> (SideSums, f32) {
     use std::arch::x86_64::*;
     let n = cols.k.len();
-    let full = n / 4 * 4;
     let z = _mm_setzero_pd();
     // [n, Σu, Σv, Σu², Σuv, Σv²], low and high lane pairs.
     let mut acc = [[z; 2]; 6];
     let mut lbs = _mm_setzero_ps();
     let one = _mm_set1_ps(1.0);
-    for j in (0..full).step_by(4) {
-        let [e, ok, u] = points4(cols, j, from, along0, width2, per_profile);
-        let lb: &[f32; 4] = cols.lb[j..j + 4].try_into().expect("four lanes");
-        // SAFETY: four f32 from an array of four.
-        let lb = unsafe { _mm_loadu_ps(lb.as_ptr()) };
+    for j in (0..n).step_by(4) {
+        let slots = if j + 4 <= n {
+            Slots4::load(cols, j)
+        } else {
+            Slots4::tail(cols, j)
+        };
+        let [e, ok, u] = slots.points(j, from, along0, width2, per_profile);
         let (w, u, v) = (_mm_and_ps(ok, one), _mm_and_ps(ok, u), _mm_and_ps(ok, e));
-        lbs = _mm_add_ps(lbs, _mm_and_ps(ok, lb));
+        lbs = _mm_add_ps(lbs, _mm_and_ps(ok, slots.lb));
         for h in 0..2 {
             let half = |x: __m128| {
                 if h == 0 {
@@ -420,76 +452,28 @@ fn side_sums_sse2(cols: &SideColumns, from: i32, along0: f32, width2: f32, per_p
     let mut lb4 = [0f32; 4];
     // SAFETY: four f32 into an array of four.
     unsafe { _mm_storeu_ps(lb4.as_mut_ptr(), lbs) };
-    let tail = cols.tail(full);
-    let (t, tlb) = side_sums_scalar(&tail, from + full as i32, along0, width2, per_profile);
     let sums = SideSums {
-        n: total(acc[0]) + t.n,
-        u: total(acc[1]) + t.u,
-        v: total(acc[2]) + t.v,
-        uu: total(acc[3]) + t.uu,
-        uv: total(acc[4]) + t.uv,
-        vv: total(acc[5]) + t.vv,
+        n: total(acc[0]),
+        u: total(acc[1]),
+        v: total(acc[2]),
+        uu: total(acc[3]),
+        uv: total(acc[4]),
+        vv: total(acc[5]),
     };
-    (sums, (lb4[0] + lb4[1]) + (lb4[2] + lb4[3]) + tlb)
+    (sums, (lb4[0] + lb4[1]) + (lb4[2] + lb4[3]))
 }
 
-/// [`points4`] for eight slots j .. j + 8 in AVX lanes (the same operations per lane).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-#[inline]
-fn points8(
-    cols: &SideColumns,
-    j: usize,
-    from: i32,
-    along0: f32,
-    width2: f32,
-    per_profile: bool,
-) -> [std::arch::x86_64::__m256; 3] {
-    use std::arch::x86_64::*;
-    let load = |v: &[f32]| {
-        let v: &[f32; 8] = v[j..j + 8].try_into().expect("eight lanes");
-        // SAFETY: eight f32 from an array of eight.
-        unsafe { _mm256_loadu_ps(v.as_ptr()) }
-    };
-    let (k, p, q) = (load(cols.k), load(cols.p), load(cols.q));
-    let w2 = if per_profile {
-        let cv = load(cols.curvature);
-        let m = _mm256_cmp_ps::<_CMP_LT_OQ>(cv, _mm256_set1_ps(-1e-3));
-        let own = _mm256_div_ps(_mm256_set1_ps(-1.0), cv);
-        _mm256_blendv_ps(_mm256_set1_ps(width2), own, m)
-    } else {
-        _mm256_set1_ps(width2)
-    };
-    // d = p·s² + q (a multiply and an add, not fused), e = k + d.
-    let d = _mm256_add_ps(_mm256_mul_ps(p, w2), q);
-    let e = _mm256_add_ps(k, d);
-    let valid = u64::from_le_bytes(cols.valid[j..j + 8].try_into().expect("eight bytes"));
-    let v32 = _mm256_cvtepu8_epi32(_mm_cvtsi64_si128(valid as i64));
-    let ok = _mm256_and_ps(
-        _mm256_castsi256_ps(_mm256_cmpgt_epi32(v32, _mm256_setzero_si256())),
-        _mm256_cmp_ps::<_CMP_LE_OQ>(
-            _mm256_andnot_ps(_mm256_set1_ps(-0.0), d),
-            _mm256_set1_ps(MAX_PEAK_OFFSET),
-        ),
-    );
-    let jj = _mm256_add_epi32(
-        _mm256_set1_epi32(from + j as i32),
-        _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
-    );
-    let u = _mm256_sub_ps(_mm256_cvtepi32_ps(jj), _mm256_set1_ps(along0));
-    [e, ok, u]
-}
-
-/// [`side_sums_sse2`] eight profiles at a time in AVX2, with the same results bit for bit:
-/// lane i of the f64 accumulators takes the same points in the same order as lane i of
-/// the SSE2 pairs (lanes 0, 1 of the low pair, 2, 3 of the high one), the lanes are added
-/// up the same way, and ln g goes into the same four f32 lanes in the same order.
+/// [`side_sums_sse2`] eight profiles at a time in AVX2 (the last, shorter group by masked
+/// loads), with the same results bit for bit: lane i of the f64 accumulators takes the
+/// same points in the same order as lane i of the SSE2 pairs (lanes 0, 1 of the low pair,
+/// 2, 3 of the high one), the lanes are added up the same way, and ln g goes into the same
+/// four f32 lanes in the same order. (Where the SSE2 pairs have no group, these add
+/// lanes of +0, which leave every sum as it is: the sums start at +0, and never become −0.)
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 fn side_sums_avx2(cols: &SideColumns, from: i32, along0: f32, width2: f32, per_profile: bool) -> (SideSums, f32) {
     use std::arch::x86_64::*;
     let n = cols.k.len();
-    let (full8, full) = (n / 8 * 8, n / 4 * 4);
     // [n, Σu, Σv, Σu², Σuv, Σv²], four lanes each.
     let mut acc = [_mm256_setzero_pd(); 6];
     let mut lbs = _mm_setzero_ps();
@@ -502,11 +486,29 @@ fn side_sums_avx2(cols: &SideColumns, from: i32, along0: f32, width2: f32, per_p
         acc[4] = _mm256_add_pd(acc[4], _mm256_mul_pd(u, v));
         acc[5] = _mm256_add_pd(acc[5], _mm256_mul_pd(v, v));
     };
-    for j in (0..full8).step_by(8) {
-        let [e, ok, u] = points8(cols, j, from, along0, width2, per_profile);
-        let lb: &[f32; 8] = cols.lb[j..j + 8].try_into().expect("eight lanes");
-        // SAFETY: eight f32 from an array of eight.
-        let lb = unsafe { _mm256_loadu_ps(lb.as_ptr()) };
+    let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    // One group of eight points: the slots' k, p, q, ln g, curvature, valid bytes.
+    let mut group = |j: usize, [k, p, q, lb, cv]: [__m256; 5], valid: u64| {
+        let w2 = if per_profile {
+            let m = _mm256_cmp_ps::<_CMP_LT_OQ>(cv, _mm256_set1_ps(-1e-3));
+            let own = _mm256_div_ps(_mm256_set1_ps(-1.0), cv);
+            _mm256_blendv_ps(_mm256_set1_ps(width2), own, m)
+        } else {
+            _mm256_set1_ps(width2)
+        };
+        // d = p·s² + q (a multiply and an add, not fused), e = k + d.
+        let d = _mm256_add_ps(_mm256_mul_ps(p, w2), q);
+        let e = _mm256_add_ps(k, d);
+        let v32 = _mm256_cvtepu8_epi32(_mm_cvtsi64_si128(valid as i64));
+        let ok = _mm256_and_ps(
+            _mm256_castsi256_ps(_mm256_cmpgt_epi32(v32, _mm256_setzero_si256())),
+            _mm256_cmp_ps::<_CMP_LE_OQ>(
+                _mm256_andnot_ps(_mm256_set1_ps(-0.0), d),
+                _mm256_set1_ps(MAX_PEAK_OFFSET),
+            ),
+        );
+        let jj = _mm256_add_epi32(_mm256_set1_epi32(from + j as i32), lane);
+        let u = _mm256_sub_ps(_mm256_cvtepi32_ps(jj), _mm256_set1_ps(along0));
         let (w, u, v) = (
             _mm256_and_ps(ok, _mm256_set1_ps(1.0)),
             _mm256_and_ps(ok, u),
@@ -520,19 +522,33 @@ fn side_sums_avx2(cols: &SideColumns, from: i32, along0: f32, width2: f32, per_p
         lbs = _mm_add_ps(_mm_add_ps(lbs, lo(lb)), hi(lb));
         add4(&mut acc, lo(w), lo(u), lo(v));
         add4(&mut acc, hi(w), hi(u), hi(v));
+    };
+    let full = n / 8 * 8;
+    for j in (0..full).step_by(8) {
+        let load = |v: &[f32]| {
+            let v: &[f32; 8] = v[j..j + 8].try_into().expect("eight lanes");
+            // SAFETY: eight f32 from an array of eight.
+            unsafe { _mm256_loadu_ps(v.as_ptr()) }
+        };
+        let cols_j = [cols.k, cols.p, cols.q, cols.lb, cols.curvature].map(load);
+        let valid = u64::from_le_bytes(cols.valid[j..j + 8].try_into().expect("eight bytes"));
+        group(j, cols_j, valid);
     }
-    if full8 < full {
-        let [e, ok, u] = points4(cols, full8, from, along0, width2, per_profile);
-        let lb: &[f32; 4] = cols.lb[full8..full].try_into().expect("four lanes");
-        // SAFETY: four f32 from an array of four.
-        let lb = unsafe { _mm_loadu_ps(lb.as_ptr()) };
-        lbs = _mm_add_ps(lbs, _mm_and_ps(ok, lb));
-        add4(
-            &mut acc,
-            _mm_and_ps(ok, _mm_set1_ps(1.0)),
-            _mm_and_ps(ok, u),
-            _mm_and_ps(ok, e),
-        );
+    if full < n {
+        // The last r < 8 slots by masked loads (the other lanes +0, and not valid).
+        let r = n - full;
+        let mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(r as i32), lane);
+        let load = |v: &[f32]| {
+            let v = &v[full..];
+            // SAFETY: the mask loads lanes 0 .. r only, all inside `v`.
+            unsafe { _mm256_maskload_ps(v.as_ptr(), mask) }
+        };
+        let cols_j = [cols.k, cols.p, cols.q, cols.lb, cols.curvature].map(load);
+        let valid = cols.valid[full..]
+            .iter()
+            .enumerate()
+            .fold(0u64, |b, (i, &x)| b | (x as u64) << (8 * i));
+        group(full, cols_j, valid);
     }
     // (l0 + l2) + (l1 + l3), as the SSE2 pairs.
     let total = |a: __m256d| {
@@ -542,17 +558,15 @@ fn side_sums_avx2(cols: &SideColumns, from: i32, along0: f32, width2: f32, per_p
     let mut lb4 = [0f32; 4];
     // SAFETY: four f32 into an array of four.
     unsafe { _mm_storeu_ps(lb4.as_mut_ptr(), lbs) };
-    let tail = cols.tail(full);
-    let (t, tlb) = side_sums_scalar(&tail, from + full as i32, along0, width2, per_profile);
     let sums = SideSums {
-        n: total(acc[0]) + t.n,
-        u: total(acc[1]) + t.u,
-        v: total(acc[2]) + t.v,
-        uu: total(acc[3]) + t.uu,
-        uv: total(acc[4]) + t.uv,
-        vv: total(acc[5]) + t.vv,
+        n: total(acc[0]),
+        u: total(acc[1]),
+        v: total(acc[2]),
+        uu: total(acc[3]),
+        uv: total(acc[4]),
+        vv: total(acc[5]),
     };
-    (sums, (lb4[0] + lb4[1]) + (lb4[2] + lb4[3]) + tlb)
+    (sums, (lb4[0] + lb4[1]) + (lb4[2] + lb4[3]))
 }
 
 /// Over a side's edge points, against the line v = a + b·u: the sum of the squared
@@ -601,7 +615,8 @@ fn side_residuals_scalar(
 }
 
 /// [`side_residuals`] four profiles at a time (the points as [`side_sums_sse2`] makes them,
-/// the residuals in f64 lanes).
+/// the last group's missing lanes as points that do not count; the residuals in f64
+/// lanes).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "sse2")]
 fn side_residuals_sse2(
@@ -615,12 +630,16 @@ fn side_residuals_sse2(
 ) -> (f64, bool) {
     use std::arch::x86_64::*;
     let n = cols.k.len();
-    let full = n / 4 * 4;
     let (av, bv, tolv, abs_mask) = (_mm_set1_pd(a), _mm_set1_pd(b), _mm_set1_pd(tol), _mm_set1_pd(-0.0));
     let mut ss = [_mm_setzero_pd(); 2];
     let mut big = _mm_setzero_pd();
-    for j in (0..full).step_by(4) {
-        let [e, ok, u] = points4(cols, j, from, along0, width2, per_profile);
+    for j in (0..n).step_by(4) {
+        let slots = if j + 4 <= n {
+            Slots4::load(cols, j)
+        } else {
+            Slots4::tail(cols, j)
+        };
+        let [e, ok, u] = slots.points(j, from, along0, width2, per_profile);
         // Zero in both where the point does not count: a residual of +0.
         let (u, e) = (_mm_and_ps(ok, u), _mm_and_ps(ok, e));
         for h in 0..2 {
@@ -641,9 +660,7 @@ fn side_residuals_sse2(
     }
     let s = _mm_add_pd(ss[0], ss[1]);
     let total = _mm_cvtsd_f64(_mm_add_sd(s, _mm_unpackhi_pd(s, s)));
-    let tail = cols.tail(full);
-    let (ts, tbig) = side_residuals_scalar(&tail, from + full as i32, along0, width2, per_profile, (a, b), tol);
-    (total + ts, tbig || _mm_movemask_pd(big) != 0)
+    (total, _mm_movemask_pd(big) != 0)
 }
 
 /// Whether two neighbouring profiles of a side are dips: a peak whose ln g lies below the

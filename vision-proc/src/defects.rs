@@ -145,7 +145,7 @@ fn second_differences(seg: &[u8], out: &mut [u8]) {
 /// # Safety
 /// AVX2 must be present; `out.len() ≥ 16` and `seg.len() = out.len() + 4`.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,bmi1,bmi2,lzcnt,popcnt")]
 unsafe fn second_differences_avx2(seg: &[u8], out: &mut [u8]) {
     use std::arch::x86_64::*;
     let m = out.len();
@@ -189,7 +189,7 @@ fn count_at_most(d: &[u8], v: u8) -> usize {
 /// # Safety
 /// AVX2 must be present.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,bmi1,bmi2,lzcnt,popcnt")]
 unsafe fn count_at_most_avx2(d: &[u8], v: u8) -> usize {
     use std::arch::x86_64::*;
     let (vv, one) = (_mm256_set1_epi8(v as i8), _mm256_set1_epi8(1));
@@ -240,6 +240,10 @@ pub(crate) fn interior_anomaly(f: &FrameRef, b: &Blob, sign: f32, contrast: f64,
     {
         if crate::edges::wide_lanes() {
             // SAFETY: AVX2 is present (checked just now).
+            if let Some(bad) = unsafe { interior_bad_bytes_avx2(f.px, w, &rows, [dip, patch, med, s]) } {
+                return bad >= 3;
+            }
+            // SAFETY: as above.
             if let Some(bad) = unsafe { interior_bad_avx2(f.px, w, &rows, [dip, patch, med, s]) } {
                 return bad >= 3;
             }
@@ -398,7 +402,7 @@ fn interior_bad_sse2<V: Fn(usize) -> bool>(
 /// # Safety
 /// AVX2 must be present.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,bmi1,bmi2,lzcnt,popcnt")]
 unsafe fn interior_bad_avx2<V: Fn(usize) -> bool>(
     px: &[u8],
     w: usize,
@@ -493,6 +497,130 @@ unsafe fn interior_bad_avx2<V: Fn(usize) -> bool>(
     let pair = _mm_add_epi32(quad, _mm_shuffle_epi32(quad, 0b01_00_11_10));
     let sum = _mm_add_epi32(pair, _mm_shuffle_epi32(pair, 0b10_11_00_01));
     Some(_mm_cvtsi128_si32(sum) as u32)
+}
+
+/// [`interior_bad_avx2`] thirty-two pixels at a time, in bytes, with the same count. The
+/// tests are exact in bytes: with h = ⌈(a + b)/2⌉ (the byte average) and r = (a + b) mod 2,
+/// 2p − a − b = 2(p − h) + r, so 2p − a − b > D exactly where p − h ≥ ⌊(D − r)/2⌋ + 1, and
+/// a + b − 2p > D where h − p ≥ ⌊(D + r)/2⌋ + 1, both thresholds between 1 and 255 for
+/// 2 ≤ D ≤ 508 (the differences as saturating byte subtractions, which are 0 below the
+/// thresholds). `None` (nothing read) outside that range of `dip`, for a negative
+/// `patch`, and where [`interior_bad_avx2`] declines or a 32-byte load would leave the
+/// pixels.
+///
+/// # Safety
+/// AVX2 must be present.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,bmi1,bmi2,lzcnt,popcnt")]
+unsafe fn interior_bad_bytes_avx2<V: Fn(usize) -> bool>(
+    px: &[u8],
+    w: usize,
+    rows: &InteriorRows<V>,
+    [dip, patch, med, s]: [i32; 4],
+) -> Option<u32> {
+    use std::arch::x86_64::*;
+    let (ya, yb, xa, n) = (rows.ya, rows.yb, rows.xa, rows.n);
+    let h = px.len() / w.max(1);
+    // The row from xs = xa − 2, m pixels; loads reach 2 px further on each side.
+    let m = n + 4;
+    if !(n >= 12 && xa >= 4 && xa + n + 4 <= w && ya <= yb && yb < h) || !(2..=508).contains(&dip) || patch < 0 {
+        return None;
+    }
+    if (ya..=yb).any(|y| (rows.vertical)(y) && (y < 2 || y + 2 >= h)) {
+        return None;
+    }
+    let xs = xa - 2;
+    let groups = m.div_ceil(32);
+    // A group starts at `at` ≤ m − 32 (or at 0 for a row of fewer than 32), and its loads
+    // end at o + 2 + 32: past the row's end for a short row (those lanes are not counted),
+    // but inside the pixels, which the last row read must show.
+    let last_row = (ya..=yb).map(|y| y + 2 * (rows.vertical)(y) as usize).max().unwrap_or(yb);
+    if last_row * w + xs + m.max(32) + 2 > px.len() {
+        return None;
+    }
+    let load = |i: usize| -> __m256i {
+        debug_assert!(i + 32 <= px.len());
+        // SAFETY: every load below starts at or after xa − 4 of a checked row (xa ≥ 4) and
+        // ends by the end of the last row read plus xs + max(m, 32) + 2 ≤ px.len().
+        unsafe { _mm256_loadu_si256(px.as_ptr().add(i) as *const __m256i) }
+    };
+    let zero = _mm256_setzero_si256();
+    let one = _mm256_set1_epi8(1);
+    // Thresholds E + 1 − r (D even) and E + 1 + r (D odd), E = ⌊D/2⌋.
+    let e1 = _mm256_set1_epi8(((dip >> 1) + 1) as u8 as i8);
+    let odd = dip & 1 == 1;
+    let at_least = |x: __m256i, t: __m256i| _mm256_cmpeq_epi8(_mm256_subs_epu8(t, x), zero);
+    // |2p − a − b| > D, all ones where it is.
+    let exceeds = |p: __m256i, a: __m256i, b: __m256i| {
+        let avg = _mm256_avg_epu8(a, b);
+        let r = _mm256_and_si256(_mm256_xor_si256(a, b), one);
+        let (t1, t2) = if odd {
+            (e1, _mm256_add_epi8(e1, r))
+        } else {
+            (_mm256_sub_epi8(e1, r), e1)
+        };
+        _mm256_or_si256(
+            at_least(_mm256_subs_epu8(p, avg), t1),
+            at_least(_mm256_subs_epu8(avg, p), t2),
+        )
+    };
+    // s·(med − p) > patch: the difference toward the bank at least patch + 1 (never for a
+    // patch of 255 or more).
+    let medv = _mm256_set1_epi8(med.clamp(0, 255) as u8 as i8);
+    let patch_test = patch < 255;
+    let patch1 = _mm256_set1_epi8((patch.min(254) + 1) as u8 as i8);
+    let lane = _mm256_setr_epi8(
+        0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29,
+        30, 31,
+    );
+    // Per group: where it starts in the row, the lanes that are row ends, and the lanes
+    // that count (inside the row, and not counted by the group before: the last group is
+    // shifted back to end at the row's end). Limits relative to the group, within −1 ..= 33.
+    let group = |g: usize| {
+        let at = if g + 1 == groups && m > 32 { m - 32 } else { 32 * g };
+        let rel = |v: isize| _mm256_set1_epi8((v - at as isize).clamp(-1, 33) as i8);
+        let ends = _mm256_or_si256(
+            _mm256_cmpgt_epi8(rel(2), lane),
+            _mm256_cmpgt_epi8(lane, rel(m as isize - 3)),
+        );
+        let counted = _mm256_and_si256(
+            _mm256_cmpgt_epi8(lane, rel(32 * g as isize - 1)),
+            _mm256_cmpgt_epi8(rel(m as isize), lane),
+        );
+        (at, ends, counted)
+    };
+    let mut total = 0u32;
+    for g in 0..groups {
+        let (at, ends, counted) = group(g);
+        for y in ya..=yb {
+            let edge_row = y == ya || y == yb;
+            let o = y * w + xs + at;
+            let p = load(o);
+            let mut inner = exceeds(p, load(o - 2), load(o + 2));
+            if (rows.vertical)(y) {
+                inner = _mm256_or_si256(inner, exceeds(p, load(o - 2 * w), load(o + 2 * w)));
+            }
+            let end = exceeds(p, load(o - 1), load(o + 1));
+            let mut bad = _mm256_blendv_epi8(inner, end, ends);
+            // The rows next to the long sides are dimmed by their blur: no level test
+            // there, and their ends are in the rounded corners.
+            let keep = if edge_row {
+                _mm256_andnot_si256(ends, counted)
+            } else {
+                if patch_test {
+                    let toward = if s < 0 {
+                        _mm256_subs_epu8(p, medv)
+                    } else {
+                        _mm256_subs_epu8(medv, p)
+                    };
+                    bad = _mm256_or_si256(bad, at_least(toward, patch1));
+                }
+                counted
+            };
+            total += (_mm256_movemask_epi8(_mm256_and_si256(bad, keep)) as u32).count_ones();
+        }
+    }
+    Some(total)
 }
 
 /// Pixels `px[at + i]`, i < n, that are anomalous (one at a time: the rows that
@@ -610,12 +738,14 @@ mod tests {
     fn interior_counts_of_all_rows_match_row_by_row() {
         let mut state = 0x0dd_ba11u64;
         let (w, h) = (64usize, 24usize);
-        let (mut checked, mut declined, mut wide_checked) = (0, 0, 0usize);
-        for round in 0..3_000 {
+        let (mut checked, mut declined, mut wide_checked, mut bytes_checked) = (0, 0, 0usize, 0usize);
+        // Thresholds at the ends of the byte kernel's range, and past them.
+        const EDGE_DIPS: [i32; 12] = [0, 1, 2, 3, 4, 254, 255, 256, 507, 508, 509, 510];
+        for round in 0..6_000 {
             let px: Vec<u8> = (0..w * h)
                 .map(|_| {
                     let r = xorshift(&mut state);
-                    if r.is_multiple_of(29) {
+                    if round % 3 == 0 || r.is_multiple_of(29) {
                         (r >> 8) as u8
                     } else {
                         100 + ((r >> 8) % 13) as u8
@@ -638,9 +768,17 @@ mod tests {
                 vertical: |y: usize| y + 1 >= mid && y <= mid + 1 && y >= ya + 2,
             };
             let params = [
-                8 + (round % 25),
-                if round % 5 == 0 { i32::MAX } else { 10 + (round % 7) },
-                106,
+                if round % 4 == 1 {
+                    EDGE_DIPS[(r >> 32) as usize % EDGE_DIPS.len()]
+                } else {
+                    8 + (round % 25)
+                },
+                match round % 5 {
+                    0 => i32::MAX,
+                    1 => [0, 253, 254, 255, 300][(r >> 40) as usize % 5],
+                    _ => 10 + (round % 7),
+                },
+                if round % 7 == 3 { (r >> 48) as u8 as i32 } else { 106 },
                 if round % 2 == 0 { 1 } else { -1 },
             ];
             // Where the reads would leave the frame (rows ± 2 of a vertical row, the column
@@ -663,6 +801,14 @@ mod tests {
                     if let Some(wide) = wide {
                         assert_eq!(wide, interior_bad_rows(&px, w, &rows, params), "round {round} (AVX2)");
                     }
+                    // SAFETY: AVX2 is present (checked above).
+                    let bytes = unsafe { interior_bad_bytes_avx2(&px, w, &rows, params) };
+                    if let Some(bytes) = bytes {
+                        assert!(wide_fits, "round {round}: bytes where the AVX2 kernel declines");
+                        let want = interior_bad_rows(&px, w, &rows, params);
+                        assert_eq!(bytes, want, "round {round} (bytes) {params:?}");
+                        bytes_checked += 1;
+                    }
                 }
             }
             if fits {
@@ -676,8 +822,8 @@ mod tests {
             "compared {checked}, declined {declined}"
         );
         assert!(
-            !crate::edges::wide_lanes() || wide_checked > 500,
-            "compared {wide_checked} in AVX2"
+            !crate::edges::wide_lanes() || wide_checked > 1_000 && bytes_checked > 800,
+            "compared {wide_checked} in AVX2, {bytes_checked} in bytes"
         );
     }
 

@@ -715,7 +715,7 @@ fn median_bin(v: &[f32], default: f32, count: impl Fn(f32) -> usize) -> f32 {
 /// # Safety
 /// AVX2 must be present.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,bmi1,bmi2,lzcnt,popcnt")]
 unsafe fn median_bin_avx2(v: &[f32], default: f32) -> f32 {
     use std::arch::x86_64::*;
     let chunks = v.chunks_exact(8);

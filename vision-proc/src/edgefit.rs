@@ -470,7 +470,7 @@ fn side_sums_sse2(cols: &SideColumns, from: i32, along0: f32, width2: f32, per_p
 /// four f32 lanes in the same order. (Where the SSE2 pairs have no group, these add
 /// lanes of +0, which leave every sum as it is: the sums start at +0, and never become −0.)
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,bmi1,bmi2,lzcnt,popcnt")]
 fn side_sums_avx2(cols: &SideColumns, from: i32, along0: f32, width2: f32, per_profile: bool) -> (SideSums, f32) {
     use std::arch::x86_64::*;
     let n = cols.k.len();

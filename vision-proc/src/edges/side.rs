@@ -519,7 +519,14 @@ pub fn simd() -> Simd {
 fn detected_simd() -> Simd {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::arch::is_x86_feature_detected!("avx2") {
+        // AVX2 with the bit instructions that come with it on every CPU that has it (the
+        // x86-64-v3 level without FMA): the wide kernels are compiled for all of them.
+        if std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("bmi1")
+            && std::arch::is_x86_feature_detected!("bmi2")
+            && std::arch::is_x86_feature_detected!("lzcnt")
+            && std::arch::is_x86_feature_detected!("popcnt")
+        {
             Simd::Avx2
         } else {
             Simd::Narrow
@@ -562,7 +569,7 @@ const BYTES_OF_BITS: [u64; 256] = {
 /// AVX2 must be present; `start + 16 ≤ px.len()` for every `Some(start)` of `rows`;
 /// slots `o .. o + 16` of `out` are inside its arrays.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,bmi1,bmi2,lzcnt,popcnt")]
 #[allow(clippy::too_many_arguments)]
 unsafe fn long_group_avx2<const NEG: bool, const ALL: bool>(
     px: &[u8],
@@ -608,7 +615,7 @@ unsafe fn long_group_avx2<const NEG: bool, const ALL: bool>(
 /// # Safety
 /// AVX2 must be present; every `starts[i] + 16 ≤ px.len()`.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,bmi1,bmi2,lzcnt,popcnt")]
 unsafe fn rows_16x9_avx2(px: &[u8], starts: &[usize; WIDE]) -> [std::arch::x86_64::__m256i; 9] {
     use std::arch::x86_64::*;
     let (a, b) = (
@@ -627,7 +634,7 @@ unsafe fn rows_16x9_avx2(px: &[u8], starts: &[usize; WIDE]) -> [std::arch::x86_6
 /// # Safety
 /// AVX2 must be present; every `starts[i] + 16 ≤ px.len()`; the slots are inside `out`.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,bmi1,bmi2,lzcnt,popcnt")]
 #[allow(clippy::too_many_arguments)]
 unsafe fn short_side_avx2(
     px: &[u8],
@@ -668,7 +675,7 @@ unsafe fn short_side_avx2(
 /// AVX2 must be present; for every row, `y·width + c − 4 + 16 ≤ px.len()` and c ≥ 4; the
 /// slots are inside `out`.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,bmi1,bmi2,lzcnt,popcnt")]
 unsafe fn short_rows_avx2(
     px: &[u8],
     width: usize,
@@ -754,7 +761,7 @@ struct WideFrames {
 /// # Safety
 /// AVX2 must be present; slots `o .. o + 16` of `out` are inside its arrays.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,bmi1,bmi2,lzcnt,popcnt")]
 #[allow(clippy::too_many_arguments)]
 unsafe fn group_avx2<const R: usize, const SIGN: u8, const ALL: bool>(
     r: &[std::arch::x86_64::__m256i; 9],
@@ -870,7 +877,7 @@ unsafe fn group_avx2<const R: usize, const SIGN: u8, const ALL: bool>(
 /// each is an exact +0 there (every w and w·ln g is ≥ +0, and x + (+0) = x, (+0)·k = +0),
 /// so the sums, and so the results, are the same bit for bit (as [`PeakSample::new1`]).
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,bmi1,bmi2,lzcnt,popcnt")]
 #[inline]
 fn reach1_terms8(
     f: [std::arch::x86_64::__m256; 3],
@@ -908,7 +915,7 @@ fn reach1_terms8(
 
 /// [`reach2_terms4`] for eight lanes in AVX (the same operations in the same order).
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,bmi1,bmi2,lzcnt,popcnt")]
 #[inline]
 fn reach2_terms8(
     f: [std::arch::x86_64::__m256; 5],
@@ -1270,7 +1277,7 @@ fn peak_parts4_sse2(g: [[u16; 5]; 4], ln: &LnTable) -> [[f32; 4]; 5] {
 /// # Safety
 /// AVX2 must be present.
 #[cfg(all(test, target_arch = "x86_64"))]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,bmi1,bmi2,lzcnt,popcnt")]
 pub(super) unsafe fn peak_parts8(g: [[u16; 5]; 8], ln: &LnTable, reach: usize) -> [[f32; 8]; 5] {
     use std::arch::x86_64::*;
     let f: [__m256; 5] = std::array::from_fn(|j| {

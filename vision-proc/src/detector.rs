@@ -208,10 +208,17 @@ impl Detector {
         for h in &mut self.hist[..tiles] {
             *h = [0; BINS];
         }
-        let col_bounds: [usize; MAX_TILES + 1] = std::array::from_fn(|t| (t * width).div_ceil(ntx).min(width));
+        // (Bounds for the tiles there are only: a division each.)
+        let mut col_bounds = [width; MAX_TILES + 1];
+        for (t, b) in col_bounds.iter_mut().enumerate().take(ntx + 1) {
+            *b = (t * width).div_ceil(ntx).min(width);
+        }
         let quarter = self.config.algorithm == Algorithm::EdgeFit;
-        for y in 0..height {
-            self.row_tile[y] = (y * nty / height).min(nty - 1) as u8;
+        // Row y is in tile row ⌊y·nty/height⌋: the rows from ⌈ty·height/nty⌉ on, one
+        // division per tile row rather than per row.
+        for ty in 0..nty {
+            let (y0, y1) = ((ty * height).div_ceil(nty), ((ty + 1) * height).div_ceil(nty).min(height));
+            self.row_tile[y0..y1].fill(ty as u8);
         }
         // Rows of a tile row form a contiguous band (the tile index is monotone in y).
         let step = if height > 1 { 2 } else { 1 };

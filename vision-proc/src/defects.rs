@@ -159,7 +159,10 @@ unsafe fn second_differences_avx2(seg: &[u8], out: &mut [u8]) {
     loop {
         let at = i.min(m - 16);
         let c = load(at + 2);
-        let d = _mm256_abs_epi16(_mm256_sub_epi16(_mm256_sub_epi16(_mm256_add_epi16(c, c), load(at)), load(at + 4)));
+        let d = _mm256_abs_epi16(_mm256_sub_epi16(
+            _mm256_sub_epi16(_mm256_add_epi16(c, c), load(at)),
+            load(at + 4),
+        ));
         // 0 ..= 510 to bytes, saturated at 255 (the two 128-bit halves back in order).
         let bytes = _mm256_packus_epi16(d, d);
         let bytes = _mm256_castsi256_si128(_mm256_permute4x64_epi64::<0b00_00_10_00>(bytes));
@@ -523,7 +526,8 @@ unsafe fn interior_bad_bytes_avx2<V: Fn(usize) -> bool>(
     let h = px.len() / w.max(1);
     // The row from xs = xa − 2, m pixels; loads reach 2 px further on each side.
     let m = n + 4;
-    if !(n >= 12 && xa >= 4 && xa + n + 4 <= w && ya <= yb && yb < h) || !(2..=508).contains(&dip) || patch < 0 {
+    let inside = n >= 12 && xa >= 4 && xa + n + 4 <= w && ya <= yb && yb < h;
+    if !inside || !(2..=508).contains(&dip) || patch < 0 {
         return None;
     }
     if (ya..=yb).any(|y| (rows.vertical)(y) && (y < 2 || y + 2 >= h)) {
@@ -534,7 +538,10 @@ unsafe fn interior_bad_bytes_avx2<V: Fn(usize) -> bool>(
     // A group starts at `at` ≤ m − 32 (or at 0 for a row of fewer than 32), and its loads
     // end at o + 2 + 32: past the row's end for a short row (those lanes are not counted),
     // but inside the pixels, which the last row read must show.
-    let last_row = (ya..=yb).map(|y| y + 2 * (rows.vertical)(y) as usize).max().unwrap_or(yb);
+    let last_row = (ya..=yb)
+        .map(|y| y + 2 * (rows.vertical)(y) as usize)
+        .max()
+        .unwrap_or(yb);
     if last_row * w + xs + m.max(32) + 2 > px.len() {
         return None;
     }
@@ -660,14 +667,18 @@ mod tests {
             let px: Vec<u8> = (0..w * h)
                 .map(|_| {
                     let r = xorshift(&mut state);
-                    if r % 17 == 0 {
+                    if r.is_multiple_of(17) {
                         (r >> 8) as u8
                     } else {
                         120 + ((r >> 8) % (1 + round % 9)) as u8
                     }
                 })
                 .collect();
-            let f = FrameRef { px: &px, width: w, height: h };
+            let f = FrameRef {
+                px: &px,
+                width: w,
+                height: h,
+            };
             let blobs: Vec<Blob> = (0..round % 12)
                 .map(|_| {
                     let r = xorshift(&mut state);
@@ -710,12 +721,20 @@ mod tests {
             let mut got = vec![0u8; m];
             second_differences(&seg, &mut got);
             let want: Vec<u8> = (0..m)
-                .map(|i| (2 * seg[i + 2] as i32 - seg[i] as i32 - seg[i + 4] as i32).unsigned_abs().min(255) as u8)
+                .map(|i| {
+                    (2 * seg[i + 2] as i32 - seg[i] as i32 - seg[i + 4] as i32)
+                        .unsigned_abs()
+                        .min(255) as u8
+                })
                 .collect();
             assert_eq!(got, want, "m {m}");
             let d: Vec<u8> = (0..32 * (m % 7)).map(|_| xorshift(&mut state) as u8).collect();
             for v in [0u8, 1, 17, 128, 254, 255] {
-                assert_eq!(count_at_most(&d, v), d.iter().filter(|&&x| x <= v).count(), "m {m} v {v}");
+                assert_eq!(
+                    count_at_most(&d, v),
+                    d.iter().filter(|&&x| x <= v).count(),
+                    "m {m} v {v}"
+                );
             }
         }
     }

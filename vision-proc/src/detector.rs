@@ -217,7 +217,10 @@ impl Detector {
         // Row y is in tile row ⌊y·nty/height⌋: the rows from ⌈ty·height/nty⌉ on, one
         // division per tile row rather than per row.
         for ty in 0..nty {
-            let (y0, y1) = ((ty * height).div_ceil(nty), ((ty + 1) * height).div_ceil(nty).min(height));
+            let (y0, y1) = (
+                (ty * height).div_ceil(nty),
+                ((ty + 1) * height).div_ceil(nty).min(height),
+            );
             self.row_tile[y0..y1].fill(ty as u8);
         }
         // Rows of a tile row form a contiguous band (the tile index is monotone in y).

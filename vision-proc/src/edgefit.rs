@@ -375,7 +375,14 @@ impl Slots4 {
     /// points): the position across the side, whether it counts (all ones), and the
     /// position along it, u = from + j + lane − along0.
     #[inline(always)]
-    fn points(&self, j: usize, from: i32, along0: f32, width2: f32, per_profile: bool) -> [std::arch::x86_64::__m128; 3] {
+    fn points(
+        &self,
+        j: usize,
+        from: i32,
+        along0: f32,
+        width2: f32,
+        per_profile: bool,
+    ) -> [std::arch::x86_64::__m128; 3] {
         use std::arch::x86_64::*;
         // SAFETY (all the intrinsics): SSE2 is part of the x86_64 baseline.
         unsafe {

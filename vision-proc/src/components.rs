@@ -188,25 +188,29 @@ fn runs_of(img: &BitImage, max_runs: usize, runs: &mut Vec<Run>, parent: &mut Ve
             let left = (w << 1) | carry;
             carry = w >> 63;
             let (mut starts, mut ends) = (w & !left, !w & left);
-            loop {
-                if open == usize::MAX {
-                    if starts == 0 {
-                        break;
-                    }
-                    open = wi * 64 + starts.trailing_zeros() as usize;
-                    starts &= starts - 1;
-                } else {
-                    if ends == 0 {
-                        break;
-                    }
-                    let e = wi * 64 + ends.trailing_zeros() as usize;
-                    ends &= ends - 1;
-                    if !push(open, e) {
-                        full = true;
-                        break 'words;
-                    }
-                    open = usize::MAX;
+            // The run open from the word before ends at this word's first end (or goes on
+            // through it); then the k-th start here pairs with the k-th end; a start left
+            // over opens a run into the next word.
+            if open != usize::MAX && ends != 0 {
+                let e = wi * 64 + ends.trailing_zeros() as usize;
+                ends &= ends - 1;
+                if !push(open, e) {
+                    full = true;
+                    break 'words;
                 }
+                open = usize::MAX;
+            }
+            while starts != 0 && ends != 0 {
+                let (s, e) = (starts.trailing_zeros() as usize, ends.trailing_zeros() as usize);
+                starts &= starts - 1;
+                ends &= ends - 1;
+                if !push(wi * 64 + s, wi * 64 + e) {
+                    full = true;
+                    break 'words;
+                }
+            }
+            if starts != 0 {
+                open = wi * 64 + starts.trailing_zeros() as usize;
             }
         }
         if !full && open != usize::MAX && !push(open, img.width) {

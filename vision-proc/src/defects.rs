@@ -18,8 +18,15 @@ pub(crate) fn sample_median(f: &FrameRef, b: &Blob) -> u8 {
     let (xa, xb) = (xa.min(f.width - 1), xb.min(f.width - 1));
     let ys: [usize; 4] = std::array::from_fn(|r| ya + (yb - ya) * r / 3);
     let xs: [usize; 4] = std::array::from_fn(|c| xa + (xb - xa) * c / 3);
-    let v: [u8; 16] = std::array::from_fn(|i| f.px[ys[i / 4] * f.width + xs[i % 4]]);
-    nth_of_16(&v, 8)
+    // Each row's four samples into a word (in registers: bytes stored one by one and read
+    // back as a vector would wait for the stores).
+    let row = |r: usize| -> u32 {
+        let at = |c: usize| f.px[ys[r] * f.width + xs[c]] as u32;
+        at(0) | at(1) << 8 | at(2) << 16 | at(3) << 24
+    };
+    let lo = row(0) as u64 | (row(1) as u64) << 32;
+    let hi = row(2) as u64 | (row(3) as u64) << 32;
+    nth_of_16(&(lo as u128 | (hi as u128) << 64).to_le_bytes(), 8)
 }
 
 /// The `k`-th smallest (from 0) of 16 values, as `select_nth_unstable` gives it: the value

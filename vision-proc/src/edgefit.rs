@@ -682,6 +682,13 @@ fn adjacent_dips(cols: &SideColumns, level: f32, sigma_g: f32) -> bool {
         (cols.valid[i] != 0) & (deficit > 0.3) & (deficit * cols.g[i] > four_sigma)
     };
     let n = cols.lb.len();
+    #[cfg(target_arch = "x86_64")]
+    {
+        if crate::edges::wide_lanes() {
+            // SAFETY: AVX2 is present (checked just now).
+            return unsafe { adjacent_dips_avx2(cols, level, sigma_g) };
+        }
+    }
     // SAFETY: SSE2 is part of the x86_64 baseline.
     #[cfg(target_arch = "x86_64")]
     let (found, mut i, mut prev) = unsafe { adjacent_dips_sse2(cols, level, sigma_g) };
@@ -697,6 +704,62 @@ fn adjacent_dips(cols: &SideColumns, level: f32, sigma_g: f32) -> bool {
         }
         prev = d;
         i += 1;
+    }
+    false
+}
+
+/// [`adjacent_dips`] eight profiles at a time, the last group by masked loads (the same
+/// f32 operations, so the same answer).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,bmi1,bmi2,lzcnt,popcnt")]
+fn adjacent_dips_avx2(cols: &SideColumns, level: f32, sigma_g: f32) -> bool {
+    use std::arch::x86_64::*;
+    let n = cols.lb.len();
+    let (four_sigma, floor, levelv) = (_mm256_set1_ps(4.0 * sigma_g), _mm256_set1_ps(0.3), _mm256_set1_ps(level));
+    // Lane bits of the dips among eight profiles (ln g, g and the valid bytes given).
+    let dips = |lb: __m256, g: __m256, valid: u64| -> u32 {
+        let deficit = _mm256_sub_ps(levelv, lb);
+        let faint = _mm256_and_ps(
+            _mm256_cmp_ps::<_CMP_GT_OQ>(deficit, floor),
+            _mm256_cmp_ps::<_CMP_GT_OQ>(_mm256_mul_ps(deficit, g), four_sigma),
+        );
+        // One bit per lane: the valid bytes are 0 or 1.
+        let valid = _mm_movemask_epi8(_mm_cmpgt_epi8(_mm_cvtsi64_si128(valid as i64), _mm_setzero_si128())) as u32;
+        _mm256_movemask_ps(faint) as u32 & valid
+    };
+    // With the previous group's last lane as bit 0: two neighbours are dips.
+    let mut prev = 0u32;
+    let full = n / 8 * 8;
+    for j in (0..full).step_by(8) {
+        let load = |v: &[f32]| {
+            let v: &[f32; 8] = v[j..j + 8].try_into().expect("eight lanes");
+            // SAFETY: eight f32 from an array of eight.
+            unsafe { _mm256_loadu_ps(v.as_ptr()) }
+        };
+        let valid = u64::from_le_bytes(cols.valid[j..j + 8].try_into().expect("eight bytes"));
+        let d = dips(load(cols.lb), load(cols.g), valid);
+        let run = d << 1 | prev;
+        if run & (run >> 1) != 0 {
+            return true;
+        }
+        prev = d >> 7 & 1;
+    }
+    if full < n {
+        let r = n - full;
+        let mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(r as i32), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
+        let load = |v: &[f32]| {
+            let v = &v[full..];
+            // SAFETY: the mask loads lanes 0 .. r only, all inside `v` (the others +0).
+            unsafe { _mm256_maskload_ps(v.as_ptr(), mask) }
+        };
+        let valid = cols.valid[full..]
+            .iter()
+            .enumerate()
+            .fold(0u64, |b, (i, &x)| b | (x as u64) << (8 * i));
+        let run = dips(load(cols.lb), load(cols.g), valid) << 1 | prev;
+        if run & (run >> 1) != 0 {
+            return true;
+        }
     }
     false
 }

@@ -590,6 +590,10 @@ fn side_residuals(
     let cols = SideColumns::new(slots, span);
     #[cfg(target_arch = "x86_64")]
     {
+        if crate::edges::wide_lanes() {
+            // SAFETY: AVX2 is present (checked just now).
+            return unsafe { side_residuals_avx2(&cols, span.from, along0, width2, per_profile, line, tol) };
+        }
         // SAFETY: SSE2 is part of the x86_64 baseline.
         unsafe { side_residuals_sse2(&cols, span.from, along0, width2, per_profile, line, tol) }
     }
@@ -668,6 +672,96 @@ fn side_residuals_sse2(
     let s = _mm_add_pd(ss[0], ss[1]);
     let total = _mm_cvtsd_f64(_mm_add_sd(s, _mm_unpackhi_pd(s, s)));
     (total, _mm_movemask_pd(big) != 0)
+}
+
+/// [`side_residuals_sse2`] eight profiles at a time in AVX2 (the points as
+/// [`side_sums_avx2`] makes them), with the same results bit for bit: lane i of the f64
+/// accumulator takes the residuals lane i of the SSE2 pairs takes, in the same order, and
+/// the lanes are added up the same way.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,bmi1,bmi2,lzcnt,popcnt")]
+fn side_residuals_avx2(
+    cols: &SideColumns,
+    from: i32,
+    along0: f32,
+    width2: f32,
+    per_profile: bool,
+    (a, b): (f64, f64),
+    tol: f64,
+) -> (f64, bool) {
+    use std::arch::x86_64::*;
+    let n = cols.k.len();
+    let (av, bv, tolv, abs_mask) = (
+        _mm256_set1_pd(a),
+        _mm256_set1_pd(b),
+        _mm256_set1_pd(tol),
+        _mm256_set1_pd(-0.0),
+    );
+    let mut ss = _mm256_setzero_pd();
+    let mut big = _mm256_setzero_pd();
+    let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    // Four points' residuals into the accumulator (zero where a point does not count).
+    let mut add4 = |e: __m128, ok: __m128, u: __m128| {
+        let okd = _mm256_cvtps_pd(_mm_and_ps(ok, _mm_set1_ps(1.0)));
+        let (e, u) = (_mm256_cvtps_pd(_mm_and_ps(ok, e)), _mm256_cvtps_pd(_mm_and_ps(ok, u)));
+        let r = _mm256_sub_pd(_mm256_sub_pd(e, av), _mm256_mul_pd(bv, u));
+        // Lanes that do not count: 0 − a − b·0 = −a, masked to +0.
+        let r = _mm256_and_pd(_mm256_cmp_pd::<_CMP_NEQ_UQ>(okd, _mm256_setzero_pd()), r);
+        ss = _mm256_add_pd(ss, _mm256_mul_pd(r, r));
+        big = _mm256_or_pd(big, _mm256_cmp_pd::<_CMP_GT_OQ>(_mm256_andnot_pd(abs_mask, r), tolv));
+    };
+    for j in (0..n).step_by(8) {
+        // Lanes inside the side: all of them but in the last group (by masked loads there:
+        // the other lanes +0, and not valid).
+        let r = (n - j).min(8);
+        let mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(r as i32), lane);
+        let load = |v: &[f32]| {
+            let v = &v[j..j + r];
+            if r == 8 {
+                // SAFETY: eight f32 from a slice of eight.
+                unsafe { _mm256_loadu_ps(v.as_ptr()) }
+            } else {
+                // SAFETY: the mask loads lanes 0 .. r only, all inside `v`.
+                unsafe { _mm256_maskload_ps(v.as_ptr(), mask) }
+            }
+        };
+        let (k, p, q) = (load(cols.k), load(cols.p), load(cols.q));
+        let valid = cols.valid[j..j + r]
+            .iter()
+            .enumerate()
+            .fold(0u64, |b, (i, &x)| b | (x as u64) << (8 * i));
+        let w2 = if per_profile {
+            let cv = load(cols.curvature);
+            let m = _mm256_cmp_ps::<_CMP_LT_OQ>(cv, _mm256_set1_ps(-1e-3));
+            let own = _mm256_div_ps(_mm256_set1_ps(-1.0), cv);
+            _mm256_blendv_ps(_mm256_set1_ps(width2), own, m)
+        } else {
+            _mm256_set1_ps(width2)
+        };
+        // As side_sums_avx2: d = p·s² + q, e = k + d, and whether the point counts.
+        let d = _mm256_add_ps(_mm256_mul_ps(p, w2), q);
+        let e = _mm256_add_ps(k, d);
+        let v32 = _mm256_cvtepu8_epi32(_mm_cvtsi64_si128(valid as i64));
+        let ok = _mm256_and_ps(
+            _mm256_castsi256_ps(_mm256_cmpgt_epi32(v32, _mm256_setzero_si256())),
+            _mm256_cmp_ps::<_CMP_LE_OQ>(
+                _mm256_andnot_ps(_mm256_set1_ps(-0.0), d),
+                _mm256_set1_ps(MAX_PEAK_OFFSET),
+            ),
+        );
+        let jj = _mm256_add_epi32(_mm256_set1_epi32(from + j as i32), lane);
+        let u = _mm256_sub_ps(_mm256_cvtepi32_ps(jj), _mm256_set1_ps(along0));
+        let (lo, hi) = (
+            |x: __m256| _mm256_castps256_ps128(x),
+            |x: __m256| _mm256_extractf128_ps::<1>(x),
+        );
+        add4(lo(e), lo(ok), lo(u));
+        add4(hi(e), hi(ok), hi(u));
+    }
+    // (l0 + l2) + (l1 + l3), as the SSE2 pairs.
+    let s = _mm_add_pd(_mm256_castpd256_pd128(ss), _mm256_extractf128_pd::<1>(ss));
+    let total = _mm_cvtsd_f64(_mm_add_sd(s, _mm_unpackhi_pd(s, s)));
+    (total, _mm256_movemask_pd(big) != 0)
 }
 
 /// Whether two neighbouring profiles of a side are dips: a peak whose ln g lies below the
@@ -1039,6 +1133,41 @@ mod tests {
                 if n > 8 {
                     assert!(want.n > 0.0 && want.n < n as f64, "some points count, some do not");
                 }
+            }
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn residuals_in_wide_lanes_equal_narrow_ones() {
+        if !crate::edges::wide_lanes() {
+            return;
+        }
+        for round in 0..600u32 {
+            let n = (round % 75) as usize;
+            let slots = random_slots(n, 0x7e57_0000 + round);
+            let span = SideSpan {
+                start: 0,
+                len: n,
+                from: -20 + (round % 41) as i32,
+                queued: false,
+            };
+            let cols = SideColumns::new(&slots, &span);
+            let line = (0.2 - (round % 9) as f64 * 0.05, 0.003 * (round % 5) as f64);
+            let tol = 0.1 + (round % 6) as f64 * 0.2;
+            for per_profile in [false, true] {
+                // SAFETY: SSE2 is part of the x86_64 baseline; AVX2 is present.
+                let (narrow, wide) = unsafe {
+                    (
+                        side_residuals_sse2(&cols, span.from, 17.5, 1.6, per_profile, line, tol),
+                        side_residuals_avx2(&cols, span.from, 17.5, 1.6, per_profile, line, tol),
+                    )
+                };
+                assert_eq!(
+                    format!("{narrow:?}"),
+                    format!("{wide:?}"),
+                    "round {round} n {n} per_profile {per_profile}"
+                );
             }
         }
     }

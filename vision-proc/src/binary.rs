@@ -274,8 +274,13 @@ pub fn threshold_by_column(
         // word of `out`, checked once for the whole frame.
         let tiles = row_tile[..height].iter().map(|&t| t as usize + 1).max().unwrap_or(0);
         assert!(pixels.len() >= width * height && thr.len() >= tiles * width && out.bits.len() >= wpr * height);
-        // SAFETY: SSE2 is part of the x86_64 baseline; the bounds are checked above.
-        unsafe { threshold_frame_sse2(pixels, width, height, thr, row_tile, above, &mut out.bits, wpr, mask) };
+        if crate::edges::wide_lanes() {
+            // SAFETY: AVX2 is present (checked just now); the bounds are checked above.
+            unsafe { threshold_frame_avx2(pixels, width, height, thr, row_tile, above, &mut out.bits, wpr, mask) };
+        } else {
+            // SAFETY: SSE2 is part of the x86_64 baseline; the bounds are checked above.
+            unsafe { threshold_frame_sse2(pixels, width, height, thr, row_tile, above, &mut out.bits, wpr, mask) };
+        }
         return;
     }
     for y in 0..height {
@@ -346,6 +351,85 @@ unsafe fn threshold_frame_sse2(
                 | (above16(i + 16) as u64) << 16
                 | (above16(i + 32) as u64) << 32
                 | (above16(i + 48) as u64) << 48;
+            // SAFETY: word k < wpr of row y.
+            unsafe { *dst.add(k) = w ^ flip };
+        }
+        if rem > 0 {
+            let i = 64 * words;
+            let mut w = 0u64;
+            for j in 0..rem / 16 {
+                w |= (above16(i + 16 * j) as u64) << (16 * j);
+            }
+            if !rem.is_multiple_of(16) {
+                // The row's last 16 bytes, shifted down to the missing pixels.
+                w |= ((above16(width - 16) >> (16 - rem % 16)) as u64) << (16 * (rem / 16));
+            }
+            // SAFETY: word `words` < wpr of row y.
+            unsafe { *dst.add(words) = (w ^ flip) & mask };
+        } else if !above {
+            // SAFETY: the row's last word.
+            unsafe { *dst.add(wpr - 1) &= mask };
+        }
+    }
+}
+
+/// [`threshold_frame_sse2`] with the whole words 32 pixels a compare (the same bits).
+///
+/// # Safety
+/// AVX2 must be present; the bounds as for [`threshold_frame_sse2`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,bmi1,bmi2,lzcnt,popcnt")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn threshold_frame_avx2(
+    pixels: &[u8],
+    width: usize,
+    height: usize,
+    thr: &[u8],
+    row_tile: &[u8],
+    above: bool,
+    bits: &mut [u64],
+    wpr: usize,
+    mask: u64,
+) {
+    use std::arch::x86_64::*;
+    let (bias16, bias32) = (_mm_set1_epi8(i8::MIN), _mm256_set1_epi8(i8::MIN));
+    let words = width / 64;
+    let rem = width - 64 * words;
+    let flip = if above { 0 } else { !0u64 };
+    for y in 0..height {
+        // SAFETY: row y of the pixels, its tile row of thresholds and row y of the words are
+        // inside their slices (the caller's bounds).
+        let (row, t, dst) = unsafe {
+            (
+                pixels.as_ptr().add(y * width),
+                thr.as_ptr().add(row_tile[y] as usize * width),
+                bits.as_mut_ptr().add(y * wpr),
+            )
+        };
+        // Unsigned p > t is signed (p ^ 0x80) > (t ^ 0x80).
+        let above32 = |i: usize| -> u32 {
+            // SAFETY: i + 32 ≤ 64·words ≤ width for both rows (the calls below).
+            let (v, tv) = unsafe {
+                (
+                    _mm256_loadu_si256(row.add(i) as *const __m256i),
+                    _mm256_loadu_si256(t.add(i) as *const __m256i),
+                )
+            };
+            _mm256_movemask_epi8(_mm256_cmpgt_epi8(_mm256_xor_si256(v, bias32), _mm256_xor_si256(tv, bias32))) as u32
+        };
+        let above16 = |i: usize| -> u32 {
+            // SAFETY: i + 16 ≤ width for both rows (the calls below).
+            let (v, tv) = unsafe {
+                (
+                    _mm_loadu_si128(row.add(i) as *const __m128i),
+                    _mm_loadu_si128(t.add(i) as *const __m128i),
+                )
+            };
+            _mm_movemask_epi8(_mm_cmpgt_epi8(_mm_xor_si128(v, bias16), _mm_xor_si128(tv, bias16))) as u32
+        };
+        for k in 0..words {
+            let i = 64 * k;
+            let w = above32(i) as u64 | (above32(i + 32) as u64) << 32;
             // SAFETY: word k < wpr of row y.
             unsafe { *dst.add(k) = w ^ flip };
         }

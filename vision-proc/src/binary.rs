@@ -415,7 +415,10 @@ unsafe fn threshold_frame_avx2(
                     _mm256_loadu_si256(t.add(i) as *const __m256i),
                 )
             };
-            _mm256_movemask_epi8(_mm256_cmpgt_epi8(_mm256_xor_si256(v, bias32), _mm256_xor_si256(tv, bias32))) as u32
+            _mm256_movemask_epi8(_mm256_cmpgt_epi8(
+                _mm256_xor_si256(v, bias32),
+                _mm256_xor_si256(tv, bias32),
+            )) as u32
         };
         let above16 = |i: usize| -> u32 {
             // SAFETY: i + 16 ≤ width for both rows (the calls below).

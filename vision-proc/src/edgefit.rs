@@ -809,7 +809,11 @@ fn adjacent_dips(cols: &SideColumns, level: f32, sigma_g: f32) -> bool {
 fn adjacent_dips_avx2(cols: &SideColumns, level: f32, sigma_g: f32) -> bool {
     use std::arch::x86_64::*;
     let n = cols.lb.len();
-    let (four_sigma, floor, levelv) = (_mm256_set1_ps(4.0 * sigma_g), _mm256_set1_ps(0.3), _mm256_set1_ps(level));
+    let (four_sigma, floor, levelv) = (
+        _mm256_set1_ps(4.0 * sigma_g),
+        _mm256_set1_ps(0.3),
+        _mm256_set1_ps(level),
+    );
     // Lane bits of the dips among eight profiles (ln g, g and the valid bytes given).
     let dips = |lb: __m256, g: __m256, valid: u64| -> u32 {
         let deficit = _mm256_sub_ps(levelv, lb);

@@ -533,7 +533,7 @@ unsafe fn interior_bad_bytes_avx2<V: Fn(usize) -> bool>(
     let h = px.len() / w.max(1);
     // The row from xs = xa − 2, m pixels; loads reach 2 px further on each side.
     let m = n + 4;
-    let inside = n >= 12 && xa >= 4 && xa + n + 4 <= w && ya <= yb && yb < h;
+    let inside = n >= 12 && m <= i16::MAX as usize && xa >= 4 && xa + n + 4 <= w && ya <= yb && yb < h;
     if !inside || !(2..=508).contains(&dip) || patch < 0 {
         return None;
     }

@@ -76,6 +76,9 @@ impl Detector {
         config.grid_rows = config.grid_rows.clamp(1, 8);
         let (w, h) = (config.max_width.max(1), config.max_height.max(1));
         let side = (config.cup_w_px.max(config.cup_h_px) * 1.5) as usize + 8;
+        // The kernels' level is found here, once (reading `VISION_SIMD` allocates), not in
+        // the first frame.
+        let _ = crate::edges::simd();
         Self {
             config,
             bits: BitImage::with_capacity(w, h),

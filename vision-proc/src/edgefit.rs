@@ -546,7 +546,7 @@ fn side_sums_avx2(cols: &SideColumns, from: i32, along0: f32, width2: f32, per_p
         let r = n - full;
         let mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(r as i32), lane);
         let load = |v: &[f32]| {
-            let v = &v[full..];
+            let v = &v[full..n];
             // SAFETY: the mask loads lanes 0 .. r only, all inside `v`.
             unsafe { _mm256_maskload_ps(v.as_ptr(), mask) }
         };
@@ -846,7 +846,7 @@ fn adjacent_dips_avx2(cols: &SideColumns, level: f32, sigma_g: f32) -> bool {
         let r = n - full;
         let mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(r as i32), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
         let load = |v: &[f32]| {
-            let v = &v[full..];
+            let v = &v[full..n];
             // SAFETY: the mask loads lanes 0 .. r only, all inside `v` (the others +0).
             unsafe { _mm256_maskload_ps(v.as_ptr(), mask) }
         };
@@ -909,6 +909,14 @@ fn side_points(
     pts: &mut Vec<[f32; 2]>,
 ) {
     let cols = SideColumns::new(slots, span);
+    #[cfg(target_arch = "x86_64")]
+    {
+        if crate::edges::wide_lanes() {
+            // SAFETY: AVX2 is present (checked just now).
+            unsafe { side_points_avx2(&cols, span.from, along0, width2, per_profile, pts) };
+            return;
+        }
+    }
     // The points that count in order, without branches: every slot up to the count is
     // written, the count only moves past those that count. (The vector keeps the capacity
     // the detector gave it, so `resize` does not allocate.)
@@ -920,6 +928,100 @@ fn side_points(
         let (e, ok) = cols.point(i, width2, per_profile);
         out[m.min(n - 1)] = [(span.from + i as i32) as f32 - along0, e];
         m += ok as usize;
+    }
+    pts.truncate(start + m);
+}
+
+/// For each 8-bit lane mask, the lanes that are set, in order (then lane 0 again): the
+/// permutation that packs the points that count to the front of a group.
+#[cfg(target_arch = "x86_64")]
+static PACK_LANES: [[u32; 8]; 256] = {
+    let mut t = [[0u32; 8]; 256];
+    let mut bits = 0;
+    while bits < 256 {
+        let (mut lane, mut k) = (0, 0);
+        while lane < 8 {
+            if (bits >> lane) & 1 == 1 {
+                t[bits][k] = lane as u32;
+                k += 1;
+            }
+            lane += 1;
+        }
+        bits += 1;
+    }
+    t
+};
+
+/// [`side_points`] eight profiles at a time in AVX2: the points as [`side_sums_avx2`] makes
+/// them (the same as [`SideColumns::point`]), those that count packed to the front of each
+/// group by a permutation and stored as eight (u, v) pairs, the count moved past them.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,bmi1,bmi2,lzcnt,popcnt")]
+fn side_points_avx2(
+    cols: &SideColumns,
+    from: i32,
+    along0: f32,
+    width2: f32,
+    per_profile: bool,
+    pts: &mut Vec<[f32; 2]>,
+) {
+    use std::arch::x86_64::*;
+    let n = cols.k.len();
+    // Eight pairs past the last point that can count: each group stores eight.
+    let start = pts.len();
+    pts.resize(start + n + 8, [0.0; 2]);
+    let out = &mut pts[start..];
+    let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    let mut m = 0usize;
+    for j in (0..n).step_by(8) {
+        let r = (n - j).min(8);
+        let mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(r as i32), lane);
+        let load = |v: &[f32]| {
+            let v = &v[j..j + r];
+            // SAFETY: the mask loads lanes 0 .. r only, all inside `v` (the others +0).
+            unsafe { _mm256_maskload_ps(v.as_ptr(), mask) }
+        };
+        let (k, p, q) = (load(cols.k), load(cols.p), load(cols.q));
+        let valid = cols.valid[j..j + r]
+            .iter()
+            .enumerate()
+            .fold(0u64, |b, (i, &x)| b | (x as u64) << (8 * i));
+        let w2 = if per_profile {
+            let cv = load(cols.curvature);
+            let own = _mm256_div_ps(_mm256_set1_ps(-1.0), cv);
+            let m = _mm256_cmp_ps::<_CMP_LT_OQ>(cv, _mm256_set1_ps(-1e-3));
+            _mm256_blendv_ps(_mm256_set1_ps(width2), own, m)
+        } else {
+            _mm256_set1_ps(width2)
+        };
+        // As side_sums_avx2: d = p·s² + q, e = k + d, and whether the point counts.
+        let d = _mm256_add_ps(_mm256_mul_ps(p, w2), q);
+        let e = _mm256_add_ps(k, d);
+        let v32 = _mm256_cvtepu8_epi32(_mm_cvtsi64_si128(valid as i64));
+        let ok = _mm256_and_ps(
+            _mm256_castsi256_ps(_mm256_cmpgt_epi32(v32, _mm256_setzero_si256())),
+            _mm256_cmp_ps::<_CMP_LE_OQ>(
+                _mm256_andnot_ps(_mm256_set1_ps(-0.0), d),
+                _mm256_set1_ps(MAX_PEAK_OFFSET),
+            ),
+        );
+        let jj = _mm256_add_epi32(_mm256_set1_epi32(from + j as i32), lane);
+        let u = _mm256_sub_ps(_mm256_cvtepi32_ps(jj), _mm256_set1_ps(along0));
+        let bits = _mm256_movemask_ps(ok) as usize;
+        // SAFETY: eight u32 from an entry of eight.
+        let perm = unsafe { _mm256_loadu_si256(PACK_LANES[bits].as_ptr() as *const __m256i) };
+        let (pu, pe) = (_mm256_permutevar8x32_ps(u, perm), _mm256_permutevar8x32_ps(e, perm));
+        // (u, e) pairs: lanes 0–3 and 4–5 of each half interleaved, the halves in order.
+        let (lo, hi) = (_mm256_unpacklo_ps(pu, pe), _mm256_unpackhi_ps(pu, pe));
+        let first = _mm256_permute2f128_ps::<0x20>(lo, hi);
+        let second = _mm256_permute2f128_ps::<0x31>(lo, hi);
+        let dst: &mut [[f32; 2]; 8] = (&mut out[m..m + 8]).try_into().expect("eight pairs");
+        // SAFETY: sixteen f32 into eight pairs.
+        unsafe {
+            _mm256_storeu_ps(dst.as_mut_ptr() as *mut f32, first);
+            _mm256_storeu_ps((dst.as_mut_ptr() as *mut f32).add(8), second);
+        }
+        m += bits.count_ones() as usize;
     }
     pts.truncate(start + m);
 }
@@ -1102,6 +1204,35 @@ mod tests {
             let (gs, gb) = side_residuals(&slots, &span, 1.4, per_profile, 2.5, line, tol);
             assert!((gs - ws).abs() <= 1e-9 * (1.0 + ws), "round {round}: {gs} vs {ws}");
             assert_eq!(gb, wb, "round {round}");
+        }
+    }
+
+    #[test]
+    fn side_points_are_the_points_that_count_in_order() {
+        for round in 0..500u32 {
+            let n = (round % 53) as usize;
+            let slots = random_slots(n, 0x9017_0000 + round);
+            let span = SideSpan {
+                start: 0,
+                len: n,
+                from: -15 + (round % 31) as i32,
+                queued: false,
+            };
+            let per_profile = round % 2 == 0;
+            let cols = SideColumns::new(&slots, &span);
+            let want: Vec<[f32; 2]> = (0..n)
+                .filter_map(|i| {
+                    let (e, ok) = cols.point(i, 1.7, per_profile);
+                    ok.then(|| [(span.from + i as i32) as f32 - 3.5, e])
+                })
+                .collect();
+            let mut got = vec![[9.0; 2]; (round % 3) as usize];
+            let before = got.clone();
+            got.reserve(64);
+            side_points(&slots, &span, 1.7, per_profile, 3.5, &mut got);
+            assert_eq!(&got[..before.len()], &before[..], "round {round}: points before kept");
+            let got = &got[before.len()..];
+            assert_eq!(format!("{got:?}"), format!("{want:?}"), "round {round}");
         }
     }
 

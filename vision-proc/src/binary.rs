@@ -319,57 +319,25 @@ unsafe fn threshold_frame_sse2(
     wpr: usize,
     mask: u64,
 ) {
-    use std::arch::x86_64::*;
-    let bias = _mm_set1_epi8(i8::MIN);
-    let words = width / 64;
-    let rem = width - 64 * words;
-    let flip = if above { 0 } else { !0u64 };
-    for y in 0..height {
-        // SAFETY: row y of the pixels, its tile row of thresholds and row y of the words are
-        // inside their slices (the caller's bounds).
-        let (row, t, dst) = unsafe {
-            (
-                pixels.as_ptr().add(y * width),
-                thr.as_ptr().add(row_tile[y] as usize * width),
-                bits.as_mut_ptr().add(y * wpr),
-            )
-        };
-        let above16 = |i: usize| -> u32 {
-            // SAFETY: i + 16 ≤ width for both rows (the calls below).
-            let (v, tv) = unsafe {
-                (
-                    _mm_loadu_si128(row.add(i) as *const __m128i),
-                    _mm_loadu_si128(t.add(i) as *const __m128i),
-                )
-            };
-            // Unsigned p > t is signed (p ^ 0x80) > (t ^ 0x80).
-            _mm_movemask_epi8(_mm_cmpgt_epi8(_mm_xor_si128(v, bias), _mm_xor_si128(tv, bias))) as u32
-        };
-        for k in 0..words {
-            let i = 64 * k;
-            let w = above16(i) as u64
-                | (above16(i + 16) as u64) << 16
-                | (above16(i + 32) as u64) << 32
-                | (above16(i + 48) as u64) << 48;
-            // SAFETY: word k < wpr of row y.
-            unsafe { *dst.add(k) = w ^ flip };
-        }
-        if rem > 0 {
-            let i = 64 * words;
-            let mut w = 0u64;
-            for j in 0..rem / 16 {
-                w |= (above16(i + 16 * j) as u64) << (16 * j);
-            }
-            if !rem.is_multiple_of(16) {
-                // The row's last 16 bytes, shifted down to the missing pixels.
-                w |= ((above16(width - 16) >> (16 - rem % 16)) as u64) << (16 * (rem / 16));
-            }
-            // SAFETY: word `words` < wpr of row y.
-            unsafe { *dst.add(words) = (w ^ flip) & mask };
-        } else if !above {
-            // SAFETY: the row's last word.
-            unsafe { *dst.add(wpr - 1) &= mask };
-        }
+    // SAFETY: the caller's bounds; SSE2 is part of the x86_64 baseline.
+    unsafe {
+        threshold_rows(
+            pixels,
+            width,
+            height,
+            thr,
+            row_tile,
+            above,
+            bits,
+            wpr,
+            mask,
+            |row, t, i| {
+                above16(row, t, i) as u64
+                    | (above16(row, t, i + 16) as u64) << 16
+                    | (above16(row, t, i + 32) as u64) << 32
+                    | (above16(row, t, i + 48) as u64) << 48
+            },
+        )
     }
 }
 
@@ -392,7 +360,79 @@ unsafe fn threshold_frame_avx2(
     mask: u64,
 ) {
     use std::arch::x86_64::*;
-    let (bias16, bias32) = (_mm_set1_epi8(i8::MIN), _mm256_set1_epi8(i8::MIN));
+    let bias = _mm256_set1_epi8(i8::MIN);
+    // Bits of p > t for the 32 pixels from i.
+    let above32 = |row: *const u8, t: *const u8, i: usize| -> u32 {
+        // SAFETY: i + 32 ≤ 64·⌊width/64⌋ ≤ width for both rows (`threshold_rows`' whole words).
+        let (v, tv) = unsafe {
+            (
+                _mm256_loadu_si256(row.add(i) as *const __m256i),
+                _mm256_loadu_si256(t.add(i) as *const __m256i),
+            )
+        };
+        // Unsigned p > t is signed (p ^ 0x80) > (t ^ 0x80).
+        _mm256_movemask_epi8(_mm256_cmpgt_epi8(_mm256_xor_si256(v, bias), _mm256_xor_si256(tv, bias))) as u32
+    };
+    // SAFETY: the caller's bounds; AVX2 is present (the caller's contract).
+    unsafe {
+        threshold_rows(
+            pixels,
+            width,
+            height,
+            thr,
+            row_tile,
+            above,
+            bits,
+            wpr,
+            mask,
+            |row, t, i| above32(row, t, i) as u64 | (above32(row, t, i + 32) as u64) << 32,
+        )
+    }
+}
+
+/// Bits of p > t for the sixteen pixels from `i` of a row and its thresholds.
+///
+/// # Safety
+/// `i + 16` bytes are readable at `row` and at `t`.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn above16(row: *const u8, t: *const u8, i: usize) -> u32 {
+    use std::arch::x86_64::*;
+    // SAFETY: the caller's bounds; SSE2 is part of the x86_64 baseline.
+    unsafe {
+        let (v, tv) = (
+            _mm_loadu_si128(row.add(i) as *const __m128i),
+            _mm_loadu_si128(t.add(i) as *const __m128i),
+        );
+        // Unsigned p > t is signed (p ^ 0x80) > (t ^ 0x80).
+        let bias = _mm_set1_epi8(i8::MIN);
+        _mm_movemask_epi8(_mm_cmpgt_epi8(_mm_xor_si128(v, bias), _mm_xor_si128(tv, bias))) as u32
+    }
+}
+
+/// The rows of [`threshold_frame_sse2`] and [`threshold_frame_avx2`]: `word(row, t, i)`
+/// gives the bits of the whole word of pixels from i (a multiple of 64), the row's last,
+/// partial word comes sixteen pixels a compare, from its last 16 bytes shifted where fewer
+/// are left; complemented for `!above`. (Inlined always, into the function whose
+/// instructions `word` uses.)
+///
+/// # Safety
+/// The bounds as for [`threshold_frame_sse2`].
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn threshold_rows(
+    pixels: &[u8],
+    width: usize,
+    height: usize,
+    thr: &[u8],
+    row_tile: &[u8],
+    above: bool,
+    bits: &mut [u64],
+    wpr: usize,
+    mask: u64,
+    word: impl Fn(*const u8, *const u8, usize) -> u64,
+) {
     let words = width / 64;
     let rem = width - 64 * words;
     let flip = if above { 0 } else { !0u64 };
@@ -406,45 +446,20 @@ unsafe fn threshold_frame_avx2(
                 bits.as_mut_ptr().add(y * wpr),
             )
         };
-        // Unsigned p > t is signed (p ^ 0x80) > (t ^ 0x80).
-        let above32 = |i: usize| -> u32 {
-            // SAFETY: i + 32 ≤ 64·words ≤ width for both rows (the calls below).
-            let (v, tv) = unsafe {
-                (
-                    _mm256_loadu_si256(row.add(i) as *const __m256i),
-                    _mm256_loadu_si256(t.add(i) as *const __m256i),
-                )
-            };
-            _mm256_movemask_epi8(_mm256_cmpgt_epi8(
-                _mm256_xor_si256(v, bias32),
-                _mm256_xor_si256(tv, bias32),
-            )) as u32
-        };
-        let above16 = |i: usize| -> u32 {
-            // SAFETY: i + 16 ≤ width for both rows (the calls below).
-            let (v, tv) = unsafe {
-                (
-                    _mm_loadu_si128(row.add(i) as *const __m128i),
-                    _mm_loadu_si128(t.add(i) as *const __m128i),
-                )
-            };
-            _mm_movemask_epi8(_mm_cmpgt_epi8(_mm_xor_si128(v, bias16), _mm_xor_si128(tv, bias16))) as u32
-        };
         for k in 0..words {
-            let i = 64 * k;
-            let w = above32(i) as u64 | (above32(i + 32) as u64) << 32;
             // SAFETY: word k < wpr of row y.
-            unsafe { *dst.add(k) = w ^ flip };
+            unsafe { *dst.add(k) = word(row, t, 64 * k) ^ flip };
         }
         if rem > 0 {
             let i = 64 * words;
             let mut w = 0u64;
+            // SAFETY (the loads): i + 16·(j + 1) ≤ width, and width − 16 ≥ 0.
             for j in 0..rem / 16 {
-                w |= (above16(i + 16 * j) as u64) << (16 * j);
+                w |= (unsafe { above16(row, t, i + 16 * j) } as u64) << (16 * j);
             }
             if !rem.is_multiple_of(16) {
                 // The row's last 16 bytes, shifted down to the missing pixels.
-                w |= ((above16(width - 16) >> (16 - rem % 16)) as u64) << (16 * (rem / 16));
+                w |= ((unsafe { above16(row, t, width - 16) } >> (16 - rem % 16)) as u64) << (16 * (rem / 16));
             }
             // SAFETY: word `words` < wpr of row y.
             unsafe { *dst.add(words) = (w ^ flip) & mask };

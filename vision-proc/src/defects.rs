@@ -277,6 +277,22 @@ struct InteriorRows<V: Fn(usize) -> bool> {
     vertical: V,
 }
 
+impl<V: Fn(usize) -> bool> InteriorRows<V> {
+    /// Whether the AVX2 kernels can take these rows in a frame `w` × `h`: rows of 12 to
+    /// 32 767 pixels (lane indices are i16), columns xa − 4 ..= xa + n + 3 and the rows
+    /// y ± 2 of those with the vertical test inside the frame.
+    fn wide_fits(&self, w: usize, h: usize) -> bool {
+        let (ya, yb, xa, n) = (self.ya, self.yb, self.xa, self.n);
+        n >= 12
+            && n + 4 <= i16::MAX as usize
+            && xa >= 4
+            && xa + n + 4 <= w
+            && ya <= yb
+            && yb < h
+            && !(ya..=yb).any(|y| (self.vertical)(y) && (y < 2 || y + 2 >= h))
+    }
+}
+
 /// [`interior_anomaly`]'s count of anomalous pixels over its rows, row by row.
 fn interior_bad_rows<V: Fn(usize) -> bool>(
     px: &[u8],
@@ -421,17 +437,11 @@ unsafe fn interior_bad_avx2<V: Fn(usize) -> bool>(
 ) -> Option<u32> {
     use std::arch::x86_64::*;
     let (ya, yb, xa, n) = (rows.ya, rows.yb, rows.xa, rows.n);
-    let h = px.len() / w.max(1);
+    if !rows.wide_fits(w, px.len() / w.max(1)) {
+        return None;
+    }
     // The row from xs = xa − 2, m pixels; loads reach 2 px further on each side.
-    let m = n + 4;
-    // (Lane indices are i16: rows of up to 32 767 pixels.)
-    if !(n >= 12 && m <= i16::MAX as usize && xa >= 4 && xa + n + 4 <= w && ya <= yb && yb < h) {
-        return None;
-    }
-    if (ya..=yb).any(|y| (rows.vertical)(y) && (y < 2 || y + 2 >= h)) {
-        return None;
-    }
-    let xs = xa - 2;
+    let (xs, m) = (xa - 2, n + 4);
     let (dip16, patch16) = (dip.min(i16::MAX as i32) as i16, patch.min(i16::MAX as i32) as i16);
     let load = |i: usize| -> __m256i {
         debug_assert!(i + 16 <= px.len());
@@ -530,17 +540,11 @@ unsafe fn interior_bad_bytes_avx2<V: Fn(usize) -> bool>(
 ) -> Option<u32> {
     use std::arch::x86_64::*;
     let (ya, yb, xa, n) = (rows.ya, rows.yb, rows.xa, rows.n);
-    let h = px.len() / w.max(1);
+    if !rows.wide_fits(w, px.len() / w.max(1)) || !(2..=508).contains(&dip) || patch < 0 {
+        return None;
+    }
     // The row from xs = xa − 2, m pixels; loads reach 2 px further on each side.
-    let m = n + 4;
-    let inside = n >= 12 && m <= i16::MAX as usize && xa >= 4 && xa + n + 4 <= w && ya <= yb && yb < h;
-    if !inside || !(2..=508).contains(&dip) || patch < 0 {
-        return None;
-    }
-    if (ya..=yb).any(|y| (rows.vertical)(y) && (y < 2 || y + 2 >= h)) {
-        return None;
-    }
-    let xs = xa - 2;
+    let (xs, m) = (xa - 2, n + 4);
     let groups = m.div_ceil(32);
     // A group starts at `at` ≤ m − 32 (or at 0 for a row of fewer than 32), and its loads
     // end at o + 2 + 32: past the row's end for a short row (those lanes are not counted),

@@ -413,6 +413,58 @@ impl Slots4 {
     }
 }
 
+/// Eight edge points from their slots' k, p, q, valid bytes and (only with `per_profile`)
+/// curvature, with the operations of [`SideColumns::point`] (so the same points): the
+/// position across the side, whether it counts (all ones), and the position along it,
+/// u = from + j + lane − along0. (Inlined always, so that the intrinsics are compiled in
+/// the AVX2 function that calls it.)
+///
+/// # Safety
+/// AVX2 must be present.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn points8(
+    [k, p, q]: [std::arch::x86_64::__m256; 3],
+    curvature: impl FnOnce() -> std::arch::x86_64::__m256,
+    valid: u64,
+    j: usize,
+    from: i32,
+    along0: f32,
+    width2: f32,
+    per_profile: bool,
+) -> [std::arch::x86_64::__m256; 3] {
+    use std::arch::x86_64::*;
+    // SAFETY: AVX2 is present (the caller's contract).
+    unsafe {
+        let w2 = if per_profile {
+            let cv = curvature();
+            let m = _mm256_cmp_ps::<_CMP_LT_OQ>(cv, _mm256_set1_ps(-1e-3));
+            let own = _mm256_div_ps(_mm256_set1_ps(-1.0), cv);
+            _mm256_blendv_ps(_mm256_set1_ps(width2), own, m)
+        } else {
+            _mm256_set1_ps(width2)
+        };
+        // d = p·s² + q (a multiply and an add, not fused), e = k + d.
+        let d = _mm256_add_ps(_mm256_mul_ps(p, w2), q);
+        let e = _mm256_add_ps(k, d);
+        let v32 = _mm256_cvtepu8_epi32(_mm_cvtsi64_si128(valid as i64));
+        let ok = _mm256_and_ps(
+            _mm256_castsi256_ps(_mm256_cmpgt_epi32(v32, _mm256_setzero_si256())),
+            _mm256_cmp_ps::<_CMP_LE_OQ>(
+                _mm256_andnot_ps(_mm256_set1_ps(-0.0), d),
+                _mm256_set1_ps(MAX_PEAK_OFFSET),
+            ),
+        );
+        let jj = _mm256_add_epi32(
+            _mm256_set1_epi32(from + j as i32),
+            _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+        );
+        let u = _mm256_sub_ps(_mm256_cvtepi32_ps(jj), _mm256_set1_ps(along0));
+        [e, ok, u]
+    }
+}
+
 /// [`side_sums`] four profiles at a time (the last, shorter group with its missing lanes
 /// as points that do not count): the points in f32 lanes with the operations of
 /// [`SideColumns::point`] (so the same points), the sums in f64 lanes.
@@ -496,26 +548,8 @@ fn side_sums_avx2(cols: &SideColumns, from: i32, along0: f32, width2: f32, per_p
     let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
     // One group of eight points: the slots' k, p, q, ln g, curvature, valid bytes.
     let mut group = |j: usize, [k, p, q, lb, cv]: [__m256; 5], valid: u64| {
-        let w2 = if per_profile {
-            let m = _mm256_cmp_ps::<_CMP_LT_OQ>(cv, _mm256_set1_ps(-1e-3));
-            let own = _mm256_div_ps(_mm256_set1_ps(-1.0), cv);
-            _mm256_blendv_ps(_mm256_set1_ps(width2), own, m)
-        } else {
-            _mm256_set1_ps(width2)
-        };
-        // d = p·s² + q (a multiply and an add, not fused), e = k + d.
-        let d = _mm256_add_ps(_mm256_mul_ps(p, w2), q);
-        let e = _mm256_add_ps(k, d);
-        let v32 = _mm256_cvtepu8_epi32(_mm_cvtsi64_si128(valid as i64));
-        let ok = _mm256_and_ps(
-            _mm256_castsi256_ps(_mm256_cmpgt_epi32(v32, _mm256_setzero_si256())),
-            _mm256_cmp_ps::<_CMP_LE_OQ>(
-                _mm256_andnot_ps(_mm256_set1_ps(-0.0), d),
-                _mm256_set1_ps(MAX_PEAK_OFFSET),
-            ),
-        );
-        let jj = _mm256_add_epi32(_mm256_set1_epi32(from + j as i32), lane);
-        let u = _mm256_sub_ps(_mm256_cvtepi32_ps(jj), _mm256_set1_ps(along0));
+        // SAFETY: AVX2 is present (this function's feature).
+        let [e, ok, u] = unsafe { points8([k, p, q], || cv, valid, j, from, along0, width2, per_profile) };
         let (w, u, v) = (
             _mm256_and_ps(ok, _mm256_set1_ps(1.0)),
             _mm256_and_ps(ok, u),
@@ -730,27 +764,9 @@ fn side_residuals_avx2(
             .iter()
             .enumerate()
             .fold(0u64, |b, (i, &x)| b | (x as u64) << (8 * i));
-        let w2 = if per_profile {
-            let cv = load(cols.curvature);
-            let m = _mm256_cmp_ps::<_CMP_LT_OQ>(cv, _mm256_set1_ps(-1e-3));
-            let own = _mm256_div_ps(_mm256_set1_ps(-1.0), cv);
-            _mm256_blendv_ps(_mm256_set1_ps(width2), own, m)
-        } else {
-            _mm256_set1_ps(width2)
-        };
-        // As side_sums_avx2: d = p·s² + q, e = k + d, and whether the point counts.
-        let d = _mm256_add_ps(_mm256_mul_ps(p, w2), q);
-        let e = _mm256_add_ps(k, d);
-        let v32 = _mm256_cvtepu8_epi32(_mm_cvtsi64_si128(valid as i64));
-        let ok = _mm256_and_ps(
-            _mm256_castsi256_ps(_mm256_cmpgt_epi32(v32, _mm256_setzero_si256())),
-            _mm256_cmp_ps::<_CMP_LE_OQ>(
-                _mm256_andnot_ps(_mm256_set1_ps(-0.0), d),
-                _mm256_set1_ps(MAX_PEAK_OFFSET),
-            ),
-        );
-        let jj = _mm256_add_epi32(_mm256_set1_epi32(from + j as i32), lane);
-        let u = _mm256_sub_ps(_mm256_cvtepi32_ps(jj), _mm256_set1_ps(along0));
+        let curvature = || load(cols.curvature);
+        // SAFETY: AVX2 is present (this function's feature).
+        let [e, ok, u] = unsafe { points8([k, p, q], curvature, valid, j, from, along0, width2, per_profile) };
         let (lo, hi) = (
             |x: __m256| _mm256_castps256_ps128(x),
             |x: __m256| _mm256_extractf128_ps::<1>(x),
@@ -986,27 +1002,9 @@ fn side_points_avx2(
             .iter()
             .enumerate()
             .fold(0u64, |b, (i, &x)| b | (x as u64) << (8 * i));
-        let w2 = if per_profile {
-            let cv = load(cols.curvature);
-            let own = _mm256_div_ps(_mm256_set1_ps(-1.0), cv);
-            let m = _mm256_cmp_ps::<_CMP_LT_OQ>(cv, _mm256_set1_ps(-1e-3));
-            _mm256_blendv_ps(_mm256_set1_ps(width2), own, m)
-        } else {
-            _mm256_set1_ps(width2)
-        };
-        // As side_sums_avx2: d = p·s² + q, e = k + d, and whether the point counts.
-        let d = _mm256_add_ps(_mm256_mul_ps(p, w2), q);
-        let e = _mm256_add_ps(k, d);
-        let v32 = _mm256_cvtepu8_epi32(_mm_cvtsi64_si128(valid as i64));
-        let ok = _mm256_and_ps(
-            _mm256_castsi256_ps(_mm256_cmpgt_epi32(v32, _mm256_setzero_si256())),
-            _mm256_cmp_ps::<_CMP_LE_OQ>(
-                _mm256_andnot_ps(_mm256_set1_ps(-0.0), d),
-                _mm256_set1_ps(MAX_PEAK_OFFSET),
-            ),
-        );
-        let jj = _mm256_add_epi32(_mm256_set1_epi32(from + j as i32), lane);
-        let u = _mm256_sub_ps(_mm256_cvtepi32_ps(jj), _mm256_set1_ps(along0));
+        let curvature = || load(cols.curvature);
+        // SAFETY: AVX2 is present (this function's feature).
+        let [e, ok, u] = unsafe { points8([k, p, q], curvature, valid, j, from, along0, width2, per_profile) };
         let bits = _mm256_movemask_ps(ok) as usize;
         // SAFETY: eight u32 from an entry of eight.
         let perm = unsafe { _mm256_loadu_si256(PACK_LANES[bits].as_ptr() as *const __m256i) };

@@ -200,11 +200,16 @@ impl Detector {
 
     /// Otsu per tile; fills `col_threshold` (per tile row, per column) and `row_tile`.
     fn tile_thresholds(&mut self, pixels: &[u8], width: usize, height: usize) -> Option<Levels> {
-        // Tiles take 64-bin histograms (4 grey levels a bin): the threshold only has to
-        // separate cups from bank; sub-pixel positions come from the grey values.
-        const SHIFT: u32 = TILE_SHIFT;
-        const BINS: usize = 256 >> SHIFT;
-        let to_level = |bin: f64| bin * (1 << SHIFT) as f64 + ((1 << SHIFT) as f64 - 1.0) / 2.0;
+        // Tiles take histograms of 64 bins (4 grey levels a bin), or 32 (8 levels) for
+        // edgefit: the threshold only has to separate cups from bank; edgefit's sub-pixel
+        // positions come from the grey values (and Otsu's scan is over the occupied bins,
+        // half as many). The methods that judge the binary shape keep the finer threshold:
+        // their box edges follow its jitter from frame to frame (bbox's 3σ
+        // reproducibility 0.25 → 0.33 px with 8-level bins).
+        const BINS: usize = 64;
+        let quarter = self.config.algorithm == Algorithm::EdgeFit;
+        let shift: u32 = if quarter { 3 } else { 2 };
+        let to_level = |bin: f64| bin * (1 << shift) as f64 + ((1 << shift) as f64 - 1.0) / 2.0;
         let ntx = ((width as f64 / self.config.pitch_x_px).round() as usize).clamp(1, MAX_TILES);
         let nty = ((height as f64 / self.config.pitch_y_px).round() as usize).clamp(1, MAX_TILES);
         let tiles = ntx * nty;
@@ -216,7 +221,6 @@ impl Detector {
         for (t, b) in col_bounds.iter_mut().enumerate().take(ntx + 1) {
             *b = (t * width).div_ceil(ntx).min(width);
         }
-        let quarter = self.config.algorithm == Algorithm::EdgeFit;
         // Row y is in tile row ⌊y·nty/height⌋: the rows from ⌈ty·height/nty⌉ on, one
         // division per tile row rather than per row.
         for ty in 0..nty {
@@ -251,9 +255,9 @@ impl Detector {
                 for y in (first..band_end).step_by(step) {
                     let seg = &pixels[y * width + c0..y * width + c1];
                     if quarter {
-                        count_bins::<2>(seg, hist, &mut more);
+                        count_bins::<2, 3>(seg, hist, &mut more);
                     } else {
-                        count_bins::<1>(seg, hist, &mut more);
+                        count_bins::<1, 2>(seg, hist, &mut more);
                     }
                 }
                 // (Cleared here for the next tile, rather than made anew for each.)
@@ -297,7 +301,7 @@ impl Detector {
         } else {
             None
         };
-        let level = |bin: u8| ((bin as u32) << SHIFT | ((1 << SHIFT) - 1)) as u8;
+        let level = |bin: u8| ((bin as u32) << shift | ((1 << shift) - 1)) as u8;
         for ty in 0..nty {
             for tx in 0..ntx {
                 let split = self.tile_split[ty * ntx + tx].or(global);
@@ -632,15 +636,11 @@ impl Detector {
     }
 }
 
-/// Tile histograms have 64 bins of 4 grey levels.
-const TILE_SHIFT: u32 = 2;
-
-/// Adds every `STRIDE`-th pixel of `seg` to a 64-bin histogram, counted round-robin into
-/// `hist` and the three `more` (summed by the caller): runs of equal bins (a flat cup)
-/// would otherwise wait on each other's store.
+/// Adds every `STRIDE`-th pixel of `seg`, in bins of 2^`SHIFT` grey levels (`SHIFT` ≥ 2),
+/// to a histogram, counted round-robin into `hist` and the three `more` (summed by the
+/// caller): runs of equal bins (a flat cup) would otherwise wait on each other's store.
 #[inline(always)]
-fn count_bins<const STRIDE: usize>(seg: &[u8], hist: &mut [u32; 64], more: &mut [[u32; 64]; 3]) {
-    const SHIFT: u32 = TILE_SHIFT;
+fn count_bins<const STRIDE: usize, const SHIFT: u32>(seg: &[u8], hist: &mut [u32; 64], more: &mut [[u32; 64]; 3]) {
     let mut it = seg.chunks_exact(4 * STRIDE);
     for c in &mut it {
         hist[(c[0] >> SHIFT) as usize] += 1;
@@ -683,6 +683,7 @@ fn touches_frame_edge(
 /// Found by bisection over counts rather than from a histogram: a frame's curvatures
 /// cluster in a few bins, and incrementing the same counter over and over chains every
 /// sample on the last one's store. Each count is one branch-free pass that vectorises.
+#[inline(always)]
 fn histogram_median(v: &[f32], default: f32) -> f32 {
     #[cfg(target_arch = "x86_64")]
     {

@@ -246,7 +246,7 @@ struct SideColumns<'a> {
 }
 
 impl<'a> SideColumns<'a> {
-    #[inline]
+    #[inline(always)]
     fn new(slots: &'a PeakSlots, span: &SideSpan) -> Self {
         let r = span.start..span.start + span.len;
         Self {

@@ -93,6 +93,7 @@ impl SideSums {
 
 /// Least-squares rectangle from per-side sums; `None` when a side has fewer than
 /// `min_points`.
+#[inline]
 pub(crate) fn fit_sums(sums: &[SideSums; 4], min_points: [usize; 4]) -> Option<RectFit> {
     let (mut num, mut den) = (0.0, 0.0);
     let mut mean = [[0f64; 2]; 4];

@@ -147,7 +147,7 @@ pub fn peak_offset(p: f32, q: f32, width2: f32) -> f32 {
 
 /// Room past the last slot of a [`PeakSlots`]: the SIMD kernels store whole groups of
 /// lanes, some past the end of the profiles they were given.
-pub const SLOT_SLACK: usize = 16;
+pub const SLOT_SLACK: usize = 32;
 
 /// Gradient peaks of many profiles as columns (one slot per profile, whether it has a peak
 /// or not), the form in which the SIMD kernels store their lanes. A slot holds a
@@ -448,7 +448,10 @@ mod tests {
                 origin: 3.25,
             };
             // Both kernels: eight columns at a time, and sixteen where the CPU has AVX2.
-            for (sign, wide) in [Simd::Narrow, Simd::Avx2].into_iter().flat_map(|w| [(1, w), (-1, w)]) {
+            for (sign, wide) in [Simd::Narrow, Simd::Avx2, Simd::Avx512]
+                .into_iter()
+                .flat_map(|w| [(1, w), (-1, w)])
+            {
                 if wide > simd() {
                     continue;
                 }

@@ -432,6 +432,34 @@ pub(super) fn long_side_peaks_in(
         let rows = |x: usize| -> [Option<usize>; 9] {
             std::array::from_fn(|j| present[j].then(|| (c - 4 + j as isize) as usize * width + x0 + x))
         };
+        if simd >= Simd::Avx512 && fits(WIDEST) {
+            while x < n {
+                let m = (n - x).min(WIDEST);
+                let rows = rows(x);
+                // SAFETY: AVX-512 F/BW/VL and AVX2 are present (`simd`); the 32-byte loads
+                // from the present rows end by (last row)·width + x0 + ⌈n⌉₃₂ ≤ px.len(); the
+                // stores go to slots base + x .. base + x + 32 ≤ len (the slack of
+                // `PeakSlots`).
+                unsafe {
+                    match (neg, all) {
+                        (true, true) => {
+                            long_group_avx512::<true, true>(px, &rows, min_g, c, ln, m, out, base + x, frame)
+                        }
+                        (false, true) => {
+                            long_group_avx512::<false, true>(px, &rows, min_g, c, ln, m, out, base + x, frame)
+                        }
+                        (true, false) => {
+                            long_group_avx512::<true, false>(px, &rows, min_g, c, ln, m, out, base + x, frame)
+                        }
+                        (false, false) => {
+                            long_group_avx512::<false, false>(px, &rows, min_g, c, ln, m, out, base + x, frame)
+                        }
+                    }
+                };
+                x += m;
+            }
+            return;
+        }
         if simd >= Simd::Avx2 && fits(WIDE) {
             while x < n {
                 let m = (n - x).min(WIDE);
@@ -491,16 +519,159 @@ pub(super) fn long_side_peaks_in(
 #[cfg(target_arch = "x86_64")]
 const WIDE: usize = 16;
 
+/// Columns of the widest kernel (AVX-512, the long sides).
+#[cfg(target_arch = "x86_64")]
+const WIDEST: usize = 32;
+
+/// [`long_group_avx2`] for 32 columns in AVX-512: the same operations lane by lane, in the
+/// same order, so the same results bit for bit (the blends by mask registers instead of
+/// byte masks).
+///
+/// # Safety
+/// AVX-512 F, BW and VL and AVX2 must be present; `start + 32 ≤ px.len()` for every
+/// `Some(start)` of `rows`; slots `o .. o + 32` of `out` are inside its arrays.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,bmi1,bmi2,lzcnt,popcnt,avx512f,avx512bw,avx512vl")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn long_group_avx512<const NEG: bool, const ALL: bool>(
+    px: &[u8],
+    rows: &[Option<usize>; 9],
+    min_g: i16,
+    c: isize,
+    ln: &LnTable,
+    m: usize,
+    out: &Lanes,
+    o: usize,
+    frame: SideFrame,
+) {
+    use std::arch::x86_64::*;
+    assert!(o + WIDEST <= out.len, "slot {o} past the lanes");
+    debug_assert!(m <= WIDEST);
+    // SAFETY (loads): start + 32 ≤ px.len() for every present row (the caller's contract).
+    let r: [__m512i; 9] = std::array::from_fn(|j| match rows[j] {
+        Some(start) => unsafe {
+            debug_assert!(start + WIDEST <= px.len());
+            _mm512_cvtepu8_epi16(_mm256_loadu_si256(px.as_ptr().add(start) as *const __m256i))
+        },
+        None => _mm512_setzero_si512(),
+    });
+    let none = _mm512_set1_epi16(NONE);
+    // The differences at c − 3 ..= c + 3 of the step's sign; missing where a sample is
+    // outside the frame.
+    let g: [__m512i; 7] = std::array::from_fn(|j| {
+        if !(ALL || rows[j].is_some() && rows[j + 2].is_some()) {
+            none
+        } else if NEG {
+            _mm512_sub_epi16(r[j], r[j + 2])
+        } else {
+            _mm512_sub_epi16(r[j + 2], r[j])
+        }
+    });
+    // The first largest of g[1..=5], and its neighbours (reach 1).
+    let mut best = g[1];
+    let mut kk = _mm512_set1_epi16(1);
+    let (mut below, mut above) = (g[0], g[2]);
+    for j in 2..=5usize {
+        let take = _mm512_cmpgt_epi16_mask(g[j], best);
+        best = _mm512_mask_blend_epi16(take, best, g[j]);
+        kk = _mm512_mask_blend_epi16(take, kk, _mm512_set1_epi16(j as i16));
+        below = _mm512_mask_blend_epi16(take, below, g[j - 1]);
+        above = _mm512_mask_blend_epi16(take, above, if j + 1 < 7 { g[j + 1] } else { none });
+    }
+    let bad = _mm512_cmpgt_epi16_mask(_mm512_set1_epi16(min_g), best)
+        | _mm512_cmpgt_epi16_mask(below, best)
+        | _mm512_cmpgt_epi16_mask(above, best);
+    let ok: u32 = !bad;
+    // Grey levels 0 ..= 510 (a missing difference becomes 0).
+    let clamp = |v: __m512i| _mm512_min_epi16(_mm512_max_epi16(v, _mm512_setzero_si512()), _mm512_set1_epi16(510));
+    let gv = [clamp(below), clamp(best), clamp(above)];
+    let table = ln.0.as_ptr();
+    let lanes = if m >= WIDEST { u32::MAX } else { (1u32 << m) - 1 };
+    let base = _mm512_set1_epi32((c - 3) as i32);
+    let (edge, origin) = (_mm512_set1_ps(frame.edge), _mm512_set1_ps(frame.origin));
+    for h in 0..2 {
+        let half = |v: __m512i| {
+            if h == 0 {
+                _mm512_cvtepu16_epi32(_mm512_castsi512_si256(v))
+            } else {
+                _mm512_cvtepu16_epi32(_mm512_extracti64x4_epi64::<1>(v))
+            }
+        };
+        let idx = gv.map(half);
+        let f = idx.map(|i| _mm512_cvtepi32_ps(i));
+        // SAFETY: every index is in 0 ..= 510, inside the table of 512.
+        let l = idx.map(|i| unsafe { _mm512_i32gather_ps::<4>(i, table) });
+        let [curv, p, q] = reach1_terms16(f, l);
+        let kf = _mm512_cvtepi32_ps(_mm512_add_epi32(base, half(kk)));
+        // Passed, and within MAX_DRIFT of the box edge.
+        let dk = _mm512_sub_ps(kf, edge);
+        let near = _mm512_cmp_ps_mask::<_CMP_LE_OQ>(_mm512_abs_ps(dk), _mm512_set1_ps(MAX_DRIFT));
+        let bits = near & ((ok & lanes) >> (16 * h)) as u16;
+        let s = o + 16 * h;
+        // SAFETY: s + 16 ≤ o + 32 ≤ len (asserted above), and every array holds len slots.
+        unsafe {
+            _mm_storeu_si128(
+                out.valid.add(s) as *mut __m128i,
+                _mm_maskz_mov_epi8(bits, _mm_set1_epi8(1)),
+            );
+            _mm512_storeu_ps(out.k.add(s), _mm512_sub_ps(kf, origin));
+            _mm512_storeu_ps(out.g.add(s), f[1]);
+            _mm512_storeu_ps(out.lb.add(s), l[1]);
+            _mm512_storeu_ps(out.curvature.add(s), curv);
+            _mm512_storeu_ps(out.p.add(s), p);
+            _mm512_storeu_ps(out.q.add(s), q);
+        }
+    }
+}
+
+/// [`reach1_terms8`] for sixteen lanes in AVX-512 (the same operations in the same order).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,bmi1,bmi2,lzcnt,popcnt,avx512f,avx512bw,avx512vl")]
+#[inline]
+fn reach1_terms16(
+    f: [std::arch::x86_64::__m512; 3],
+    l: [std::arch::x86_64::__m512; 3],
+) -> [std::arch::x86_64::__m512; 3] {
+    use std::arch::x86_64::*;
+    let c = _mm512_set1_ps;
+    let (add, sub, mul) = (
+        |a, b| _mm512_add_ps(a, b),
+        |a, b| _mm512_sub_ps(a, b),
+        |a, b| _mm512_mul_ps(a, b),
+    );
+    let w = f.map(|v| mul(v, v));
+    let sw = add(add(w[0], w[1]), w[2]);
+    let si = sub(w[2], w[0]);
+    let sii = add(w[2], w[0]);
+    let wl = [mul(w[0], l[0]), mul(w[1], l[1]), mul(w[2], l[2])];
+    let swl = add(add(wl[0], wl[2]), wl[1]);
+    let swil = sub(wl[2], wl[0]);
+    let nan = c(f32::NAN);
+    let zero = _mm512_setzero_ps();
+    let both = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(f[0], zero) & _mm512_cmp_ps_mask::<_CMP_GT_OQ>(f[2], zero);
+    let curv = _mm512_mask_blend_ps(both, nan, add(sub(l[0], mul(c(2.0), l[1])), l[2]));
+    let den = sub(mul(sw, sii), mul(si, si));
+    let ok = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(den, mul(mul(c(1e-6), sw), sw));
+    let inv = _mm512_div_ps(c(1.0), den);
+    let p = _mm512_mask_blend_ps(ok, nan, mul(sub(mul(sw, swil), mul(si, swl)), inv));
+    // Σwi³ = Σwi at reach 1.
+    let q = _mm512_mask_blend_ps(ok, nan, mul(mul(c(0.5), sub(mul(sw, si), mul(si, sii))), inv));
+    [curv, p, q]
+}
+
 /// The vector instructions a kernel may use, in increasing order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub enum Simd {
     /// SSE2 on x86_64 (its baseline), scalar code elsewhere.
     Narrow,
     Avx2,
+    /// AVX2 with AVX-512 F, BW and VL: the long sides' columns 32 at a time (the other
+    /// kernels stay at AVX2).
+    Avx512,
 }
 
 /// The kernels in use: what this CPU has, capped by the environment variable
-/// `VISION_SIMD` (`sse2` or `avx2`; to compare the kernels on one machine, or to rule the
+/// `VISION_SIMD` (`sse2`, `avx2` or `avx512`; to compare the kernels on one machine, or to rule the
 /// wide ones out). Found once, then a load.
 #[inline]
 pub fn simd() -> Simd {
@@ -509,7 +680,8 @@ pub fn simd() -> Simd {
         // (Any other value, or none: what the CPU has.)
         let cap = match std::env::var("VISION_SIMD").map(|v| v.to_ascii_lowercase()).as_deref() {
             Ok("sse2") => Simd::Narrow,
-            _ => Simd::Avx2,
+            Ok("avx2") => Simd::Avx2,
+            _ => Simd::Avx512,
         };
         detected_simd().min(cap)
     })
@@ -527,7 +699,14 @@ fn detected_simd() -> Simd {
             && std::arch::is_x86_feature_detected!("lzcnt")
             && std::arch::is_x86_feature_detected!("popcnt")
         {
-            Simd::Avx2
+            if std::arch::is_x86_feature_detected!("avx512f")
+                && std::arch::is_x86_feature_detected!("avx512bw")
+                && std::arch::is_x86_feature_detected!("avx512vl")
+            {
+                Simd::Avx512
+            } else {
+                Simd::Avx2
+            }
         } else {
             Simd::Narrow
         }

@@ -53,8 +53,52 @@ pub struct Detector {
     /// The second differences of [`noise_scale`].
     noise_scratch: Vec<u8>,
     spare_cups: Vec<CupResult>,
+    /// The thresholded frame's outermost rows and columns, before morphology.
+    border: FrameBorder,
     last_polarity: Polarity,
     detection: Detection,
+}
+
+/// The outermost rows and columns of a thresholded frame (before morphology, which takes
+/// the border row or column off a blob that reaches it), as bits: `top` and `bottom` a row
+/// each (bit x of word x/64), `left` and `right` a column each (bit y of word y/64).
+#[derive(Debug, Clone, Default)]
+struct FrameBorder {
+    top: Vec<u64>,
+    bottom: Vec<u64>,
+    left: Vec<u64>,
+    right: Vec<u64>,
+}
+
+impl FrameBorder {
+    /// Takes the border of `img`.
+    fn take(&mut self, img: &BitImage) {
+        let (w, h) = (img.width, img.height);
+        self.top.clear();
+        self.top.extend_from_slice(img.row(0));
+        self.bottom.clear();
+        self.bottom.extend_from_slice(img.row(h - 1));
+        for side in [&mut self.left, &mut self.right] {
+            side.clear();
+            side.resize(h.div_ceil(64), 0);
+        }
+        let (last_word, last_bit) = ((w - 1) / 64, (w - 1) % 64);
+        for y in 0..h {
+            let row = img.row(y);
+            self.left[y / 64] |= (row[0] & 1) << (y % 64);
+            self.right[y / 64] |= ((row[last_word] >> last_bit) & 1) << (y % 64);
+        }
+    }
+}
+
+/// Whether any of bits `lo ..= hi` of `words` is set.
+fn any_bit(words: &[u64], lo: usize, hi: usize) -> bool {
+    (lo / 64..=hi / 64).any(|k| {
+        let from = if k == lo / 64 { lo % 64 } else { 0 };
+        let to = if k == hi / 64 { hi % 64 } else { 63 };
+        let mask = (u64::MAX >> (63 - to)) & (u64::MAX << from);
+        words[k] & mask != 0
+    })
 }
 
 /// The class levels of a frame. Thresholds come from Otsu per tile of about one cup pitch
@@ -111,6 +155,12 @@ impl Detector {
             blob_scratch: Vec::with_capacity(MAX_CUPS),
             noise_scratch: vec![0; MAX_CUPS * w],
             spare_cups: Vec::with_capacity(MAX_CUPS * 2),
+            border: FrameBorder {
+                top: Vec::with_capacity(w.div_ceil(64)),
+                bottom: Vec::with_capacity(w.div_ceil(64)),
+                left: Vec::with_capacity(h.div_ceil(64)),
+                right: Vec::with_capacity(h.div_ceil(64)),
+            },
             last_polarity: Polarity::Bright,
             detection: Detection {
                 cups: Vec::with_capacity(MAX_CUPS * 2),
@@ -340,6 +390,7 @@ impl Detector {
             bright,
             &mut self.bits,
         );
+        self.border.take(&self.bits);
         open3(&mut self.bits, &mut self.tmp_a, &mut self.tmp_b);
         // Pin-holes matter to the methods that judge the binary shape; edgefit judges the
         // outline from the grey values and only needs the blobs.
@@ -388,15 +439,7 @@ impl Detector {
             let (bw, bh) = (blob.width() as f64, blob.height() as f64);
             let size_ok = (bw - cfg.cup_w_px).abs() <= (0.12 * cfg.cup_w_px).max(3.0)
                 && (bh - cfg.cup_h_px).abs() <= (0.2 * cfg.cup_h_px).max(2.0);
-            let border = touches_frame_edge(
-                &blob,
-                pixels,
-                width,
-                height,
-                &self.col_threshold,
-                &self.row_tile,
-                bright,
-            );
+            let border = touches_frame_edge(&blob, width, height, &self.border);
             let fill = blob.area as f64 / (bw * bh);
             let rejection = if border && (cfg.algorithm != Algorithm::EdgeFit || !size_ok) {
                 Some(Rejection::TouchesBorder)
@@ -656,25 +699,13 @@ fn count_bins<const STRIDE: usize, const SHIFT: u32>(seg: &[u8], hist: &mut [u32
 /// Whether a blob is cut by the frame: a pixel of the frame's outermost rows or columns,
 /// next to the blob, is foreground in the thresholded image. Judged before morphology,
 /// because erosion takes the border row or column off a blob that reaches it.
-fn touches_frame_edge(
-    b: &Blob,
-    pixels: &[u8],
-    width: usize,
-    height: usize,
-    thr: &[u8],
-    row_tile: &[u8],
-    bright: bool,
-) -> bool {
-    let fg = |x: usize, y: usize| {
-        let t = thr[row_tile[y] as usize * width + x];
-        (pixels[y * width + x] > t) == bright
-    };
+fn touches_frame_edge(b: &Blob, width: usize, height: usize, border: &FrameBorder) -> bool {
     let (x0, x1) = ((b.x0 as usize).saturating_sub(1), (b.x1 as usize + 1).min(width - 1));
     let (y0, y1) = ((b.y0 as usize).saturating_sub(1), (b.y1 as usize + 1).min(height - 1));
-    (y0 == 0 && (x0..=x1).any(|x| fg(x, 0)))
-        || (y1 + 1 == height && (x0..=x1).any(|x| fg(x, height - 1)))
-        || (x0 == 0 && (y0..=y1).any(|y| fg(0, y)))
-        || (x1 + 1 == width && (y0..=y1).any(|y| fg(width - 1, y)))
+    (y0 == 0 && any_bit(&border.top, x0, x1))
+        || (y1 + 1 == height && any_bit(&border.bottom, x0, x1))
+        || (x0 == 0 && any_bit(&border.left, y0, y1))
+        || (x1 + 1 == width && any_bit(&border.right, y0, y1))
 }
 
 /// Median of curvatures in [−4, 0) in bins of 1/128 (the bin where the count of values in

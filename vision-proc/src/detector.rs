@@ -249,14 +249,21 @@ impl Detector {
     }
 
     /// Otsu per tile; fills `col_threshold` (per tile row, per column) and `row_tile`.
+    ///
+    /// For edgefit, whose sub-pixel positions come from the grey values, the threshold only
+    /// has to separate cups from bank, in blobs whose boxes do not depend on its jitter:
+    /// it is taken midway between the two classes' means (one Ridler–Calvard step from
+    /// Otsu's split), not at Otsu's split itself. Means are averages, steady from a few
+    /// dozen samples, where the best split of a sparse histogram wanders over the flat top
+    /// of the criterion (and with it the blob boxes: a cup's box that grows by a pixel
+    /// takes edge pixels into its interior check, one that joins the cup below fails the
+    /// size test). So edgefit's histograms take a sixteenth of the pixels, in bins of 8
+    /// grey levels; the methods that judge the binary shape keep Otsu's split from a
+    /// quarter of the pixels in bins of 4 levels (their box edges follow the threshold:
+    /// bbox's 3σ reproducibility 0.25 → 0.33 px with the coarser histogram).
     fn tile_thresholds(&mut self, pixels: &[u8], width: usize, height: usize) -> Option<Levels> {
-        // Tiles take histograms of 64 bins (4 grey levels a bin), or 32 (8 levels) for
-        // edgefit: the threshold only has to separate cups from bank; edgefit's sub-pixel
-        // positions come from the grey values (and Otsu's scan is over the occupied bins,
-        // half as many). The methods that judge the binary shape keep the finer threshold:
-        // their box edges follow its jitter from frame to frame (bbox's 3σ
-        // reproducibility 0.25 → 0.33 px with 8-level bins).
         const BINS: usize = 64;
+        // (Edgefit's sampling and threshold.)
         let quarter = self.config.algorithm == Algorithm::EdgeFit;
         let shift: u32 = if quarter { 3 } else { 2 };
         let to_level = |bin: f64| bin * (1 << shift) as f64 + ((1 << shift) as f64 - 1.0) / 2.0;
@@ -281,7 +288,11 @@ impl Detector {
             self.row_tile[y0..y1].fill(ty as u8);
         }
         // Rows of a tile row form a contiguous band (the tile index is monotone in y).
-        let step = if height > 1 { 2 } else { 1 };
+        let step = match (height, quarter) {
+            (1, _) => 1,
+            (2..=7, true) | (_, false) => 2,
+            _ => 4,
+        };
         // Three more histograms for each tile's counts (see below).
         let mut more = [[0u32; BINS]; 3];
         let mut band_start = 0usize;
@@ -290,22 +301,22 @@ impl Detector {
             while band_end < height && self.row_tile[band_end] as usize == ty {
                 band_end += 1;
             }
-            // Sampled rows (even y) of the band.
+            // Sampled rows (y a multiple of the step) of the band.
             let first = band_start.next_multiple_of(step);
             for tx in 0..ntx {
                 let (c0, c1) = (col_bounds[tx], col_bounds[tx + 1]);
-                // Every other row; for edgefit, whose positions do not depend on the
-                // threshold, also every other pixel (the even offsets in the tile). The
-                // methods that judge the binary shape keep every pixel of those rows: with
-                // half of them, the threshold's jitter from frame to frame moves their box
-                // edges more often (bbox's 3σ reproducibility 0.25 → 0.33 px) and lets a
-                // dust-cut cup pass as a whole one. Four interleaved counts, because runs of
-                // equal bins (a flat cup) would otherwise wait on each other's store.
+                // Every other row, every pixel of it; for edgefit every fourth row and
+                // every fourth pixel (see above). The methods that judge the binary shape
+                // keep every pixel of their rows: with half of them, the threshold's jitter
+                // from frame to frame moves their box edges more often (bbox's 3σ
+                // reproducibility 0.25 → 0.33 px) and lets a dust-cut cup pass as a whole
+                // one. Four interleaved counts, because runs of equal bins (a flat cup)
+                // would otherwise wait on each other's store.
                 let hist = &mut self.hist[ty * ntx + tx];
                 for y in (first..band_end).step_by(step) {
                     let seg = &pixels[y * width + c0..y * width + c1];
                     if quarter {
-                        count_bins::<2, 3>(seg, hist, &mut more);
+                        count_bins::<4, 3>(seg, hist, &mut more);
                     } else {
                         count_bins::<1, 2>(seg, hist, &mut more);
                     }
@@ -356,7 +367,14 @@ impl Detector {
             for tx in 0..ntx {
                 let split = self.tile_split[ty * ntx + tx].or(global);
                 let Some(split) = split else { continue };
-                let t = level(split.threshold);
+                let t = if quarter {
+                    // A pixel above the midpoint of the class means is nearer the upper class.
+                    (0.5 * (to_level(split.mean_low) + to_level(split.mean_high)))
+                        .floor()
+                        .clamp(0.0, 254.0) as u8
+                } else {
+                    level(split.threshold)
+                };
                 self.col_threshold[ty * width + col_bounds[tx]..ty * width + col_bounds[tx + 1]].fill(t);
             }
         }

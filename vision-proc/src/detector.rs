@@ -62,7 +62,7 @@ pub struct Detector {
 /// The outermost rows and columns of a thresholded frame (before morphology, which takes
 /// the border row or column off a blob that reaches it), as bits: `top` and `bottom` a row
 /// each (bit x of word x/64), `left` and `right` a column each (bit y of word y/64).
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 struct FrameBorder {
     top: Vec<u64>,
     bottom: Vec<u64>,
@@ -264,8 +264,8 @@ impl Detector {
     fn tile_thresholds(&mut self, pixels: &[u8], width: usize, height: usize) -> Option<Levels> {
         const BINS: usize = 64;
         // (Edgefit's sampling and threshold.)
-        let quarter = self.config.algorithm == Algorithm::EdgeFit;
-        let shift: u32 = if quarter { 3 } else { 2 };
+        let sparse = self.config.algorithm == Algorithm::EdgeFit;
+        let shift: u32 = if sparse { 3 } else { 2 };
         let to_level = |bin: f64| bin * (1 << shift) as f64 + ((1 << shift) as f64 - 1.0) / 2.0;
         let ntx = ((width as f64 / self.config.pitch_x_px).round() as usize).clamp(1, MAX_TILES);
         let nty = ((height as f64 / self.config.pitch_y_px).round() as usize).clamp(1, MAX_TILES);
@@ -288,10 +288,12 @@ impl Detector {
             self.row_tile[y0..y1].fill(ty as u8);
         }
         // Rows of a tile row form a contiguous band (the tile index is monotone in y).
-        let step = match (height, quarter) {
+        // (Every fourth row only where each band has four rows or more, so that each has
+        // a sampled row.)
+        let step = match (height, sparse) {
             (1, _) => 1,
-            (2..=7, true) | (_, false) => 2,
-            _ => 4,
+            (_, true) if height / nty >= 4 => 4,
+            _ => 2,
         };
         // Three more histograms for each tile's counts (see below).
         let mut more = [[0u32; BINS]; 3];
@@ -315,7 +317,7 @@ impl Detector {
                 let hist = &mut self.hist[ty * ntx + tx];
                 for y in (first..band_end).step_by(step) {
                     let seg = &pixels[y * width + c0..y * width + c1];
-                    if quarter {
+                    if sparse {
                         count_bins::<4, 3>(seg, hist, &mut more);
                     } else {
                         count_bins::<1, 2>(seg, hist, &mut more);
@@ -367,7 +369,7 @@ impl Detector {
             for tx in 0..ntx {
                 let split = self.tile_split[ty * ntx + tx].or(global);
                 let Some(split) = split else { continue };
-                let t = if quarter {
+                let t = if sparse {
                     // A pixel above the midpoint of the class means is nearer the upper class.
                     (0.5 * (to_level(split.mean_low) + to_level(split.mean_high)))
                         .floor()

@@ -430,6 +430,63 @@ mod tests {
         Some(s)
     }
 
+    /// Long sides on random frames (noise, ties, saturated and flat runs), every width and
+    /// height from tiny to a few words, rows c − 4 ..= c + 4 inside and outside the frame:
+    /// every SIMD level the CPU has gives the narrow kernels' slots bit for bit.
+    #[test]
+    fn long_sides_agree_at_every_simd_level() {
+        let ln = LnTable::default();
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        let mut wide_groups = 0usize;
+        for round in 0..1500 {
+            let w = [1usize, 2, 7, 16, 31, 32, 33, 63, 64, 65, 96, 129, 200][round % 13];
+            let h = 1 + (next() % 24) as usize;
+            let px: Vec<u8> = (0..w * h)
+                .map(|_| match next() % 8 {
+                    0 => 0,
+                    1 => 255,
+                    2 => 128,
+                    _ => (next() % 256) as u8,
+                })
+                .collect();
+            let x0 = (next() as usize) % w;
+            let n = 1 + (next() as usize) % (w - x0);
+            let c = (next() % (h as u64 + 8)) as isize - 4;
+            let sign = if next() % 2 == 0 { 1 } else { -1 };
+            let min_g = (next() % 40) as i32 - 2;
+            let frame = SideFrame {
+                edge: c as f32 - 0.5,
+                origin: 1.25,
+            };
+            let slots_at = |level: Simd| {
+                let mut slots = PeakSlots::with_capacity(4);
+                let base = slots.extend(n);
+                side::long_side_peaks_in(&px, w, h, x0, n, c, sign, min_g, &ln, &mut slots, base, frame, level);
+                (0..n).map(|i| format!("{:?}", slots.get(base + i))).collect::<Vec<_>>()
+            };
+            let want = slots_at(Simd::Narrow);
+            for level in [Simd::Avx2, Simd::Avx512].into_iter().filter(|&l| l <= simd()) {
+                assert_eq!(
+                    slots_at(level),
+                    want,
+                    "round {round}: {level:?}, {w} × {h}, x0 {x0} n {n} c {c}"
+                );
+            }
+            wide_groups +=
+                (simd() >= Simd::Avx512 && (c + 4) as usize * w + x0 + n.next_multiple_of(32) <= px.len()) as usize;
+        }
+        assert!(
+            simd() < Simd::Avx512 || wide_groups > 100,
+            "{wide_groups} sides in AVX-512"
+        );
+    }
+
     #[test]
     fn batched_sides_equal_profile_by_profile() {
         let ln = LnTable::default();
@@ -447,7 +504,8 @@ mod tests {
                 edge: near,
                 origin: 3.25,
             };
-            // Both kernels: eight columns at a time, and sixteen where the CPU has AVX2.
+            // Every kernel: eight columns at a time, sixteen where the CPU has AVX2, and
+            // thirty-two where it has AVX-512.
             for (sign, wide) in [Simd::Narrow, Simd::Avx2, Simd::Avx512]
                 .into_iter()
                 .flat_map(|w| [(1, w), (-1, w)])

@@ -422,7 +422,8 @@ pub(super) fn long_side_peaks_in(
     #[cfg(target_arch = "x86_64")]
     let out = &out.lanes();
     let mut x = 0;
-    // Sixteen columns at a time with AVX2, where every 16-byte load stays inside.
+    // Thirty-two columns at a time with AVX-512, sixteen with AVX2, where every load of
+    // that width stays inside.
     #[cfg(target_arch = "x86_64")]
     {
         let last_row = (0..9).rev().find(|&j| present[j]).map(|j| c - 4 + j as isize);
@@ -576,7 +577,7 @@ unsafe fn long_group_avx512<const NEG: bool, const ALL: bool>(
         best = _mm512_mask_blend_epi16(take, best, g[j]);
         kk = _mm512_mask_blend_epi16(take, kk, _mm512_set1_epi16(j as i16));
         below = _mm512_mask_blend_epi16(take, below, g[j - 1]);
-        above = _mm512_mask_blend_epi16(take, above, if j + 1 < 7 { g[j + 1] } else { none });
+        above = _mm512_mask_blend_epi16(take, above, g[j + 1]);
     }
     let bad = _mm512_cmpgt_epi16_mask(_mm512_set1_epi16(min_g), best)
         | _mm512_cmpgt_epi16_mask(below, best)
@@ -671,7 +672,7 @@ pub enum Simd {
 }
 
 /// The kernels in use: what this CPU has, capped by the environment variable
-/// `VISION_SIMD` (`sse2`, `avx2` or `avx512`; to compare the kernels on one machine, or to rule the
+/// `VISION_SIMD` (`sse2` or `avx2`; to compare the kernels on one machine, or to rule the
 /// wide ones out). Found once, then a load.
 #[inline]
 pub fn simd() -> Simd {

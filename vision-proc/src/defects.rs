@@ -219,7 +219,7 @@ unsafe fn count_at_most_avx2(d: &[u8], v: u8) -> usize {
 
 /// Dust or a scratch inside the cup: at least three interior pixels that are either a
 /// local dip or peak (second difference over ±2 px, across or along the cup, beyond 20 %
-/// of the contrast and five noise widths), or further than 35 % of the contrast plus three
+/// of the contrast and four noise widths), or further than 35 % of the contrast plus three
 /// noise widths from the interior's median toward the bank (a large dark patch).
 pub(crate) fn interior_anomaly(f: &FrameRef, b: &Blob, sign: f32, contrast: f64, noise: f64) -> bool {
     // The ±2 px support 5 px inside both short sides needs at least 11 columns.
@@ -228,7 +228,7 @@ pub(crate) fn interior_anomaly(f: &FrameRef, b: &Blob, sign: f32, contrast: f64,
     }
     let med = sample_median(f, b) as i32;
     let patch = (0.35 * contrast + 3.0 * noise) as i32;
-    let dip = (0.2 * contrast).max(5.0 * noise * 6f64.sqrt()) as i32;
+    let dip = (0.2 * contrast).max(4.0 * noise * 6f64.sqrt()) as i32;
     let s = sign as i32;
     // Second differences over ±2 px keep their support 3 px inside the edges, where the
     // blurred edge no longer curves the profile (vertical ones only on the middle rows);

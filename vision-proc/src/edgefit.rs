@@ -780,16 +780,21 @@ fn side_residuals_avx2(
     (total, _mm256_movemask_pd(big) != 0)
 }
 
+/// How far below its side's mean ln g a profile's must lie to count as a dip: ln(1/0.8),
+/// a step 20 % fainter (well past the few per cent that shading and the cup's own
+/// reflectance gradients change a step along one side).
+const DIP_DEFICIT: f32 = 0.22;
+
 /// Whether two neighbouring profiles of a side are dips: a peak whose ln g lies below the
-/// side's `level` by more than max(4·σ_g/g, 0.3), σ_g the noise of a difference (4·σ_g/g
-/// being the noise of ln g in four widths).
+/// side's `level` by more than max(4·σ_g/g, [`DIP_DEFICIT`]), σ_g the noise of a difference
+/// (4·σ_g/g being the noise of ln g in four widths).
 fn adjacent_dips(cols: &SideColumns, level: f32, sigma_g: f32) -> bool {
-    // lb < level − max(4σ/g, 0.3), without the division: the deficit beyond 0.3 and, times
-    // g (> 0 for a peak), beyond 4σ.
+    // lb < level − max(4σ/g, DIP_DEFICIT), without the division: the deficit beyond
+    // DIP_DEFICIT and, times g (> 0 for a peak), beyond 4σ.
     let four_sigma = 4.0 * sigma_g;
     let dip = |i: usize| {
         let deficit = level - cols.lb[i];
-        (cols.valid[i] != 0) & (deficit > 0.3) & (deficit * cols.g[i] > four_sigma)
+        (cols.valid[i] != 0) & (deficit > DIP_DEFICIT) & (deficit * cols.g[i] > four_sigma)
     };
     let n = cols.lb.len();
     #[cfg(target_arch = "x86_64")]
@@ -827,7 +832,7 @@ fn adjacent_dips_avx2(cols: &SideColumns, level: f32, sigma_g: f32) -> bool {
     let n = cols.lb.len();
     let (four_sigma, floor, levelv) = (
         _mm256_set1_ps(4.0 * sigma_g),
-        _mm256_set1_ps(0.3),
+        _mm256_set1_ps(DIP_DEFICIT),
         _mm256_set1_ps(level),
     );
     // Lane bits of the dips among eight profiles (ln g, g and the valid bytes given).
@@ -886,7 +891,7 @@ fn adjacent_dips_avx2(cols: &SideColumns, level: f32, sigma_g: f32) -> bool {
 fn adjacent_dips_sse2(cols: &SideColumns, level: f32, sigma_g: f32) -> (bool, usize, bool) {
     use std::arch::x86_64::*;
     let full = cols.lb.len() / 4 * 4;
-    let (four_sigma, floor, levelv) = (_mm_set1_ps(4.0 * sigma_g), _mm_set1_ps(0.3), _mm_set1_ps(level));
+    let (four_sigma, floor, levelv) = (_mm_set1_ps(4.0 * sigma_g), _mm_set1_ps(DIP_DEFICIT), _mm_set1_ps(level));
     let load = |v: &[f32], j: usize| {
         let v: &[f32; 4] = v[j..j + 4].try_into().expect("four lanes");
         // SAFETY: four f32 from an array of four.
@@ -1055,7 +1060,7 @@ pub(crate) fn edgefit_centre(
         return Err(Rejection::EdgeContrast);
     }
     // A scratch or a particle crossing a side dims the step over a few adjacent profiles:
-    // two neighbouring profiles fainter than the side's mean by 26 % (ln 0.3) and four
+    // two neighbouring profiles fainter than the side's mean by 20 % (DIP_DEFICIT) and four
     // noise widths. (Isolated faint profiles, such as the last ones before a rounded
     // corner at each end, do not count.)
     let sigma_g = (noise * std::f64::consts::SQRT_2) as f32;
@@ -1185,12 +1190,12 @@ mod tests {
             let cols = SideColumns::new(&slots, &span);
             // Dips: one profile at a time.
             let (level, sigma_g) = (3.0 + (round % 9) as f32 * 0.4, 2.0 + (round % 5) as f32);
-            // lb < level − max(4σ/g, 0.3), without the division: the deficit beyond 0.3 and, times
+            // lb < level − max(4σ/g, DIP_DEFICIT), without the division: the deficit beyond it and, times
             // g (> 0 for a peak), beyond 4σ.
             let four_sigma = 4.0 * sigma_g;
             let dip = |i: usize| {
                 let deficit = level - cols.lb[i];
-                (cols.valid[i] != 0) & (deficit > 0.3) & (deficit * cols.g[i] > four_sigma)
+                (cols.valid[i] != 0) & (deficit > DIP_DEFICIT) & (deficit * cols.g[i] > four_sigma)
             };
             let want = (1..n).any(|i| dip(i) && dip(i - 1));
             assert_eq!(adjacent_dips(&cols, level, sigma_g), want, "round {round}");

@@ -3,6 +3,7 @@
 //! - [`substrate`]: the cup grid with scatter, reflectance variation and defects;
 //! - [`render`]: optics and sensor, a frame renderer with exact ground truth;
 //! - [`scene`]: seeded scene families for tests, benchmarks and the accuracy report;
+//! - [`vga`]: full-frame views of a large substrate (calibration, homing, focus);
 //! - [`io`]: PNG plus JSON ground truth.
 
 pub mod erf_lut;
@@ -11,8 +12,10 @@ pub mod render;
 pub mod rng;
 pub mod scene;
 pub mod substrate;
+pub mod vga;
 
 pub use render::{CupTruth, FrameTruth, Lighting, Noise, Optics, Renderer, Scene, View};
 pub use rng::Rng;
 pub use scene::{render_preset, render_scene, scenario, Preset, RenderedFrame, ROI_HEIGHT, ROI_WIDTH};
 pub use substrate::{DefectKind, Geometry, Substrate, SubstrateConfig};
+pub use vga::{render_vga, vga_scenario, vga_scene, Focus, VgaView, VGA_HEIGHT, VGA_WIDTH};

@@ -221,9 +221,12 @@ unsafe fn count_at_most_avx2(d: &[u8], v: u8) -> usize {
 /// local dip or peak (second difference over ±2 px, across or along the cup, beyond 20 %
 /// of the contrast and four noise widths), or further than 35 % of the contrast plus three
 /// noise widths from the interior's median toward the bank (a large dark patch).
-pub(crate) fn interior_anomaly(f: &FrameRef, b: &Blob, sign: f32, contrast: f64, noise: f64) -> bool {
+///
+/// `trim` rows more are left out at the top and bottom: those a cup turned in the image
+/// leaves to its tilted long sides (see `rotation_trim`).
+pub(crate) fn interior_anomaly(f: &FrameRef, b: &Blob, sign: f32, contrast: f64, noise: f64, trim: usize) -> bool {
     // The ±2 px support 5 px inside both short sides needs at least 11 columns.
-    if b.height() < 7 || b.width() < 11 {
+    if b.height() < 7 + 2 * trim as u32 || b.width() < 11 {
         return false;
     }
     let med = sample_median(f, b) as i32;
@@ -233,7 +236,7 @@ pub(crate) fn interior_anomaly(f: &FrameRef, b: &Blob, sign: f32, contrast: f64,
     // Second differences over ±2 px keep their support 3 px inside the edges, where the
     // blurred edge no longer curves the profile (vertical ones only on the middle rows);
     // the ends of each row, 3 to 5 px from the short sides, use ±1 px.
-    let (ya, yb) = (b.y0 as usize + 1, b.y1 as usize - 1);
+    let (ya, yb) = (b.y0 as usize + 1 + trim, b.y1 as usize - 1 - trim);
     let (xa, xb) = (b.x0 as usize + 5, b.x1 as usize - 5);
     let mid = (b.y0 as usize + b.y1 as usize) / 2;
     let w = f.width;

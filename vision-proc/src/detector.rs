@@ -6,7 +6,9 @@ use crate::binary::{close3, open3, BitImage};
 use crate::centres::{cog_centre, ruler_centre, MAX_TRACE};
 use crate::components::{Blob, Labeler};
 use crate::defects::{interior_anomaly, noise_scale};
-use crate::edgefit::{collect_edges, edgefit_centre, measure_short_rows, CupSpans, EdgeContext, EdgeSlots};
+use crate::edgefit::{
+    collect_edges, edgefit_centre, measure_short_rows, rotation_trim, CupSpans, EdgeContext, EdgeSlots,
+};
 use crate::edges::LnTable;
 use crate::frame::FrameRef;
 use crate::grid::{complete, GridInput, GridLayout, GridSpec};
@@ -14,19 +16,50 @@ use crate::otsu::{otsu, OtsuSplit};
 use crate::rectfit::{FitScratch, SidePoints, BOTTOM, LEFT, RIGHT, TOP};
 pub use crate::types::{
     Algorithm, CupResult, CupStatus, DetectError, Detection, DetectorConfig, PeakWidth, Polarity, Rejection,
+    Segmentation,
 };
 
-/// Caps that bound the work on any input.
+/// Caps that bound the work on any input: at least these, more for frames larger than the
+/// ROI (see [`Caps`]).
 const MAX_RUNS: usize = 8192;
 const MAX_BLOBS: usize = 256;
 const MAX_CUPS: usize = 64;
+/// The fine Gaussian of [`Segmentation::Dog`], px; the coarse one is half a cup high.
+const DOG_SIGMA_FINE_PX: f64 = 1.0;
+/// Its threshold, as a fraction of the contrast: D on a cup's interior is ≈ 15 % of it
+/// with the coarse σ at half a cup's height; bare bank is noise about zero.
+const DOG_THRESHOLD: f64 = 0.05;
 /// Largest number of threshold tiles across and down.
 const MAX_TILES: usize = 32;
+
+/// The work caps of a detector, from its largest frame: room for every cup position of a
+/// full frame (with a pitch to spare around it), four blobs per cup, and a run per cup row
+/// and frame row four times over.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Caps {
+    cups: usize,
+    blobs: usize,
+    runs: usize,
+}
+
+impl Caps {
+    fn for_frame(cfg: &DetectorConfig, w: usize, h: usize) -> Self {
+        let across = (w as f64 / cfg.pitch_x_px.max(1.0)).ceil() as usize + 2;
+        let down = (h as f64 / cfg.pitch_y_px.max(1.0)).ceil() as usize + 2;
+        let cups = (across * down).max(MAX_CUPS);
+        Self {
+            cups,
+            blobs: (4 * cups).max(MAX_BLOBS),
+            runs: (4 * across * h).max(MAX_RUNS),
+        }
+    }
+}
 
 /// A detector for frames up to `config.max_width × config.max_height`.
 #[derive(Debug, Clone)]
 pub struct Detector {
     pub config: DetectorConfig,
+    caps: Caps,
     bits: BitImage,
     tmp_a: BitImage,
     tmp_b: BitImage,
@@ -57,6 +90,8 @@ pub struct Detector {
     border: FrameBorder,
     last_polarity: Polarity,
     detection: Detection,
+    /// The band-pass of [`Segmentation::Dog`].
+    dog: Option<crate::dog::Dog>,
 }
 
 /// The outermost rows and columns of a thresholded frame (before morphology, which takes
@@ -123,38 +158,46 @@ impl Detector {
         // The kernels' level is found here, once (reading `VISION_SIMD` allocates), not in
         // the first frame.
         let _ = crate::edges::simd();
+        let caps = Caps::for_frame(&config, w, h);
+        let max_cups = caps.cups;
+        let tiles = {
+            let ntx = ((w as f64 / config.pitch_x_px.max(1.0)).round() as usize).clamp(1, MAX_TILES);
+            let nty = ((h as f64 / config.pitch_y_px.max(1.0)).round() as usize).clamp(1, MAX_TILES);
+            ntx * nty
+        };
         Self {
             config,
+            caps,
             bits: BitImage::with_capacity(w, h),
             tmp_a: BitImage::with_capacity(w, h),
             tmp_b: BitImage::with_capacity(w, h),
-            labeler: Labeler::new(MAX_RUNS, MAX_BLOBS),
+            labeler: Labeler::new(caps.runs, caps.blobs),
             points: SidePoints::with_capacity(side),
             fit_scratch: FitScratch::with_capacity(4 * side),
             trace: Vec::with_capacity(MAX_TRACE),
-            hist: vec![[0; 64]; MAX_TILES * MAX_TILES],
+            hist: vec![[0; 64]; tiles],
             col_threshold: vec![0; w * MAX_TILES],
             row_tile: vec![0; h],
-            tile_split: vec![None; MAX_TILES * MAX_TILES],
-            spread: Vec::with_capacity(MAX_TILES * MAX_TILES),
-            grid_in: Vec::with_capacity(MAX_CUPS),
+            tile_split: vec![None; tiles],
+            spread: Vec::with_capacity(tiles),
+            grid_in: Vec::with_capacity(max_cups),
             grid_out: GridLayout {
-                cell_of: Vec::with_capacity(MAX_CUPS),
-                filled: Vec::with_capacity(MAX_CUPS),
+                cell_of: Vec::with_capacity(max_cups),
+                filled: Vec::with_capacity(max_cups),
                 ..Default::default()
             },
-            candidates: Vec::with_capacity(MAX_CUPS),
-            candidate_blob: Vec::with_capacity(MAX_CUPS),
-            slots: EdgeSlots::with_capacity(MAX_CUPS * 4 * side),
-            spans: Vec::with_capacity(MAX_CUPS),
+            candidates: Vec::with_capacity(max_cups),
+            candidate_blob: Vec::with_capacity(max_cups),
+            slots: EdgeSlots::with_capacity(max_cups * 4 * side),
+            spans: Vec::with_capacity(max_cups),
             kappa: [
-                Vec::with_capacity(MAX_CUPS * 2 * side),
-                Vec::with_capacity(MAX_CUPS * 2 * side),
+                Vec::with_capacity(max_cups * 2 * side),
+                Vec::with_capacity(max_cups * 2 * side),
             ],
             ln: LnTable::default(),
-            blob_scratch: Vec::with_capacity(MAX_CUPS),
-            noise_scratch: vec![0; MAX_CUPS * w],
-            spare_cups: Vec::with_capacity(MAX_CUPS * 2),
+            blob_scratch: Vec::with_capacity(max_cups),
+            noise_scratch: vec![0; max_cups * w],
+            spare_cups: Vec::with_capacity(max_cups * 2),
             border: FrameBorder {
                 top: Vec::with_capacity(w.div_ceil(64)),
                 bottom: Vec::with_capacity(w.div_ceil(64)),
@@ -162,8 +205,10 @@ impl Detector {
                 right: Vec::with_capacity(h.div_ceil(64)),
             },
             last_polarity: Polarity::Bright,
+            dog: (config.segmentation == Segmentation::Dog)
+                .then(|| crate::dog::Dog::new(DOG_SIGMA_FINE_PX, 0.5 * config.cup_h_px, w, h)),
             detection: Detection {
-                cups: Vec::with_capacity(MAX_CUPS * 2),
+                cups: Vec::with_capacity(max_cups * 2),
                 ..Default::default()
             },
         }
@@ -175,6 +220,12 @@ impl Detector {
 
     /// Detects the cups of one 8-bit frame, row-major with stride = width.
     pub fn detect(&mut self, pixels: &[u8], width: usize, height: usize) -> Result<&Detection, DetectError> {
+        self.check_frame(pixels, width, height)?;
+        self.detect_checked(pixels, width, height)
+    }
+
+    /// Whether [`Detector::detect`] takes a frame of this size and length.
+    pub fn check_frame(&self, pixels: &[u8], width: usize, height: usize) -> Result<(), DetectError> {
         if width == 0 || height == 0 {
             return Err(DetectError::Empty { width, height });
         }
@@ -195,6 +246,11 @@ impl Detector {
                 got: pixels.len(),
             });
         }
+        Ok(())
+    }
+
+    #[inline(always)]
+    fn detect_checked(&mut self, pixels: &[u8], width: usize, height: usize) -> Result<&Detection, DetectError> {
         let det = &mut self.detection;
         det.cups.clear();
         det.angle_rad = 0.0;
@@ -202,7 +258,12 @@ impl Detector {
         det.polarity = None;
         det.contrast = 0.0;
         det.overflow = false;
-        let Some(levels) = self.tile_thresholds(pixels, width, height) else {
+        det.edge_width_px = None;
+        let levels = match self.config.segmentation {
+            Segmentation::Tiles => self.tile_thresholds(pixels, width, height),
+            Segmentation::Dog => frame_levels(pixels, width, height),
+        };
+        let Some(levels) = levels else {
             return Ok(&self.detection);
         };
         if levels.separability < 0.3 {
@@ -229,6 +290,7 @@ impl Detector {
                     self.detection.angle_rad,
                     self.detection.angle_measured,
                     self.detection.overflow,
+                    self.detection.edge_width_px,
                 );
                 let n_other = self.run_polarity(pixels, width, height, other, contrast);
                 if n_other > n_first {
@@ -239,6 +301,7 @@ impl Detector {
                         self.detection.angle_rad,
                         self.detection.angle_measured,
                         self.detection.overflow,
+                        self.detection.edge_width_px,
                     ) = kept_meta;
                     self.detection.polarity = Some(first);
                 }
@@ -401,15 +464,28 @@ impl Detector {
     /// One attempt with a fixed polarity; returns the number of measured cups.
     fn run_polarity(&mut self, pixels: &[u8], width: usize, height: usize, polarity: Polarity, contrast: f64) -> usize {
         let bright = polarity != Polarity::Dark;
-        crate::binary::threshold_by_column(
-            pixels,
-            width,
-            height,
-            &self.col_threshold,
-            &self.row_tile,
-            bright,
-            &mut self.bits,
-        );
+        match self.dog.as_mut() {
+            Some(dog) => {
+                let sign = if bright { 1.0 } else { -1.0 };
+                dog.threshold(
+                    pixels,
+                    width,
+                    height,
+                    sign,
+                    (DOG_THRESHOLD * contrast) as f32,
+                    &mut self.bits,
+                );
+            }
+            None => crate::binary::threshold_by_column(
+                pixels,
+                width,
+                height,
+                &self.col_threshold,
+                &self.row_tile,
+                bright,
+                &mut self.bits,
+            ),
+        }
         self.border.take(&self.bits);
         open3(&mut self.bits, &mut self.tmp_a, &mut self.tmp_b);
         // Pin-holes matter to the methods that judge the binary shape; edgefit judges the
@@ -438,6 +514,17 @@ impl Detector {
         self.kappa[0].clear();
         self.kappa[1].clear();
         let nominal_area = cfg.cup_w_px * cfg.cup_h_px;
+        // The bounding box of a cup turned by the hint.
+        let (sa, ca) = if cfg.angle_hint_rad == 0.0 {
+            (0.0, 1.0)
+        } else {
+            cfg.angle_hint_rad.sin_cos()
+        };
+        let (box_w, box_h) = (
+            cfg.cup_w_px * ca.abs() + cfg.cup_h_px * sa.abs(),
+            cfg.cup_w_px * sa.abs() + cfg.cup_h_px * ca.abs(),
+        );
+        let trim = rotation_trim(&cfg).0 as usize;
         // What the edge measurement of pass 1 shares (the noise and curvatures come later).
         let edges = EdgeContext {
             sign,
@@ -452,13 +539,13 @@ impl Detector {
             if (blob.area as f64) < 0.3 * nominal_area {
                 continue; // specks: noise, dust on the bank
             }
-            if self.candidates.len() >= MAX_CUPS {
+            if self.candidates.len() >= self.caps.cups {
                 self.detection.overflow = true;
                 break;
             }
             let (bw, bh) = (blob.width() as f64, blob.height() as f64);
-            let size_ok = (bw - cfg.cup_w_px).abs() <= (0.12 * cfg.cup_w_px).max(3.0)
-                && (bh - cfg.cup_h_px).abs() <= (0.2 * cfg.cup_h_px).max(2.0);
+            let size_ok = (bw - box_w).abs() <= (0.12 * cfg.cup_w_px).max(3.0)
+                && (bh - box_h).abs() <= (0.2 * cfg.cup_h_px).max(2.0);
             let border = touches_frame_edge(&blob, width, height, &self.border);
             let fill = blob.area as f64 / (bw * bh);
             let rejection = if border && (cfg.algorithm != Algorithm::EdgeFit || !size_ok) {
@@ -500,6 +587,9 @@ impl Detector {
             histogram_median(&self.kappa[0], -1.0),
             histogram_median(&self.kappa[1], -1.0),
         ];
+        self.detection.edge_width_px =
+            (cfg.algorithm == Algorithm::EdgeFit && !self.kappa[0].is_empty() && !self.kappa[1].is_empty())
+                .then(|| kappa.map(|k| (-1.0 / k.min(-1e-3)).sqrt()));
         // The noise scale feeds the defect checks, which the bounding-box method skips.
         let noise = if cfg.algorithm == Algorithm::BBox {
             0.0
@@ -562,7 +652,8 @@ impl Detector {
                     cand.y = c[1];
                     cand.residual_px = rms as f32;
                     cand.status = CupStatus::Measured;
-                    if cfg.algorithm != Algorithm::BBox && interior_anomaly(&frame, &blob, sign as f32, contrast, noise)
+                    if cfg.algorithm != Algorithm::BBox
+                        && interior_anomaly(&frame, &blob, sign as f32, contrast, noise, trim)
                     {
                         cand.status = CupStatus::Rejected;
                         cand.rejection = Some(Rejection::Intensity);
@@ -697,6 +788,26 @@ impl Detector {
         }
         n_measured
     }
+}
+
+/// The class levels from Otsu's split of the whole frame (every other pixel of every
+/// other row, bins of 4 levels): for [`Segmentation::Dog`], where tiles of bare bank have
+/// no two classes.
+fn frame_levels(pixels: &[u8], width: usize, height: usize) -> Option<Levels> {
+    let mut hist = [0u32; 64];
+    let step_y = if height > 1 { 2 } else { 1 };
+    for y in (0..height).step_by(step_y) {
+        for &p in pixels[y * width..(y + 1) * width].iter().step_by(2) {
+            hist[(p >> 2) as usize] += 1;
+        }
+    }
+    let s = otsu(&hist)?;
+    let to_level = |bin: f64| bin * 4.0 + 1.5;
+    Some(Levels {
+        low: to_level(s.mean_low),
+        high: to_level(s.mean_high),
+        separability: s.separability,
+    })
 }
 
 /// Adds every `STRIDE`-th pixel of `seg`, in bins of 2^`SHIFT` grey levels (`SHIFT` ≥ 2),

@@ -107,6 +107,22 @@ pub(crate) fn measure_short_rows(f: &FrameRef, e: &EdgeContext, slots: &mut Edge
     }
 }
 
+/// The rows and columns a cup turned by the configured hint leaves empty at one end of its
+/// box: ⌈w·|sin a|⌉ rows beside each short side, ⌈h·|sin a|⌉ columns beside each long one
+/// (none for an axis-aligned hint).
+#[inline]
+pub(crate) fn rotation_trim(cfg: &DetectorConfig) -> (i32, i32) {
+    if cfg.angle_hint_rad == 0.0 {
+        return (0, 0);
+    }
+    let s = cfg.angle_hint_rad.sin().abs();
+    // (A hair below whole pixels rounds down: the blurred outline's box is whole pixels.)
+    (
+        (cfg.cup_w_px * s - 0.05).ceil().max(0.0) as i32,
+        (cfg.cup_h_px * s - 0.05).ceil().max(0.0) as i32,
+    )
+}
+
 /// Gradient peaks along the four sides of a blob (away from the rounded corners): columns
 /// for the top and bottom, rows for the left and right, one slot per profile.
 /// Every fourth profile's curvature goes to `kappa` (vertical, horizontal profiles); the
@@ -130,6 +146,11 @@ pub(crate) fn collect_edges(
     let min_g = (0.25 * contrast) as i32;
     let (x0, x1, y0, y1) = (b.x0 as i32, b.x1 as i32, b.y0 as i32, b.y1 as i32);
     let (mx, my) = (3, 1);
+    // A cup turned by a (the hint) does not fill its box: each side's ends stop short of the
+    // box by the other dimension × |sin a| at one end (for a > 0 the left side at the
+    // box's top, the top side at its right), where that side's profiles would cross bank.
+    let (trim_rows, trim_cols) = rotation_trim(cfg);
+    let a_pos = cfg.angle_hint_rad > 0.0;
     // Differences two samples from the peak reach 3 px out: only where the gap to the
     // neighbouring cup leaves 3 px on each side.
     let reach = [
@@ -147,10 +168,11 @@ pub(crate) fn collect_edges(
         // Every profile searches ±2 px around the box edge (enough for the drift of a side
         // rotated by a few degrees), so profiles do not depend on each other.
         let near = start;
-        let (from, to) = if vertical {
-            (x0 + mx, x1 - mx)
-        } else {
-            (y0 + my, y1 - my)
+        let (from, to) = match (side, a_pos) {
+            (TOP, true) | (BOTTOM, false) => (x0 + mx + trim_cols, x1 - mx),
+            (TOP, false) | (BOTTOM, true) => (x0 + mx, x1 - mx - trim_cols),
+            (LEFT, true) | (RIGHT, false) => (y0 + my, y1 - my - trim_rows),
+            _ => (y0 + my + trim_rows, y1 - my),
         };
         let across0 = if vertical { c[1] } else { c[0] } as f32;
         let r = reach[usize::from(!vertical)] as usize;

@@ -5,10 +5,12 @@
 //! morphology, components, a centre per cup, grid completion); see each module.
 
 pub mod binary;
+pub mod calib;
 mod centres;
 pub mod components;
 mod defects;
 pub mod detector;
+pub mod dog;
 mod edgefit;
 pub mod edges;
 mod frame;
@@ -20,4 +22,5 @@ mod types;
 
 pub use detector::{
     Algorithm, CupResult, CupStatus, DetectError, Detection, Detector, DetectorConfig, PeakWidth, Polarity, Rejection,
+    Segmentation,
 };

@@ -1,7 +1,10 @@
-//! `vision-proc`: the offline CLI around the detection library (`detect`, `eval`). The live
+//! `vision-proc`: the offline CLI around the detection library (`detect`, `calibrate`,
+//! `focus`, `eval`, `annotate`). The live
 //! process comes with the pipeline.
 
+mod calibrate;
 mod eval;
+mod eval_calib;
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
@@ -36,8 +39,47 @@ enum Command {
         #[arg(required = true)]
         images: Vec<PathBuf>,
     },
+    /// Calibration of full frames (VGA): focus, the grid angle (grid fit and the paper's
+    /// Hough transform), the centres of every fully visible cup and the upper-left one.
+    /// Exits with an error, after writing the JSON, when a frame's grid is turned beyond
+    /// `--max-angle-deg` or has no grid.
+    Calibrate {
+        /// auto, bright or dark.
+        #[arg(long, default_value = "auto")]
+        polarity: String,
+        /// Largest grid angle that lets servoing start, degrees.
+        #[arg(long, default_value_t = 1.0)]
+        max_angle_deg: f64,
+        /// Flat-field reference frames (bare bank or a blank target, same light), divided
+        /// out of every image first.
+        #[arg(long)]
+        flat: Vec<PathBuf>,
+        /// Run the calibration N times over all images and report per-frame timing.
+        #[arg(long)]
+        repeat: Option<usize>,
+        /// Write the JSON here instead of standard output.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        #[arg(required = true)]
+        images: Vec<PathBuf>,
+    },
+    /// Focus search: the Laplacian sharpness of each image of a sweep and the sharpest
+    /// camera height.
+    Focus {
+        /// Camera height of each image, µm, in the images' order (comma-separated).
+        #[arg(long, value_delimiter = ',', allow_hyphen_values = true, required = true)]
+        z_um: Vec<f64>,
+        /// Write the JSON here instead of standard output.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        #[arg(required = true)]
+        images: Vec<PathBuf>,
+    },
     /// Accuracy report of every method on seeded rendered frames with exact ground truth.
     Eval(eval::EvalArgs),
+    /// Calibration and homing report on seeded rendered full frames: grid-fit and Hough
+    /// angle errors, centre errors, the upper-left cup, homing through a simulated stage.
+    EvalCalibration(eval_calib::EvalCalibArgs),
     /// Draw the detection onto each image, enlarged: measured centres green, filled
     /// positions red, rejected blobs yellow; writes `<name>.annotated.png` into OUT.
     Annotate {
@@ -69,11 +111,11 @@ struct ImageOut {
 }
 
 #[derive(Serialize)]
-struct Timing {
-    frames: usize,
-    median_ns: u64,
-    p99_ns: u64,
-    max_ns: u64,
+pub(crate) struct Timing {
+    pub(crate) frames: usize,
+    pub(crate) median_ns: u64,
+    pub(crate) p99_ns: u64,
+    pub(crate) max_ns: u64,
 }
 
 #[derive(Serialize)]
@@ -84,14 +126,14 @@ struct DetectOut {
     timing: Option<Timing>,
 }
 
-struct Loaded {
-    name: String,
-    width: usize,
-    height: usize,
-    pixels: Vec<u8>,
+pub(crate) struct Loaded {
+    pub(crate) name: String,
+    pub(crate) width: usize,
+    pub(crate) height: usize,
+    pub(crate) pixels: Vec<u8>,
 }
 
-fn load_grey(path: &PathBuf) -> Result<Loaded> {
+pub(crate) fn load_grey(path: &PathBuf) -> Result<Loaded> {
     let img = image::ImageReader::open(path)
         .with_context(|| format!("cannot open {}", path.display()))?
         .with_guessed_format()
@@ -127,7 +169,38 @@ fn load_grey(path: &PathBuf) -> Result<Loaded> {
     })
 }
 
-fn percentile(sorted: &[u64], p: f64) -> u64 {
+/// Runs `run` `n` times over all frames, timing each call; sets each output's time to its
+/// frame's median (through `set`) and returns the figures over all calls.
+pub(crate) fn time_frames<O>(
+    loaded: &[Loaded],
+    n: usize,
+    out: &mut [O],
+    set: impl Fn(&mut O, u64),
+    mut run: impl FnMut(&Loaded),
+) -> Timing {
+    let mut per_image: Vec<Vec<u64>> = vec![Vec::with_capacity(n); loaded.len()];
+    for _ in 0..n {
+        for (k, l) in loaded.iter().enumerate() {
+            let t0 = Instant::now();
+            run(l);
+            per_image[k].push(t0.elapsed().as_nanos() as u64);
+        }
+    }
+    for (o, t) in out.iter_mut().zip(per_image.iter_mut()) {
+        t.sort_unstable();
+        set(o, percentile(t, 0.5));
+    }
+    let mut all: Vec<u64> = per_image.into_iter().flatten().collect();
+    all.sort_unstable();
+    Timing {
+        frames: all.len(),
+        median_ns: percentile(&all, 0.5),
+        p99_ns: percentile(&all, 0.99),
+        max_ns: all.last().copied().unwrap_or(0),
+    }
+}
+
+pub(crate) fn percentile(sorted: &[u64], p: f64) -> u64 {
     if sorted.is_empty() {
         return 0;
     }
@@ -176,28 +249,16 @@ fn detect(
         });
     }
     let timing = repeat.map(|n| {
-        let mut per_image: Vec<Vec<u64>> = vec![Vec::with_capacity(n); loaded.len()];
-        for _ in 0..n {
-            for (k, l) in loaded.iter().enumerate() {
-                let t0 = Instant::now();
+        time_frames(
+            &loaded,
+            n,
+            &mut out,
+            |o, t| o.time_ns = t,
+            |l| {
                 let r = detector.detect(&l.pixels, l.width, l.height);
-                let dt = t0.elapsed().as_nanos() as u64;
                 std::hint::black_box(&r);
-                per_image[k].push(dt);
-            }
-        }
-        for (o, t) in out.iter_mut().zip(per_image.iter_mut()) {
-            t.sort_unstable();
-            o.time_ns = percentile(t, 0.5);
-        }
-        let mut all: Vec<u64> = per_image.into_iter().flatten().collect();
-        all.sort_unstable();
-        Timing {
-            frames: all.len(),
-            median_ns: percentile(&all, 0.5),
-            p99_ns: percentile(&all, 0.99),
-            max_ns: all.last().copied().unwrap_or(0),
-        }
+            },
+        )
     });
     let doc = DetectOut {
         algo: algorithm.name(),
@@ -222,7 +283,17 @@ fn main() -> Result<()> {
             json,
             images,
         } => detect(&algo, &polarity, repeat, json, images),
+        Command::Calibrate {
+            polarity,
+            max_angle_deg,
+            flat,
+            repeat,
+            json,
+            images,
+        } => calibrate::run(&polarity, max_angle_deg, &flat, repeat, json, &images),
+        Command::Focus { z_um, json, images } => calibrate::focus(&z_um, json, &images),
         Command::Eval(args) => eval::run(&args),
+        Command::EvalCalibration(args) => eval_calib::run(&args),
         Command::Annotate {
             algo,
             polarity,

@@ -71,6 +71,24 @@ pub struct DetectorConfig {
     /// Width of the gradient peak for `edgefit`: one per frame and direction (default), or
     /// fitted per profile.
     pub peak_width: PeakWidth,
+    /// The substrate's expected rotation in the image, radians (the grid's x axis is
+    /// (cos a, sin a)): known from calibration, or a first look at a full frame. The size
+    /// test, the sides' profiles and the interior check allow for the tilted outline it
+    /// gives a cup's bounding box. 0 = axis-aligned, the ROI's default (cups within ±1°).
+    pub angle_hint_rad: f64,
+    /// How cups are told from the bank before they are measured.
+    pub segmentation: Segmentation,
+}
+
+/// How the detector separates cups from the bank.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Segmentation {
+    /// Otsu's threshold per tile of about one pitch (the on-line step): every tile of an
+    /// ROI frame holds cup and bank.
+    Tiles,
+    /// A Difference of Gaussians thresholded just above zero (the homing step on full
+    /// frames, where whole regions are bare bank or the substrate's edge): see `dog`.
+    Dog,
 }
 
 impl Default for DetectorConfig {
@@ -87,6 +105,8 @@ impl Default for DetectorConfig {
             max_width: 1024,
             max_height: 1024,
             peak_width: PeakWidth::PerFrame,
+            angle_hint_rad: 0.0,
+            segmentation: Segmentation::Tiles,
         }
     }
 }
@@ -195,6 +215,10 @@ pub struct Detection {
     pub contrast: f64,
     /// The frame had more structure than the work caps allow (noise, a checkerboard).
     pub overflow: bool,
+    /// The frame's gradient-peak widths (1σ, px) across horizontal and vertical edges, from
+    /// the median log-curvature of their profiles (edgefit only; `None` otherwise or without
+    /// edges): the PSF and pixel blur together, so defocus shows here.
+    pub edge_width_px: Option<[f32; 2]>,
 }
 
 impl Detection {

@@ -511,3 +511,134 @@ fn annotate_draws_the_detection_enlarged() {
     let err = run_failing(dir.path(), &["annotate", "--out", "marked", "missing.png"]);
     assert!(err.contains("missing.png"), "{err}");
 }
+
+/// Renders the VGA scenario of `seed` as `dir/name`, optionally turned to `angle_deg`.
+fn render_vga_file(dir: &Path, name: &str, seed: u64, angle_deg: Option<f64>) -> (PathBuf, FrameTruth) {
+    let (scene, mut view) = sim::vga_scenario(seed, 1.0);
+    if let Some(a) = angle_deg {
+        view.angle_rad = a.to_radians();
+    }
+    let f = sim::render_vga(&mut Renderer::new(), &scene, &view, seed);
+    let path = dir.join(name);
+    write_frame(&path, f.width, f.height, &f.pixels, &f.truth).expect("write frame");
+    (path, f.truth)
+}
+
+/// `vision-proc calibrate [--json OUT] IMAGE...`: `{"images": [{"file", "focus",
+/// "angle_deg", "angle_hough_deg", "upper_left", "centres", "time_ns"}]}`.
+#[test]
+fn calibrate_contract() {
+    let dir = TempDir::new("calibrate");
+    let (_, ta) = render_vga_file(dir.path(), "a.png", 4000, Some(0.6));
+    let (_, tb) = render_vga_file(dir.path(), "b.png", 4001, Some(-0.3));
+    let doc = run_json(dir.path(), &["calibrate", "a.png", "b.png"]);
+    assert_eq!(keys(&doc), set(&["images"]));
+    let images = doc["images"].as_array().expect("images");
+    assert_eq!(images.len(), 2);
+    for (im, (name, truth)) in images.iter().zip([("a.png", &ta), ("b.png", &tb)]) {
+        assert_eq!(
+            keys(im),
+            set(&[
+                "file",
+                "focus",
+                "angle_deg",
+                "angle_hough_deg",
+                "upper_left",
+                "centres",
+                "time_ns"
+            ])
+        );
+        assert_eq!(im["file"], name);
+        assert!(im["focus"].as_f64().expect("focus") > 1.0);
+        assert!(im["time_ns"].as_u64().expect("time") > 0);
+        let a = im["angle_deg"].as_f64().expect("angle");
+        let h = im["angle_hough_deg"].as_f64().expect("hough angle");
+        assert!((a - truth.angle_rad.to_degrees()).abs() < 0.01, "{name}: {a}");
+        assert!((h - truth.angle_rad.to_degrees()).abs() < 0.3, "{name}: {h}");
+        let centres = points(&im["centres"]);
+        assert_centres_match(&centres, truth, 0.1, name);
+        let ul: Vec<f64> = im["upper_left"]
+            .as_array()
+            .expect("upper_left")
+            .iter()
+            .map(|v| v.as_f64().expect("number"))
+            .collect();
+        let corner = truth.cups.iter().find(|c| (c.row, c.col) == (0, 0)).expect("corner");
+        assert!((ul[0] - corner.x).hypot(ul[1] - corner.y) < 0.1, "{name}: {ul:?}");
+    }
+    // --json writes the file; --repeat adds timing.
+    let out = run(
+        dir.path(),
+        &["calibrate", "--repeat", "2", "--json", "out.json", "a.png"],
+    );
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let doc: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("out.json")).expect("out.json")).expect("JSON");
+    assert_eq!(keys(&doc), set(&["images", "timing"]));
+    assert_eq!(doc["timing"]["frames"], 2);
+}
+
+#[test]
+fn calibrate_refuses_a_turned_or_blank_substrate_after_writing_the_json() {
+    let dir = TempDir::new("calibrate-refuse");
+    render_vga_file(dir.path(), "turned.png", 4002, Some(1.8));
+    let stderr = run_failing(dir.path(), &["calibrate", "--json", "out.json", "turned.png"]);
+    assert!(
+        stderr.contains("turned.png") && stderr.contains("beyond the 1.000°"),
+        "{stderr}"
+    );
+    let doc: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("out.json")).expect("out.json")).expect("JSON");
+    let a = doc["images"][0]["angle_deg"].as_f64().expect("angle");
+    assert!((a - 1.8).abs() < 0.01, "{a}");
+    // The limit is configurable.
+    let doc = run_json(dir.path(), &["calibrate", "--max-angle-deg", "2", "turned.png"]);
+    assert!(doc["images"][0]["angle_deg"].is_number());
+    // A blank frame: no grid; null angles and upper-left, and a refusal.
+    let blank = dir.join("blank.png");
+    image::save_buffer(&blank, &vec![120u8; 659 * 493], 659, 493, image::ExtendedColorType::L8).expect("png");
+    let stderr = run_failing(dir.path(), &["calibrate", "--json", "blank.json", "blank.png"]);
+    assert!(
+        stderr.contains("blank.png") && stderr.contains("no cup grid"),
+        "{stderr}"
+    );
+    let doc: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("blank.json")).expect("json")).expect("JSON");
+    assert!(doc["images"][0]["angle_deg"].is_null() && doc["images"][0]["upper_left"].is_null());
+    // The errors of `detect`.
+    let stderr = run_failing(dir.path(), &["calibrate", "missing.png"]);
+    assert!(stderr.contains("missing.png"), "{stderr}");
+    let stderr = run_failing(dir.path(), &["calibrate", "--polarity", "grey", "turned.png"]);
+    assert!(stderr.contains("grey"), "{stderr}");
+}
+
+#[test]
+fn focus_command_finds_the_sharpest_frame() {
+    let dir = TempDir::new("focus");
+    let (scene, view) = sim::vga_scenario(4003, 1.0);
+    let focus = sim::Focus::default();
+    let mut names = Vec::new();
+    let mut zs = Vec::new();
+    for k in -3i32..=3 {
+        let z = 15.0 * k as f64;
+        let v = sim::VgaView {
+            sigma_px: focus.sigma_px(z),
+            ..view
+        };
+        let f = sim::render_vga(&mut Renderer::new(), &scene, &v, 10 + k as u64);
+        let name = format!("z{k}.png");
+        write_frame(&dir.join(&name), f.width, f.height, &f.pixels, &f.truth).expect("write");
+        names.push(name);
+        zs.push(format!("{z}"));
+    }
+    let z_arg = zs.join(",");
+    let mut args = vec!["focus", "--z-um", z_arg.as_str()];
+    args.extend(names.iter().map(|s| s.as_str()));
+    let doc = run_json(dir.path(), &args);
+    assert_eq!(keys(&doc), set(&["frames", "best"]));
+    assert_eq!(doc["frames"].as_array().expect("frames").len(), 7);
+    assert_eq!(doc["best"]["file"], "z0.png");
+    assert_eq!(doc["best"]["z_um"], 0.0);
+    let stderr = run_failing(dir.path(), &["focus", "--z-um", "0,1", "z0.png"]);
+    assert!(stderr.contains("2 heights for 1 images"), "{stderr}");
+}

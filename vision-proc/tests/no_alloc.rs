@@ -35,8 +35,12 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
+/// The count is global: one test at a time counts.
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 #[test]
 fn detect_never_allocates() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let mut r = Renderer::new();
     // Clean, dark (auto polarity retries the other one), defects, low contrast, and junk.
     let mut frames: Vec<Vec<u8>> = [Preset::Clean, Preset::Dark, Preset::Defects, Preset::LowContrast]
@@ -71,4 +75,35 @@ fn detect_never_allocates() {
         );
         assert_eq!(n, 0, "{}: {n} allocations in {} frames", algorithm.name(), frames.len());
     }
+}
+
+#[test]
+fn homing_measurement_never_allocates_once_warm() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    use vision_proc::calib::{CalibConfig, Calibration, Calibrator};
+    let mut r = Renderer::new();
+    let frames: Vec<(Vec<u8>, f64)> = (0..4)
+        .map(|s| {
+            let (scene, view) = sim::vga_scenario(600 + s, 1.0);
+            (sim::render_vga(&mut r, &scene, &view, s).pixels, view.angle_rad)
+        })
+        .collect();
+    let (w, h) = (sim::VGA_WIDTH, sim::VGA_HEIGHT);
+    let mut cal = Calibrator::new(CalibConfig::default());
+    let mut out = Calibration::default();
+    // A first round sizes the result's and the calibrator's lists.
+    for (f, a) in &frames {
+        cal.measure_into(f, w, h, *a, &mut out).expect("frame");
+    }
+    ALLOCATIONS.store(0, Ordering::Relaxed);
+    COUNTING.store(true, Ordering::Relaxed);
+    let mut measured = 0;
+    for (f, a) in &frames {
+        cal.measure_into(f, w, h, *a, &mut out).expect("frame");
+        measured += out.centres.len();
+    }
+    COUNTING.store(false, Ordering::Relaxed);
+    let n = ALLOCATIONS.load(Ordering::Relaxed);
+    assert!(measured > 400, "the frames have cups ({measured})");
+    assert_eq!(n, 0, "{n} allocations in {} full frames", frames.len());
 }

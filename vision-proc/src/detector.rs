@@ -32,6 +32,17 @@ const DOG_THRESHOLD: f64 = 0.05;
 /// Largest number of threshold tiles across and down.
 const MAX_TILES: usize = 32;
 
+/// Threshold tiles across and down for a frame: about one pitch each, at most
+/// [`MAX_TILES`]. (Monotone in the frame's size, so a detector's buffers, sized for its
+/// largest frame, hold any smaller frame's tiles.)
+#[inline]
+fn tile_counts(cfg: &DetectorConfig, width: usize, height: usize) -> (usize, usize) {
+    (
+        ((width as f64 / cfg.pitch_x_px).round() as usize).clamp(1, MAX_TILES),
+        ((height as f64 / cfg.pitch_y_px).round() as usize).clamp(1, MAX_TILES),
+    )
+}
+
 /// The work caps of a detector, from its largest frame: room for every cup position of a
 /// full frame (with a pitch to spare around it), four blobs per cup, and a run per cup row
 /// and frame row four times over.
@@ -161,8 +172,7 @@ impl Detector {
         let caps = Caps::for_frame(&config, w, h);
         let max_cups = caps.cups;
         let tiles = {
-            let ntx = ((w as f64 / config.pitch_x_px.max(1.0)).round() as usize).clamp(1, MAX_TILES);
-            let nty = ((h as f64 / config.pitch_y_px.max(1.0)).round() as usize).clamp(1, MAX_TILES);
+            let (ntx, nty) = tile_counts(&config, w, h);
             ntx * nty
         };
         Self {
@@ -330,8 +340,7 @@ impl Detector {
         let sparse = self.config.algorithm == Algorithm::EdgeFit;
         let shift: u32 = if sparse { 3 } else { 2 };
         let to_level = |bin: f64| bin * (1 << shift) as f64 + ((1 << shift) as f64 - 1.0) / 2.0;
-        let ntx = ((width as f64 / self.config.pitch_x_px).round() as usize).clamp(1, MAX_TILES);
-        let nty = ((height as f64 / self.config.pitch_y_px).round() as usize).clamp(1, MAX_TILES);
+        let (ntx, nty) = tile_counts(&self.config, width, height);
         let tiles = ntx * nty;
         for h in &mut self.hist[..tiles] {
             *h = [0; BINS];

@@ -19,10 +19,11 @@ use crate::binary::BitImage;
 ///
 /// The coarse Gaussian is taken at half resolution: the frame averaged over 2 × 2 blocks,
 /// blurred there, and interpolated back (bilinear, rows first). Block averaging and the
-/// interpolation are low-passes too (variances 1/4 px² and about 2/3 px² at full
-/// resolution), so the half-resolution σ is reduced to keep the total variance σ²_coarse;
-/// at σ_coarse ≥ 2 px the result is within a fraction of a grey level of the direct
-/// Gaussian (see the tests), at a sixth of its cost.
+/// interpolation are low-passes too (variances 1/4 px² and 3/4 px² at full
+/// resolution), so the half-resolution σ is reduced to keep the total variance σ²_coarse.
+/// On a frame of bright boxes (contrast 135 levels) with σ_coarse 5.5 px, D differs from
+/// the direct Gaussians' by at most about a grey level where it crosses the threshold (see
+/// the tests).
 #[derive(Debug, Clone)]
 pub struct Dog {
     fine: Vec<f32>,
@@ -52,8 +53,8 @@ impl Dog {
     pub fn new(sigma_fine: f64, sigma_coarse: f64, max_width: usize, max_height: usize) -> Self {
         let sigma_coarse = sigma_coarse.max(sigma_fine + 0.3).max(2.0);
         // Variances added at full resolution by the 2 × 2 mean (1/4) and by the bilinear
-        // interpolation from a grid of 2 px (2²/6 per axis, averaged over the phases).
-        let half_sigma = ((sigma_coarse * sigma_coarse - 0.25 - 4.0 / 6.0).max(0.25)).sqrt() / 2.0;
+        // interpolation from a grid of 2 px at the fixed phases ¼ and ¾ (¼·¾·2² = ¾ px²).
+        let half_sigma = ((sigma_coarse * sigma_coarse - 0.25 - 0.75).max(0.25)).sqrt() / 2.0;
         let (hw, hh) = (max_width.div_ceil(2), max_height.div_ceil(2));
         Self {
             fine: half_kernel(sigma_fine.max(0.3)),

@@ -146,9 +146,12 @@ pub(crate) fn collect_edges(
     let min_g = (0.25 * contrast) as i32;
     let (x0, x1, y0, y1) = (b.x0 as i32, b.x1 as i32, b.y0 as i32, b.y1 as i32);
     let (mx, my) = (3, 1);
-    // A cup turned by a (the hint) does not fill its box: each side's ends stop short of the
-    // box by the other dimension × |sin a| at one end (for a > 0 the left side at the
-    // box's top, the top side at its right), where that side's profiles would cross bank.
+    // A cup turned by a (the hint) does not fill its box: each side covers only part of the
+    // box's extent along it, missing the other dimension × |sin a| at one end, where its
+    // profiles would cross bank. For a > 0 (clockwise) the left side sits in the box's
+    // upper part, so its rows are trimmed at the bottom (the right side's at the top), and
+    // the top side in the box's right part, so its columns are trimmed at the left (the
+    // bottom side's at the right); for a < 0 the other way round.
     let (trim_rows, trim_cols) = rotation_trim(cfg);
     let a_pos = cfg.angle_hint_rad > 0.0;
     // Differences two samples from the peak reach 3 px out: only where the gap to the

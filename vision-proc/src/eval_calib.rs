@@ -38,6 +38,8 @@ pub fn run(args: &EvalCalibArgs) -> Result<()> {
     let mut cal = Calibrator::new(CalibConfig::default());
     let (mut errs, mut grid, mut hough, mut predicted) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let (mut missed, mut visible, mut false_cups, mut ul_right, mut no_hough) = (0, 0, 0, 0, 0);
+    // Intact cups whose rectangle is inside but less than a pixel from the frame's edge.
+    let (mut edge_cups, mut edge_measured, mut edge_errs) = (0, 0, Vec::new());
     for n in 0..args.frames {
         let seed = args.seed + 20_000_000 + n;
         let (scene, view) = vga_scenario(seed, args.max_angle_deg);
@@ -54,6 +56,23 @@ pub fn run(args: &EvalCalibArgs) -> Result<()> {
                 errs.push(e);
             } else {
                 missed += 1;
+            }
+        }
+        for t in f
+            .truth
+            .cups
+            .iter()
+            .filter(|t| t.margin_px >= 0.0 && t.margin_px < 1.0 && t.defect.is_none())
+        {
+            edge_cups += 1;
+            let e = c
+                .centres
+                .iter()
+                .map(|p| (p[0] - t.x).hypot(p[1] - t.y))
+                .fold(f64::INFINITY, f64::min);
+            if e < 0.5 {
+                edge_measured += 1;
+                edge_errs.push(e);
             }
         }
         false_cups += c
@@ -110,9 +129,13 @@ pub fn run(args: &EvalCalibArgs) -> Result<()> {
     );
     println!(
         "\nfully visible intact cups: {visible}, missed {missed}; measured centres that are no cup: {false_cups}; \
-         upper-left cup right: {ul_right}/{}; frames without a Hough angle: {no_hough}; grids fitted: {}",
+         upper-left cup right: {ul_right}/{}; frames without a Hough angle: {no_hough}; grids fitted: {}; \
+         cups within a pixel of the frame's edge (rectangle inside): {edge_measured} of {edge_cups} measured, \
+         RMS {:.4} px / max {:.4} px",
         args.frames,
-        grid.len()
+        grid.len(),
+        rms(&edge_errs),
+        max(&edge_errs)
     );
     if args.homing == 0 {
         return Ok(());
@@ -129,7 +152,7 @@ pub fn run(args: &EvalCalibArgs) -> Result<()> {
         }
         let mut homing = Homing::new(HomingConfig::default());
         let mut stage = Rng::new(seed).fork(9);
-        let (mut settled, mut hint) = (true, None);
+        let (mut settled, mut hint) = (0u32, None);
         let mut result = None;
         for frame in 0..64u64 {
             let f = render_vga(&mut renderer, &scene, &view, seed * 1000 + frame);
@@ -139,12 +162,13 @@ pub fn run(args: &EvalCalibArgs) -> Result<()> {
             };
             hint = c.angle_rad.or(hint);
             match homing.step(&c, settled) {
-                HomingStep::Move { delta_view_um } => {
+                HomingStep::Move { id, delta_view_um } => {
+                    // (This stage arrives and settles before the next frame.)
                     view.view_um[0] += delta_view_um[0] + stage.range(-1.5, 1.5);
                     view.view_um[1] += delta_view_um[1] + stage.range(-1.5, 1.5);
-                    settled = false;
+                    settled = id;
                 }
-                HomingStep::Wait => settled = true,
+                HomingStep::Wait => {}
                 HomingStep::Done(r) => {
                     result = Some(Ok(r));
                     break;

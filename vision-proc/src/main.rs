@@ -41,8 +41,8 @@ enum Command {
     },
     /// Calibration of full frames (VGA): focus, the grid angle (grid fit and the paper's
     /// Hough transform), the centres of every fully visible cup and the upper-left one.
-    /// Exits with an error, after writing the JSON, when a frame's grid is turned beyond
-    /// `--max-angle-deg` or has no grid.
+    /// Exits with an error, after writing the JSON, when a frame has no grid, is out of
+    /// focus (edges wider than 1.5 px, 1σ) or is turned beyond `--max-angle-deg`.
     Calibrate {
         /// auto, bright or dark.
         #[arg(long, default_value = "auto")]
@@ -90,6 +90,10 @@ enum Command {
         /// Enlargement factor.
         #[arg(long, default_value_t = 6)]
         scale: u32,
+        /// Full frames: draw the calibration's cups instead (measured green, grid-filled
+        /// red, the upper-left cup in blue with a box), `--algo` ignored.
+        #[arg(long)]
+        calibrate: bool,
         /// Output folder (created if missing).
         #[arg(long)]
         out: PathBuf,
@@ -298,13 +302,36 @@ fn main() -> Result<()> {
             algo,
             polarity,
             scale,
+            calibrate,
             out,
             images,
-        } => annotate(&algo, &polarity, scale, &out, &images),
+        } => annotate(&algo, &polarity, scale, calibrate, &out, &images),
     }
 }
 
-fn annotate(algo: &str, polarity: &str, scale: u32, out: &std::path::Path, images: &[PathBuf]) -> Result<()> {
+/// A cross of half-length `arm` at image point `c` (px) on an image enlarged `scale` times.
+fn cross(img: &mut image::RgbImage, c: [f64; 2], scale: u32, arm: i64, colour: [u8; 3]) {
+    let (w, h) = (img.width() as i64, img.height() as i64);
+    // Image coordinates have their origin at the centre of the top-left pixel.
+    let px = ((c[0] + 0.5) * scale as f64).floor() as i64;
+    let py = ((c[1] + 0.5) * scale as f64).floor() as i64;
+    for t in -arm..=arm {
+        for (x, y) in [(px + t, py), (px, py + t)] {
+            if x >= 0 && y >= 0 && x < w && y < h {
+                img.put_pixel(x as u32, y as u32, image::Rgb(colour));
+            }
+        }
+    }
+}
+
+fn annotate(
+    algo: &str,
+    polarity: &str,
+    scale: u32,
+    calibrate: bool,
+    out: &std::path::Path,
+    images: &[PathBuf],
+) -> Result<()> {
     let Some(algorithm) = Algorithm::parse(algo) else {
         bail!("unknown --algo {algo:?}: expected bbox, ruler, cog or edgefit");
     };
@@ -316,37 +343,68 @@ fn annotate(algo: &str, polarity: &str, scale: u32, out: &std::path::Path, image
     }
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let loaded = images.iter().map(load_grey).collect::<Result<Vec<_>>>()?;
+    let (max_width, max_height) = (
+        loaded.iter().map(|l| l.width).max().unwrap_or(1),
+        loaded.iter().map(|l| l.height).max().unwrap_or(1),
+    );
     let mut detector = Detector::new(DetectorConfig {
         algorithm,
         polarity,
-        max_width: loaded.iter().map(|l| l.width).max().unwrap_or(1),
-        max_height: loaded.iter().map(|l| l.height).max().unwrap_or(1),
+        max_width,
+        max_height,
         ..Default::default()
     });
+    let mut calibrator = calibrate.then(|| {
+        vision_proc::calib::Calibrator::new(vision_proc::calib::CalibConfig {
+            max_width,
+            max_height,
+            polarity,
+            ..Default::default()
+        })
+    });
     for l in &loaded {
-        let d = detector
-            .detect(&l.pixels, l.width, l.height)
-            .with_context(|| format!("cannot process {}", l.name))?;
         let (w, h) = (l.width as u32 * scale, l.height as u32 * scale);
         let mut img = image::RgbImage::from_fn(w, h, |x, y| {
             let p = l.pixels[(y / scale) as usize * l.width + (x / scale) as usize];
             image::Rgb([p, p, p])
         });
-        for c in &d.cups {
-            let (colour, arm) = match c.status {
-                vision_proc::CupStatus::Measured => ([0, 230, 0], 2 * scale as i64),
-                vision_proc::CupStatus::Filled => ([255, 40, 40], 2 * scale as i64),
-                vision_proc::CupStatus::Rejected => ([255, 200, 0], scale as i64),
-            };
-            // Image coordinates have their origin at the centre of the top-left pixel.
-            let px = ((c.x + 0.5) * scale as f64).floor() as i64;
-            let py = ((c.y + 0.5) * scale as f64).floor() as i64;
-            for t in -arm..=arm {
-                for (x, y) in [(px + t, py), (px, py + t)] {
-                    if x >= 0 && y >= 0 && x < w as i64 && y < h as i64 {
-                        img.put_pixel(x as u32, y as u32, image::Rgb(colour));
+        let arm = 2 * scale as i64;
+        if let Some(cal) = calibrator.as_mut() {
+            let c = cal
+                .calibrate(&l.pixels, l.width, l.height)
+                .with_context(|| format!("cannot process {}", l.name))?;
+            for &p in &c.centres {
+                cross(&mut img, p, scale, arm, [0, 230, 0]);
+            }
+            for &p in &c.filled {
+                cross(&mut img, p, scale, arm, [255, 40, 40]);
+            }
+            if let Some(ul) = c.upper_left {
+                cross(&mut img, ul, scale, 3 * arm, [40, 120, 255]);
+                let r = 4 * arm;
+                let (px, py) = (
+                    ((ul[0] + 0.5) * scale as f64) as i64,
+                    ((ul[1] + 0.5) * scale as f64) as i64,
+                );
+                for t in -r..=r {
+                    for (x, y) in [(px + t, py - r), (px + t, py + r), (px - r, py + t), (px + r, py + t)] {
+                        if x >= 0 && y >= 0 && x < w as i64 && y < h as i64 {
+                            img.put_pixel(x as u32, y as u32, image::Rgb([40, 120, 255]));
+                        }
                     }
                 }
+            }
+        } else {
+            let d = detector
+                .detect(&l.pixels, l.width, l.height)
+                .with_context(|| format!("cannot process {}", l.name))?;
+            for c in &d.cups {
+                let (colour, arm) = match c.status {
+                    vision_proc::CupStatus::Measured => ([0, 230, 0], arm),
+                    vision_proc::CupStatus::Filled => ([255, 40, 40], arm),
+                    vision_proc::CupStatus::Rejected => ([255, 200, 0], scale as i64),
+                };
+                cross(&mut img, [c.x, c.y], scale, arm, colour);
             }
         }
         let stem = std::path::Path::new(&l.name)

@@ -5,7 +5,7 @@
 
 use sim::{render_scene, render_vga, vga_scenario, CupTruth, FrameTruth, Renderer, Rng, Scene, VgaView, View};
 use sim::{Focus, VGA_HEIGHT, VGA_WIDTH};
-use vision_proc::calib::focus::focus_peak;
+use vision_proc::calib::focus::focus_search;
 use vision_proc::calib::homing::{Homing, HomingConfig, HomingError, HomingStep};
 use vision_proc::calib::shading::FlatField;
 use vision_proc::calib::{CalibConfig, CalibError, Calibration, Calibrator};
@@ -105,6 +105,72 @@ fn vga_frames_within_three_degrees() {
 }
 
 #[test]
+fn steep_rotations_and_magnification_off_nominal() {
+    // At ±2.9° the detector's allowance for the tilted outline matters: with it, centres
+    // stay at the clean-frame accuracy (≈ 0.013 px RMS; turned the wrong way it was 0.021).
+    let mut renderer = Renderer::new();
+    let mut cal = Calibrator::new(CalibConfig::default());
+    let mut sq = Vec::new();
+    for (seed, deg) in [(3050u64, 2.9f64), (3051, -2.9), (3052, 2.9), (3053, -2.9)] {
+        let (scene, mut view) = vga_scenario(seed, 1.0);
+        view.angle_rad = deg.to_radians();
+        let f = render_vga(&mut renderer, &scene, &view, seed);
+        let c = cal.calibrate(&f.pixels, f.width, f.height).expect("calibrate");
+        sq.extend(check_centres(&format!("seed {seed} at {deg}°"), &f.truth, &c));
+    }
+    let rms = (sq.iter().sum::<f64>() / sq.len() as f64).sqrt();
+    println!("±2.9°: {} cups, RMS {rms:.4} px", sq.len());
+    assert!(rms <= 0.017, "centre RMS {rms:.4} px at ±2.9°");
+    // A lens that magnifies 5 % more or less than nominal: the grid's pitch is fitted, so
+    // the angle and the home cup stay right. At 8 % the detector's size test (nominal cup
+    // size) refuses many cups, yet what is left must not home onto a wrong cup.
+    for (seed, mag) in [
+        (3060u64, 1.05f64),
+        (3061, 0.95),
+        (3062, 1.05),
+        (3063, 0.95),
+        (3064, 1.08),
+        (3065, 0.92),
+    ] {
+        let (mut scene, view) = vga_scenario(seed, 1.0);
+        scene.optics.um_per_px /= mag;
+        let f = render_vga(&mut renderer, &scene, &view, seed);
+        let c = cal.calibrate(&f.pixels, f.width, f.height).expect("calibrate");
+        let tag = format!("seed {seed}, magnification {mag}");
+        let t = true_upper_left(&f.truth);
+        assert_eq!((t.row, t.col), (0, 0), "{tag}");
+        let Some(g) = c.grid else {
+            assert!((mag - 1.0f64).abs() > 0.06, "{tag}: no grid");
+            continue;
+        };
+        let ul = c.upper_left.expect("upper-left");
+        assert!(
+            dist(ul, [t.x, t.y]) < 0.5,
+            "{tag}: upper-left {ul:?}, truth ({:.2}, {:.2})",
+            t.x,
+            t.y
+        );
+        if (mag - 1.0f64).abs() > 0.06 {
+            continue;
+        }
+        assert!(
+            g.used as f64 >= 0.95 * c.centres.len() as f64,
+            "{tag}: {} of {} cups on the grid",
+            g.used,
+            c.centres.len()
+        );
+        let e = (c.angle_rad.expect("angle") - view.angle_rad).abs().to_degrees();
+        assert!(e <= 0.01, "{tag}: angle off by {e:.4}°");
+        let pitch = g.u[0].hypot(g.u[1]);
+        assert!((pitch - 44.0 * mag).abs() < 0.05, "{tag}: pitch {pitch:.3} px");
+        assert!(dist(ul, [t.x, t.y]) < 0.1, "{tag}: upper-left {ul:?}");
+        let sq = check_centres(&tag, &f.truth, &c);
+        let rms = (sq.iter().sum::<f64>() / sq.len() as f64).sqrt();
+        assert!(rms <= 0.03, "{tag}: centre RMS {rms:.4}");
+    }
+}
+
+#[test]
 fn dark_cups_and_a_missing_corner_cup() {
     let mut renderer = Renderer::new();
     let mut cal = Calibrator::new(CalibConfig::default());
@@ -146,18 +212,18 @@ fn focus_search_finds_the_sharpest_plane() {
         };
         let (scene, view) = vga_scenario(seed, 1.0);
         let step = 10.0;
-        let sweep: Vec<(f64, f64)> = (-6..=6)
+        let frames: Vec<(f64, Vec<u8>)> = (-6..=6)
             .map(|k| {
                 let z = k as f64 * step;
                 let v = VgaView {
                     sigma_px: focus.sigma_px(z),
                     ..view
                 };
-                let f = render_vga(&mut renderer, &scene, &v, seed * 100 + k as u64);
-                (z, vision_proc::calib::focus::sharpness(&f.pixels, f.width, f.height))
+                (z, render_vga(&mut renderer, &scene, &v, seed * 100 + k as u64).pixels)
             })
             .collect();
-        let p = focus_peak(&sweep).expect("a peak");
+        let sweep: Vec<(f64, &[u8])> = frames.iter().map(|(z, f)| (*z, f.as_slice())).collect();
+        let p = focus_search(&sweep, VGA_WIDTH, VGA_HEIGHT).expect("a peak");
         assert!(
             (p.z_um - best_z).abs() <= step,
             "best focus at {best_z} µm, the sweep's sharpest at {} µm",
@@ -229,9 +295,10 @@ fn flat_field_from_bare_bank() {
     assert!(rms <= 0.03, "RMS {rms:.4} after the flat field");
 }
 
-/// Homing through the simulated stage: each move lands within ±1.5 µm of where it was
-/// asked to (a stage with its own positioning error), the first frame after a move is
-/// taken while it still moves, then the stage reports settled.
+/// Homing through a simulated stage and camera: each move lands within ±1.5 µm of where it
+/// was asked to (a stage with its own positioning error) and takes three frames: the first
+/// was exposed before the move began (the camera's latency), the second on the way, the
+/// third after it settled. The stage reports the last move it has settled on.
 fn home(
     seed: u64,
     scene: &Scene,
@@ -242,9 +309,28 @@ fn home(
     let mut homing = Homing::new(HomingConfig::default());
     let mut stage = Rng::new(seed).fork(9);
     let mut view = start;
-    let mut settled = true;
+    // (target view, its move id, frames until it is reached)
+    let mut pending: Option<([f64; 2], u32, u32)> = None;
+    let mut settled = 0u32;
     let mut hint = None;
-    for frame in 0..64u64 {
+    let mut stale_waits = 0;
+    for frame in 0..96u64 {
+        if let Some((target, id, left)) = pending.as_mut() {
+            match *left {
+                2 => {} // exposed before the move began
+                1 => {
+                    view.view_um = [(view.view_um[0] + target[0]) / 2.0, (view.view_um[1] + target[1]) / 2.0];
+                }
+                _ => {
+                    view.view_um = *target;
+                    settled = *id;
+                }
+            }
+            *left = left.saturating_sub(1);
+            if settled == *id {
+                pending = None;
+            }
+        }
         let f = render_vga(&mut renderer, scene, &view, seed * 1000 + frame);
         // The first frame is a full calibration; later ones the per-frame measurement.
         let c = match hint {
@@ -254,17 +340,30 @@ fn home(
         .expect("frame");
         hint = c.angle_rad.or(hint);
         match homing.step(&c, settled) {
-            HomingStep::Move { delta_view_um } => {
-                view.view_um[0] += delta_view_um[0] + stage.range(-1.5, 1.5);
-                view.view_um[1] += delta_view_um[1] + stage.range(-1.5, 1.5);
-                settled = false;
+            HomingStep::Move { id, delta_view_um } => {
+                assert!(
+                    pending.is_none(),
+                    "seed {seed}: a move asked for while one is under way"
+                );
+                let target = [
+                    view.view_um[0] + delta_view_um[0] + stage.range(-1.5, 1.5),
+                    view.view_um[1] + delta_view_um[1] + stage.range(-1.5, 1.5),
+                ];
+                pending = Some((target, id, 2));
             }
-            HomingStep::Wait => settled = true,
-            HomingStep::Done(r) => return (view, Ok(r)),
+            HomingStep::Wait => stale_waits += 1,
+            HomingStep::Done(r) => {
+                assert_eq!(
+                    stale_waits,
+                    2 * r.moves,
+                    "seed {seed}: two frames of each move are not used"
+                );
+                return (view, Ok(r));
+            }
             HomingStep::Failed(e) => return (view, Err(e)),
         }
     }
-    panic!("seed {seed}: homing did not finish in 64 frames");
+    panic!("seed {seed}: homing did not finish in 96 frames");
 }
 
 #[test]

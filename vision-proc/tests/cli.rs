@@ -642,3 +642,35 @@ fn focus_command_finds_the_sharpest_frame() {
     let stderr = run_failing(dir.path(), &["focus", "--z-um", "0,1", "z0.png"]);
     assert!(stderr.contains("2 heights for 1 images"), "{stderr}");
 }
+
+#[test]
+fn annotate_calibrate_marks_every_cup_and_the_corner() {
+    let dir = TempDir::new("annotate-calibrate");
+    let (png, truth) = render_vga_file(dir.path(), "full.png", 4004, Some(0.4));
+    let out = run(
+        dir.path(),
+        &[
+            "annotate",
+            "--calibrate",
+            "--scale",
+            "1",
+            "--out",
+            "marked",
+            png.to_str().expect("path"),
+        ],
+    );
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let img = image::open(dir.join("marked").join("full.annotated.png"))
+        .expect("image")
+        .to_rgb8();
+    assert_eq!((img.width(), img.height()), (659, 493));
+    let mark = |x: f64, y: f64, colour: [u8; 3]| img.get_pixel((x + 0.5) as u32, (y + 0.5) as u32).0 == colour;
+    let corner = truth.cups.iter().find(|c| (c.row, c.col) == (0, 0)).expect("corner");
+    assert!(
+        mark(corner.x, corner.y, [40, 120, 255]),
+        "the corner cup is marked blue"
+    );
+    for t in truth.cups.iter().filter(|t| t.inside(1.0) && (t.row, t.col) != (0, 0)) {
+        assert!(mark(t.x, t.y, [0, 230, 0]), "no green mark at ({:.1}, {:.1})", t.x, t.y);
+    }
+}

@@ -107,6 +107,13 @@ pub fn focus_peak(sweep: &[(f64, f64)]) -> Option<FocusPeak> {
     })
 }
 
+/// The focus search over a sweep of (camera height, frame) pairs, frames `width × height`:
+/// each frame's [`sharpness`], then [`focus_peak`].
+pub fn focus_search(sweep: &[(f64, &[u8])], width: usize, height: usize) -> Option<FocusPeak> {
+    let values: Vec<(f64, f64)> = sweep.iter().map(|&(z, f)| (z, sharpness(f, width, height))).collect();
+    focus_peak(&values)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

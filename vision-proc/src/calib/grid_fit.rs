@@ -66,8 +66,12 @@ impl Default for GridFitConfig {
     }
 }
 
+/// The share of the cups a grid must fit.
+const MIN_USED: f64 = 0.8;
+
 /// Fits the grid to `centres` (image px), starting from the angle `angle0_rad`; needs 3
-/// cups that span two rows and two columns, else `None`.
+/// cups that span two rows and two columns, and gives `None` also when the grid leaves
+/// more than a fifth of the cups out or its RMS residual is over half `max_residual_px`.
 pub fn fit_grid(centres: &[[f64; 2]], angle0_rad: f64, frame_centre: [f64; 2], cfg: &GridFitConfig) -> Option<GridFit> {
     fit_grid_with(centres, angle0_rad, frame_centre, cfg, &mut Vec::new())
 }
@@ -105,7 +109,11 @@ pub fn fit_grid_with(
         .iter()
         .map(|p| (p[0] - origin[0]).hypot(p[1] - origin[1]))
         .fold(0.0, f64::max);
-    let mut radius = (4.0 * cfg.pitch_x_px).min(reach.max(1.0));
+    // Four pitches of the smaller kind: a few columns and rows, where an angle off by a
+    // few degrees or a scale off by a tenth still gives every cup its index.
+    let mut radius = (4.0 * cfg.pitch_x_px.min(cfg.pitch_y_px))
+        .max(1.5 * cfg.pitch_x_px.max(cfg.pitch_y_px))
+        .min(reach.max(1.0));
     loop {
         let last = radius >= reach;
         idx.clear();
@@ -135,7 +143,10 @@ pub fn fit_grid_with(
                     (inv[1][0] * d[0] + inv[1][1] * d[1]).round(),
                 ));
             }
-            return solve(centres, idx, &grid, limit);
+            let g = solve(centres, idx, &grid, limit)?;
+            // A grid that explains too few of the cups is not this frame's.
+            return (g.used as f64 >= MIN_USED * centres.len() as f64 && g.rms_px <= cfg.max_residual_px / 2.0)
+                .then_some(g);
         }
         radius = (radius * 2.0).min(reach);
     }
@@ -291,6 +302,24 @@ mod tests {
         );
         assert!(g.angle_sigma_rad.to_degrees() < 0.005 && g.angle_sigma_rad > 0.0);
         assert!((g.u[0].hypot(g.u[1]) - 44.88).abs() < 0.01);
+    }
+
+    #[test]
+    fn scale_and_first_angle_off() {
+        // A lens 7 % off nominal and a first angle 2° off: every cup still gets its index.
+        for (mag, a0) in [(1.07f64, -1.0f64), (0.93, 3.0), (1.05, 3.0)] {
+            let a = 1f64.to_radians();
+            let pts = grid_points(a, [15.0, 20.0], 14, 32, [44.0 * mag, 15.0 * mag]);
+            let g = fit_grid(&pts, a0.to_radians(), [329.0, 246.0], &GridFitConfig::default())
+                .unwrap_or_else(|| panic!("magnification {mag}, first angle {a0}°: no grid"));
+            assert_eq!(g.used, pts.len(), "magnification {mag}, first angle {a0}°");
+            assert!((g.angle_rad - a).abs() < 1e-9);
+        }
+        // A grid that leaves most cups out is refused rather than returned: two
+        // interleaved grids half a pitch apart.
+        let mut pts = grid_points(0.0, [15.0, 20.0], 14, 30, [44.0, 15.0]);
+        pts.extend(grid_points(0.0, [37.0, 27.5], 14, 30, [44.0, 15.0]));
+        assert!(fit_grid(&pts, 0.0, [329.0, 246.0], &GridFitConfig::default()).is_none());
     }
 
     #[test]

@@ -60,14 +60,17 @@ impl Default for HomingConfig {
 /// What homing asks for next.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum HomingStep {
-    /// Move the view by this much (substrate µm, x along a row, y down), then report the
-    /// stage settled.
+    /// Move the view by this much (substrate µm, x along a row, y down). Moves are
+    /// numbered from 1; frames count again once the stage reports move `id` done and
+    /// settled (see [`Homing::step`]).
     Move {
+        id: u32,
         delta_view_um: [f64; 2],
     },
-    /// The frame was taken while the stage was still moving: send the next one.
+    /// The frame was exposed before the stage had settled after the last move: send the
+    /// next one.
     Wait,
-    /// The upper-left cup is centred.
+    /// The upper-left cup is centred and the ROI chosen.
     Done(HomingResult),
     Failed(HomingError),
 }
@@ -108,6 +111,14 @@ pub enum HomingError {
         angle_deg: f64,
         margin_px: f64,
     },
+    #[error(
+        "the ROI's sub-pixel trim did not converge in {trims} moves (still {residual_px:.2} px off, margin {margin_px:.2} px): the stage does not move as commanded"
+    )]
+    TrimNotConverging {
+        trims: usize,
+        residual_px: f64,
+        margin_px: f64,
+    },
     #[error("the ROI around the upper-left cup would leave the sensor")]
     RoiOffSensor,
 }
@@ -117,8 +128,8 @@ pub enum HomingError {
 pub struct Homing {
     pub config: HomingConfig,
     moves: usize,
-    /// A move was asked for and the stage has not reported settling since.
-    moving: bool,
+    /// The id of the last move asked for (0: none yet).
+    last_move: u32,
     finished: bool,
     /// Sub-pixel trims made (the cup is centred from the first one on).
     trims: usize,
@@ -129,7 +140,7 @@ impl Homing {
         Self {
             config,
             moves: 0,
-            moving: false,
+            last_move: 0,
             finished: false,
             trims: 0,
         }
@@ -139,81 +150,99 @@ impl Homing {
         self.moves
     }
 
-    /// Takes the result of a full frame and whether the stage had settled when it was
-    /// exposed.
-    pub fn step(&mut self, frame: &Calibration, stage_settled: bool) -> HomingStep {
-        if self.finished {
+    /// Takes the result of a full frame and the id of the last move the stage had finished
+    /// and settled on before the frame's exposure began (0 before any move). Frames
+    /// exposed earlier than that, while the stage still moved or before it started (a
+    /// camera's latency), are not used: they would ask for the same move twice.
+    pub fn step(&mut self, frame: &Calibration, settled_move: u32) -> HomingStep {
+        if self.finished || settled_move < self.last_move {
             return HomingStep::Wait;
         }
-        if self.moving && !stage_settled {
-            return HomingStep::Wait;
-        }
-        self.moving = false;
         let cfg = self.config;
         let Some(ul) = frame.upper_left else {
-            self.finished = true;
-            return HomingStep::Failed(HomingError::NoCups);
+            return self.fail(HomingError::NoCups);
         };
         let centre = [(cfg.sensor[0] as f64 - 1.0) / 2.0, (cfg.sensor[1] as f64 - 1.0) / 2.0];
         let d = [ul[0] - centre[0], ul[1] - centre[1]];
         let error_px = d[0].hypot(d[1]);
         let angle = frame.angle_rad.or(frame.angle_hough_rad).unwrap_or(0.0);
-        // Once trimming, the cup stays within the tolerance plus the trims' half pixel.
+        // Once trimming, the cup may sit off the centre by the trims (≤ 0.71 px with a
+        // stage that moves as commanded) as well.
         let centred = error_px <= cfg.tolerance_px || (self.trims > 0 && error_px <= cfg.tolerance_px + 1.0);
-        if centred {
-            let Some(grid) = frame.grid else {
-                self.finished = true;
-                return HomingStep::Failed(HomingError::NoGrid);
-            };
-            let plan = match plan_roi(&cfg, ul, grid.u, grid.v, angle) {
-                Ok(p) => p,
-                Err(e) => {
-                    self.finished = true;
-                    return HomingStep::Failed(e);
-                }
-            };
-            let r = plan.residual_px;
-            let off = r[0].abs().max(r[1].abs());
-            // (A trim gains at most the residual: where that cannot reach the margin, stop.)
-            if off > cfg.trim_tolerance_px && self.trims < cfg.max_trims && plan.margin_px + off >= cfg.roi_margin_px {
-                self.trims += 1;
-                self.moves += 1;
-                self.moving = true;
-                return HomingStep::Move {
-                    delta_view_um: image_to_view_um(cfg.um_per_px, angle, r),
-                };
+        if !centred {
+            if self.moves >= cfg.max_moves {
+                return self.fail(HomingError::NotConverging {
+                    moves: self.moves,
+                    error_px,
+                });
             }
-            self.finished = true;
+            return self.move_by(image_to_view_um(cfg.um_per_px, angle, d));
+        }
+        let Some(grid) = frame.grid else {
+            return self.fail(HomingError::NoGrid);
+        };
+        let plan = match plan_roi(&cfg, ul, grid.u, grid.v, angle) {
+            Ok(p) => p,
+            Err(e) => return self.fail(e),
+        };
+        let r = plan.residual_px;
+        let off = r[0].abs().max(r[1].abs());
+        // A trim gains at most the residual: where even that misses the margin, the nine
+        // cups do not fit at this angle.
+        if plan.margin_px + off < cfg.roi_margin_px {
+            return self.fail(HomingError::RoiDoesNotFit {
+                w: cfg.roi[0],
+                h: cfg.roi[1],
+                angle_deg: angle.to_degrees(),
+                margin_px: plan.margin_px + off,
+            });
+        }
+        // Trim what is over the tolerance, or anything at all where the margin is short.
+        if off > cfg.trim_tolerance_px || (plan.margin_px < cfg.roi_margin_px && off > 0.02) {
+            if self.trims < cfg.max_trims {
+                self.trims += 1;
+                return self.move_by(image_to_view_um(cfg.um_per_px, angle, r));
+            }
             if plan.margin_px < cfg.roi_margin_px {
-                return HomingStep::Failed(HomingError::RoiDoesNotFit {
-                    w: cfg.roi[0],
-                    h: cfg.roi[1],
-                    angle_deg: angle.to_degrees(),
+                return self.fail(HomingError::TrimNotConverging {
+                    trims: self.trims,
+                    residual_px: off,
                     margin_px: plan.margin_px,
                 });
             }
-            return HomingStep::Done(HomingResult {
-                upper_left_px: ul,
-                error_px,
-                angle_rad: angle,
-                roi_offset: plan.offset,
-                roi_cups: plan.cups,
-                roi_margin_px: plan.margin_px,
-                moves: self.moves,
+        }
+        if plan.margin_px < cfg.roi_margin_px {
+            return self.fail(HomingError::RoiDoesNotFit {
+                w: cfg.roi[0],
+                h: cfg.roi[1],
+                angle_deg: angle.to_degrees(),
+                margin_px: plan.margin_px,
             });
         }
-        if self.moves >= cfg.max_moves {
-            self.finished = true;
-            return HomingStep::Failed(HomingError::NotConverging {
-                moves: self.moves,
-                error_px,
-            });
-        }
+        self.finished = true;
+        HomingStep::Done(HomingResult {
+            upper_left_px: ul,
+            error_px,
+            angle_rad: angle,
+            roi_offset: plan.offset,
+            roi_cups: plan.cups,
+            roi_margin_px: plan.margin_px,
+            moves: self.moves,
+        })
+    }
+
+    fn move_by(&mut self, delta_view_um: [f64; 2]) -> HomingStep {
         self.moves += 1;
-        self.moving = true;
+        self.last_move += 1;
         HomingStep::Move {
-            delta_view_um: image_to_view_um(cfg.um_per_px, angle, d),
+            id: self.last_move,
+            delta_view_um,
         }
+    }
+
+    fn fail(&mut self, e: HomingError) -> HomingStep {
+        self.finished = true;
+        HomingStep::Failed(e)
     }
 }
 
@@ -322,31 +351,58 @@ mod tests {
     #[test]
     fn moves_toward_the_cup_then_waits_then_trims_then_finishes() {
         let mut h = Homing::new(HomingConfig::default());
-        let step = h.step(&frame_with(Some([100.0, 50.0]), 0.0), true);
-        let HomingStep::Move { delta_view_um } = step else {
+        let step = h.step(&frame_with(Some([100.0, 50.0]), 0.0), 0);
+        let HomingStep::Move { id: 1, delta_view_um } = step else {
             panic!("{step:?}")
         };
         // The cup is 229 px left of and 196 px above the centre: the view moves that way.
         assert!((delta_view_um[0] - 6.0 * (100.0 - 329.0)).abs() < 1e-9);
         assert!((delta_view_um[1] - 6.0 * (50.0 - 246.0)).abs() < 1e-9);
-        assert_eq!(h.step(&frame_with(Some([200.0, 150.0]), 0.0), false), HomingStep::Wait);
+        // Frames exposed before move 1 had settled (the same view, or on the way) are not
+        // used: they would ask for the move again.
+        assert_eq!(h.step(&frame_with(Some([100.0, 50.0]), 0.0), 0), HomingStep::Wait);
+        assert_eq!(h.step(&frame_with(Some([200.0, 150.0]), 0.0), 0), HomingStep::Wait);
         // Centred within the tolerance: the middle cup (1, 1) at (373.3, 261.3) wants the
         // offset (307.8, 239.3); the ROI takes (308, 239) and a trim moves by the rest.
-        let step = h.step(&frame_with(Some([329.3, 246.3]), 0.0), true);
-        let HomingStep::Move { delta_view_um } = step else {
+        let step = h.step(&frame_with(Some([329.3, 246.3]), 0.0), 1);
+        let HomingStep::Move { id: 2, delta_view_um } = step else {
             panic!("{step:?}")
         };
         assert!((delta_view_um[0] - 6.0 * -0.2).abs() < 1e-9 && (delta_view_um[1] - 6.0 * 0.3).abs() < 1e-9);
-        let done = h.step(&frame_with(Some([329.5, 246.0]), 0.0), true);
+        assert_eq!(h.step(&frame_with(Some([329.3, 246.3]), 0.0), 1), HomingStep::Wait);
+        let done = h.step(&frame_with(Some([329.5, 246.0]), 0.0), 2);
         let HomingStep::Done(r) = done else { panic!("{done:?}") };
         assert_eq!(r.moves, 2);
         assert_eq!(r.roi_offset, [308, 239]);
         assert!((r.roi_cups[0][0] - 21.5).abs() < 1e-9 && (r.roi_cups[0][1] - 7.0).abs() < 1e-9);
         assert!((r.roi_margin_px - 2.0).abs() < 1e-9, "{}", r.roi_margin_px);
         assert_eq!(
-            h.step(&frame_with(Some([329.5, 246.0]), 0.0), true),
+            h.step(&frame_with(Some([329.5, 246.0]), 0.0), 2),
             HomingStep::Wait,
             "finished"
+        );
+    }
+
+    #[test]
+    fn trims_that_do_not_converge_are_reported() {
+        // A stage that does not move at all: the trims keep asking for the same 0.45 px
+        // (the middle cup at y 262.45 wants the offset 240.45).
+        // At 0.9° the nine cups fit only when centred.
+        let mut h = Homing::new(HomingConfig::default());
+        let a = 0.9f64.to_radians();
+        let mut settled = 0;
+        let last = loop {
+            match h.step(&frame_with(Some([329.0, 246.761]), a), settled) {
+                HomingStep::Move { id, .. } => settled = id,
+                other => break other,
+            }
+        };
+        assert!(
+            matches!(
+                last,
+                HomingStep::Failed(HomingError::TrimNotConverging { trims: 3, .. })
+            ),
+            "{last:?}"
         );
     }
 
@@ -362,27 +418,27 @@ mod tests {
     fn failures() {
         let mut h = Homing::new(HomingConfig::default());
         assert_eq!(
-            h.step(&frame_with(None, 0.0), true),
+            h.step(&frame_with(None, 0.0), 0),
             HomingStep::Failed(HomingError::NoCups)
         );
         let mut h = Homing::new(HomingConfig {
             max_moves: 2,
             ..Default::default()
         });
-        for _ in 0..2 {
+        for id in 1..=2 {
             assert!(matches!(
-                h.step(&frame_with(Some([10.0, 10.0]), 0.0), true),
-                HomingStep::Move { .. }
+                h.step(&frame_with(Some([10.0, 10.0]), 0.0), id - 1),
+                HomingStep::Move { id: i, .. } if i == id
             ));
         }
         assert!(matches!(
-            h.step(&frame_with(Some([10.0, 10.0]), 0.0), true),
+            h.step(&frame_with(Some([10.0, 10.0]), 0.0), 2),
             HomingStep::Failed(HomingError::NotConverging { moves: 2, .. })
         ));
         // At 4° the nine cups do not fit 45 rows.
         let mut h = Homing::new(HomingConfig::default());
         assert!(matches!(
-            h.step(&frame_with(Some([329.0, 246.0]), 4f64.to_radians()), true),
+            h.step(&frame_with(Some([329.0, 246.0]), 4f64.to_radians()), 0),
             HomingStep::Failed(HomingError::RoiDoesNotFit { .. })
         ));
         assert_eq!(upper_left(&[[5.0, 5.0], [1.0, 6.0], [3.0, 3.0]]), Some([3.0, 3.0]));

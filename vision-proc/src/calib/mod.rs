@@ -143,14 +143,12 @@ impl Calibrator {
     /// Calibration of one 8-bit frame (row-major, stride = width).
     pub fn calibrate(&mut self, pixels: &[u8], width: usize, height: usize) -> Result<Calibration, DetectError> {
         self.detector.check_frame(pixels, width, height)?;
-        let mut out = Calibration {
-            focus: focus::sharpness(pixels, width, height),
-            ..Default::default()
-        };
+        let mut out = Calibration::default();
         let hough = self.hough.run(pixels, width, height);
         let hint = hough.angle_rad.unwrap_or(0.0);
         self.measure_into(pixels, width, height, hint, &mut out)?;
         out.angle_hough_rad = hough.angle_rad;
+        out.focus = focus::sharpness(pixels, width, height);
         Ok(out)
     }
 
@@ -179,6 +177,9 @@ impl Calibrator {
         angle_hint_rad: f64,
         out: &mut Calibration,
     ) -> Result<(), DetectError> {
+        // Not measured here (`calibrate` adds them).
+        out.focus = 0.0;
+        out.angle_hough_rad = None;
         let frame_centre = [(width as f64 - 1.0) / 2.0, (height as f64 - 1.0) / 2.0];
         let grid_cfg = GridFitConfig {
             pitch_x_px: self.config.pitch_x_px,

@@ -7,7 +7,7 @@ use crate::centres::{cog_centre, ruler_centre, MAX_TRACE};
 use crate::components::{Blob, Labeler};
 use crate::defects::{interior_anomaly, noise_scale};
 use crate::edgefit::{
-    collect_edges, edgefit_centre, measure_short_rows, rotation_trim, CupSpans, EdgeContext, EdgeSlots,
+    collect_edges, edgefit_centre, measure_short_rows, rotation_trim, side_trims, CupSpans, EdgeContext, EdgeSlots,
 };
 use crate::edges::LnTable;
 use crate::frame::FrameRef;
@@ -542,6 +542,7 @@ impl Detector {
             kappa: [0.0; 2],
             cfg: &cfg,
             ln: &self.ln,
+            trims: side_trims(&cfg),
         };
         for bi in 0..self.labeler.blobs.len() {
             let blob = self.labeler.blobs[bi];
@@ -631,6 +632,7 @@ impl Detector {
                         kappa,
                         cfg: &cfg,
                         ln: &self.ln,
+                        trims: edges.trims,
                     };
                     edgefit_centre(
                         &blob,

@@ -40,6 +40,9 @@ pub(crate) struct EdgeContext<'a> {
     pub(crate) kappa: [f32; 2],
     pub(crate) cfg: &'a DetectorConfig,
     pub(crate) ln: &'a LnTable,
+    /// Profiles left out at the (start, end) of each side's run (TOP, BOTTOM, LEFT, RIGHT)
+    /// for the hint's tilted outline ([`side_trims`]).
+    pub(crate) trims: [(i32, i32); 4],
 }
 
 /// Where the edge measurement of a frame keeps its peaks: a slot per profile, in `short`
@@ -123,6 +126,26 @@ pub(crate) fn rotation_trim(cfg: &DetectorConfig) -> (i32, i32) {
     )
 }
 
+/// The profiles each side leaves out at the start and end of its run for a cup turned by
+/// the configured hint (TOP, BOTTOM, LEFT, RIGHT).
+///
+/// A cup turned by a does not fill its box: each side covers only part of the box's
+/// extent along it, missing the other dimension × |sin a| at one end, where its profiles
+/// would cross bank. For a > 0 (clockwise) the left side sits in the box's upper part, so
+/// its rows are trimmed at the bottom (the right side's at the top), and the top side in
+/// the box's right part, so its columns are trimmed at the left (the bottom side's at the
+/// right); for a < 0 the other way round.
+pub(crate) fn side_trims(cfg: &DetectorConfig) -> [(i32, i32); 4] {
+    let (rows, cols) = rotation_trim(cfg);
+    let mut t = [(0, 0); 4];
+    if cfg.angle_hint_rad > 0.0 {
+        (t[TOP], t[BOTTOM], t[LEFT], t[RIGHT]) = ((cols, 0), (0, cols), (0, rows), (rows, 0));
+    } else if cfg.angle_hint_rad < 0.0 {
+        (t[TOP], t[BOTTOM], t[LEFT], t[RIGHT]) = ((0, cols), (cols, 0), (rows, 0), (0, rows));
+    }
+    t
+}
+
 /// Gradient peaks along the four sides of a blob (away from the rounded corners): columns
 /// for the top and bottom, rows for the left and right, one slot per profile.
 /// Every fourth profile's curvature goes to `kappa` (vertical, horizontal profiles); the
@@ -146,14 +169,8 @@ pub(crate) fn collect_edges(
     let min_g = (0.25 * contrast) as i32;
     let (x0, x1, y0, y1) = (b.x0 as i32, b.x1 as i32, b.y0 as i32, b.y1 as i32);
     let (mx, my) = (3, 1);
-    // A cup turned by a (the hint) does not fill its box: each side covers only part of the
-    // box's extent along it, missing the other dimension × |sin a| at one end, where its
-    // profiles would cross bank. For a > 0 (clockwise) the left side sits in the box's
-    // upper part, so its rows are trimmed at the bottom (the right side's at the top), and
-    // the top side in the box's right part, so its columns are trimmed at the left (the
-    // bottom side's at the right); for a < 0 the other way round.
-    let (trim_rows, trim_cols) = rotation_trim(cfg);
-    let a_pos = cfg.angle_hint_rad > 0.0;
+    // (Shortened for a cup turned by the hint: see `side_trims`.)
+    let trims = e.trims;
     // Differences two samples from the peak reach 3 px out: only where the gap to the
     // neighbouring cup leaves 3 px on each side.
     let reach = [
@@ -171,11 +188,10 @@ pub(crate) fn collect_edges(
         // Every profile searches ±2 px around the box edge (enough for the drift of a side
         // rotated by a few degrees), so profiles do not depend on each other.
         let near = start;
-        let (from, to) = match (side, a_pos) {
-            (TOP, true) | (BOTTOM, false) => (x0 + mx + trim_cols, x1 - mx),
-            (TOP, false) | (BOTTOM, true) => (x0 + mx, x1 - mx - trim_cols),
-            (LEFT, true) | (RIGHT, false) => (y0 + my, y1 - my - trim_rows),
-            _ => (y0 + my + trim_rows, y1 - my),
+        let (from, to) = if vertical {
+            (x0 + mx + trims[side].0, x1 - mx - trims[side].1)
+        } else {
+            (y0 + my + trims[side].0, y1 - my - trims[side].1)
         };
         let across0 = if vertical { c[1] } else { c[0] } as f32;
         let r = reach[usize::from(!vertical)] as usize;

@@ -50,7 +50,7 @@ enum Command {
         #[arg(long)]
         sigma_px: Option<f64>,
         /// A focus sweep FROM,TO,STEP in µm of camera height (best focus at 0, σ₀ 0.7 px,
-        /// +0.05 px per µm): one frame per height, named `…-zNNN.png`.
+        /// +0.05 px per µm): one frame per height, named `…-STEP-zHEIGHT.png`.
         #[arg(long, value_parser = parse_sweep, allow_hyphen_values = true)]
         z_sweep: Option<[f64; 3]>,
         #[arg(long)]
@@ -143,7 +143,8 @@ fn main() -> Result<()> {
                                 ..view
                             };
                             let f = render_vga(&mut renderer, &scene, &v, s.wrapping_mul(1000) + k as u64);
-                            let name = format!("vga-{s:05}-z{:+04}.png", z.round() as i64);
+                            // (The step first, so that the names sort by height.)
+                            let name = format!("vga-{s:05}-{k:03}-z{:+04}.png", z.round() as i64);
                             write_frame(&out.join(name), f.width, f.height, &f.pixels, &f.truth)?;
                             n_written += 1;
                         }

@@ -444,3 +444,57 @@ fn frame_errors_are_reported() {
     assert!(c.centres.is_empty() && c.upper_left.is_none() && c.angle_rad.is_none());
     assert_eq!(cal.check(&c), Err(CalibError::NoGrid));
 }
+
+#[test]
+fn defective_substrate() {
+    // Missing (6 %) and broken (12 %) cups all over the substrate, the corner cup among
+    // them on some seeds: the angle, the home position and the intact cups hold.
+    let mut renderer = Renderer::new();
+    let mut cal = Calibrator::new(CalibConfig::default());
+    let (mut intact, mut missed, mut defective_measured) = (0, 0, 0);
+    for seed in 3600..3610u64 {
+        let (mut scene, view) = vga_scenario(seed, 1.0);
+        let cfg = sim::SubstrateConfig {
+            p_missing: 0.06,
+            p_broken: 0.12,
+            ..scene.substrate.config
+        };
+        scene.substrate = sim::Substrate::random(&cfg, seed);
+        if seed % 3 == 0 {
+            scene.substrate.cups[0].missing = true;
+        }
+        let f = render_vga(&mut renderer, &scene, &view, seed);
+        let c = cal.calibrate(&f.pixels, f.width, f.height).expect("calibrate");
+        let tag = format!("seed {seed}");
+        let e = (c.angle_rad.expect("angle") - view.angle_rad).abs().to_degrees();
+        assert!(e <= 0.01, "{tag}: angle off by {e:.4}°");
+        let corner = cup(&f.truth, 0, 0).expect("corner");
+        let ul = c.upper_left.expect("upper-left");
+        assert!(
+            dist(ul, [corner.x, corner.y]) < 0.5,
+            "{tag}: upper-left {ul:?}, corner ({:.2}, {:.2})",
+            corner.x,
+            corner.y
+        );
+        for t in visible(&f.truth) {
+            let found = c.centres.iter().any(|&p| dist(p, [t.x, t.y]) < 0.5);
+            match t.defect {
+                None => {
+                    intact += 1;
+                    missed += !found as usize;
+                }
+                Some(_) => defective_measured += found as usize,
+            }
+        }
+        for &p in &c.centres {
+            assert!(
+                f.truth.cups.iter().any(|t| dist(p, [t.x, t.y]) < 0.5),
+                "{tag}: ({:.1}, {:.1}) is no cup",
+                p[0],
+                p[1]
+            );
+        }
+    }
+    println!("defective substrate: {missed} of {intact} intact cups missed, {defective_measured} defective measured");
+    assert!(missed * 100 <= intact, "{missed} of {intact} intact cups missed");
+}

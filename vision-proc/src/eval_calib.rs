@@ -45,13 +45,16 @@ pub fn run(args: &EvalCalibArgs) -> Result<()> {
         let (scene, view) = vga_scenario(seed, args.max_angle_deg);
         let f = render_vga(&mut renderer, &scene, &view, seed);
         let c = cal.calibrate(&f.pixels, f.width, f.height)?;
-        for t in f.truth.cups.iter().filter(|t| t.inside(1.0) && t.defect.is_none()) {
-            visible += 1;
-            let e = c
-                .centres
+        // Distance from a truth cup to the nearest measured centre.
+        let nearest = |t: &sim::CupTruth| {
+            c.centres
                 .iter()
                 .map(|p| (p[0] - t.x).hypot(p[1] - t.y))
-                .fold(f64::INFINITY, f64::min);
+                .fold(f64::INFINITY, f64::min)
+        };
+        for t in f.truth.cups.iter().filter(|t| t.inside(1.0) && t.defect.is_none()) {
+            visible += 1;
+            let e = nearest(t);
             if e < 0.5 {
                 errs.push(e);
             } else {
@@ -65,11 +68,7 @@ pub fn run(args: &EvalCalibArgs) -> Result<()> {
             .filter(|t| t.margin_px >= 0.0 && t.margin_px < 1.0 && t.defect.is_none())
         {
             edge_cups += 1;
-            let e = c
-                .centres
-                .iter()
-                .map(|p| (p[0] - t.x).hypot(p[1] - t.y))
-                .fold(f64::INFINITY, f64::min);
+            let e = nearest(t);
             if e < 0.5 {
                 edge_measured += 1;
                 edge_errs.push(e);

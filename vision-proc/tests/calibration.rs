@@ -498,3 +498,44 @@ fn defective_substrate() {
     println!("defective substrate: {missed} of {intact} intact cups missed, {defective_measured} defective measured");
     assert!(missed * 100 <= intact, "{missed} of {intact} intact cups missed");
 }
+
+#[test]
+fn low_contrast_frames() {
+    // The ROI's low-contrast case on full frames: 40 levels of contrast, noise σ 4. Centres
+    // are as good as the ROI's there (edgefit 0.084 px RMS), the angle and home cup as in
+    // clean frames.
+    let mut renderer = Renderer::new();
+    let mut cal = Calibrator::new(CalibConfig::default());
+    let (mut sq, mut missed, mut visible_n) = (Vec::new(), 0, 0);
+    for seed in 3700..3706u64 {
+        let (mut scene, view) = vga_scenario(seed, 3.0);
+        scene.lighting.bank_level = 100.0;
+        scene.lighting.cup_level = 140.0;
+        scene.noise = sim::Noise { read: 4.0, shot: 0.0 };
+        let f = render_vga(&mut renderer, &scene, &view, seed);
+        let c = cal.calibrate(&f.pixels, f.width, f.height).expect("calibrate");
+        let tag = format!("seed {seed}");
+        let e = (c.angle_rad.expect("angle") - view.angle_rad).abs().to_degrees();
+        assert!(e <= 0.01, "{tag}: angle off by {e:.4}°");
+        let t = true_upper_left(&f.truth);
+        let ul = c.upper_left.expect("upper-left");
+        assert!(dist(ul, [t.x, t.y]) < 0.5, "{tag}: upper-left {ul:?}");
+        for t in visible(&f.truth) {
+            visible_n += 1;
+            let e = c
+                .centres
+                .iter()
+                .map(|&p| dist(p, [t.x, t.y]))
+                .fold(f64::INFINITY, f64::min);
+            if e < 0.5 {
+                sq.push(e * e);
+            } else {
+                missed += 1;
+            }
+        }
+    }
+    let rms = (sq.iter().sum::<f64>() / sq.len() as f64).sqrt();
+    println!("low contrast: {missed} of {visible_n} cups missed, RMS {rms:.4} px");
+    assert!(missed * 20 <= visible_n, "{missed} of {visible_n} missed");
+    assert!(rms <= 0.12, "RMS {rms:.4} px");
+}

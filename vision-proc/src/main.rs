@@ -30,6 +30,10 @@ enum Command {
         /// auto, bright or dark.
         #[arg(long, default_value = "auto")]
         polarity: String,
+        /// How cups are told from the bank: tiles (Otsu per tile, the on-line step) or dog
+        /// (a Difference of Gaussians, for full frames with bare bank or the substrate's edge).
+        #[arg(long, default_value = "tiles")]
+        segmentation: String,
         /// Run the detection N times over all images and report per-frame timing.
         #[arg(long)]
         repeat: Option<usize>,
@@ -215,6 +219,7 @@ pub(crate) fn percentile(sorted: &[u64], p: f64) -> u64 {
 fn detect(
     algo: &str,
     polarity: &str,
+    segmentation: &str,
     repeat: Option<usize>,
     json: Option<PathBuf>,
     images: Vec<PathBuf>,
@@ -225,11 +230,17 @@ fn detect(
     let Some(polarity) = Polarity::parse(polarity) else {
         bail!("unknown --polarity {polarity:?}: expected auto, bright or dark");
     };
+    let segmentation = match segmentation {
+        "tiles" => vision_proc::Segmentation::Tiles,
+        "dog" => vision_proc::Segmentation::Dog,
+        other => bail!("unknown --segmentation {other:?}: expected tiles or dog"),
+    };
     if repeat == Some(0) {
         bail!("--repeat must be at least 1");
     }
     let loaded = images.iter().map(load_grey).collect::<Result<Vec<_>>>()?;
     let config = DetectorConfig {
+        segmentation,
         algorithm,
         polarity,
         max_width: loaded.iter().map(|l| l.width).max().unwrap_or(1),
@@ -283,10 +294,11 @@ fn main() -> Result<()> {
         Command::Detect {
             algo,
             polarity,
+            segmentation,
             repeat,
             json,
             images,
-        } => detect(&algo, &polarity, repeat, json, images),
+        } => detect(&algo, &polarity, &segmentation, repeat, json, images),
         Command::Calibrate {
             polarity,
             max_angle_deg,

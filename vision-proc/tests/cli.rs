@@ -1,8 +1,9 @@
-//! Integration tests of the `vision-proc` binary: the `detect` subcommand's JSON contract and
-//! its error handling, on frames rendered by the simulator.
+//! Integration tests of the `vision-proc` binary: the `detect`, `calibrate`, `focus` and
+//! `annotate` subcommands' JSON contracts and error handling, on frames rendered by the
+//! simulator.
 //!
 //! Contract: `vision-proc detect [--algo bbox|ruler|cog|edgefit] [--polarity auto|bright|dark]
-//! [--repeat N] [--json OUT] IMAGE...` writes
+//! [--segmentation tiles|dog] [--repeat N] [--json OUT] IMAGE...` writes
 //! `{"algo": A, "images": [{"file", "centres", "filled", "angle_deg", "time_ns"}, ...]}` and,
 //! with `--repeat N`, `"timing": {"frames", "median_ns", "p99_ns", "max_ns"}`.
 
@@ -673,4 +674,15 @@ fn annotate_calibrate_marks_every_cup_and_the_corner() {
     for t in truth.cups.iter().filter(|t| t.inside(1.0) && (t.row, t.col) != (0, 0)) {
         assert!(mark(t.x, t.y, [0, 230, 0]), "no green mark at ({:.1}, {:.1})", t.x, t.y);
     }
+}
+
+#[test]
+fn detect_with_dog_segmentation_on_a_full_frame() {
+    let dir = TempDir::new("detect-dog");
+    let (_, truth) = render_vga_file(dir.path(), "full.png", 4005, Some(0.5));
+    let doc = run_json(dir.path(), &["detect", "--segmentation", "dog", "full.png"]);
+    let images = check_contract(&doc, "edgefit", &["full.png"], None);
+    assert_centres_match(&points(&images[0]["centres"]), &truth, 0.1, "full.png");
+    let stderr = run_failing(dir.path(), &["detect", "--segmentation", "grey", "full.png"]);
+    assert!(stderr.contains("grey"), "{stderr}");
 }

@@ -13,7 +13,7 @@
 //! substrate point under the image centre, µm, DESIGN.md §3); the stage reports when it
 //! has settled, and frames taken before that are not used.
 
-use crate::calib::Calibration;
+use crate::calib::{Calibration, CupOutline};
 
 /// Settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -146,10 +146,6 @@ impl Homing {
         }
     }
 
-    pub fn moves(&self) -> usize {
-        self.moves
-    }
-
     /// Takes the result of a full frame and the id of the last move the stage had finished
     /// and settled on before the frame's exposure began (0 before any move). Frames
     /// exposed earlier than that, while the stage still moved or before it started (a
@@ -257,10 +253,9 @@ pub fn image_to_view_um(um_per_px: f64, angle_rad: f64, d_px: [f64; 2]) -> [f64;
 }
 
 /// The cup nearest pixel (0, 0), eq. (1).
-pub fn upper_left(centres: &[[f64; 2]]) -> Option<[f64; 2]> {
+pub fn upper_left(centres: impl IntoIterator<Item = [f64; 2]>) -> Option<[f64; 2]> {
     centres
-        .iter()
-        .copied()
+        .into_iter()
         .min_by(|a, b| a[0].hypot(a[1]).total_cmp(&b[0].hypot(b[1])))
 }
 
@@ -295,11 +290,7 @@ pub fn plan_roi(
     if ox < 0.0 || oy < 0.0 || ox as usize + cfg.roi[0] > cfg.sensor[0] || oy as usize + cfg.roi[1] > cfg.sensor[1] {
         return Err(HomingError::RoiOffSensor);
     }
-    let (s, c) = angle_rad.sin_cos();
-    let ext = [
-        0.5 * (cfg.cup_w_px * c.abs() + cfg.cup_h_px * s.abs()),
-        0.5 * (cfg.cup_w_px * s.abs() + cfg.cup_h_px * c.abs()),
-    ];
+    let cup = CupOutline::new(cfg.cup_w_px, cfg.cup_h_px, angle_rad);
     let mut cups = [[0.0; 2]; 9];
     let mut margin = f64::INFINITY;
     for j in 0..3 {
@@ -309,12 +300,7 @@ pub fn plan_roi(
                 ul[1] + i as f64 * u[1] + j as f64 * v[1] - oy,
             ];
             cups[j * 3 + i] = p;
-            // Pixel k covers [k − ½, k + ½): the ROI spans −½ … size − ½.
-            let m = (p[0] - ext[0] + 0.5)
-                .min(cfg.roi[0] as f64 - 0.5 - (p[0] + ext[0]))
-                .min(p[1] - ext[1] + 0.5)
-                .min(cfg.roi[1] as f64 - 0.5 - (p[1] + ext[1]));
-            margin = margin.min(m);
+            margin = margin.min(cup.margin_px(p, cfg.roi));
         }
     }
     Ok(RoiPlan {
@@ -441,7 +427,7 @@ mod tests {
             h.step(&frame_with(Some([329.0, 246.0]), 4f64.to_radians()), 0),
             HomingStep::Failed(HomingError::RoiDoesNotFit { .. })
         ));
-        assert_eq!(upper_left(&[[5.0, 5.0], [1.0, 6.0], [3.0, 3.0]]), Some([3.0, 3.0]));
-        assert_eq!(upper_left(&[]), None);
+        assert_eq!(upper_left([[5.0, 5.0], [1.0, 6.0], [3.0, 3.0]]), Some([3.0, 3.0]));
+        assert_eq!(upper_left([]), None);
     }
 }

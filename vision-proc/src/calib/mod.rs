@@ -82,8 +82,6 @@ pub struct Calibration {
     /// The frame's gradient-peak widths across horizontal and vertical edges, px (1σ):
     /// about 1.0 in focus at σ_PSF 0.7, growing with defocus.
     pub edge_width_px: Option<[f32; 2]>,
-    /// Detector passes it took (1 or 2).
-    pub passes: u32,
 }
 
 /// Why calibration refuses to let servoing start.
@@ -213,7 +211,6 @@ impl Calibrator {
             let first = median(&mut self.angles).unwrap_or(hint);
             out.grid = fit_grid_with(&out.centres, first, frame_centre, &grid_cfg, &mut self.indices);
             out.angle_rad = out.grid.map(|g| g.angle_rad);
-            out.passes = pass;
             out.edge_width_px = d.edge_width_px;
             match out.angle_rad {
                 Some(a) if (a - hint).abs() > REHINT_RAD && pass == 1 => hint = a,
@@ -224,10 +221,7 @@ impl Calibrator {
         if let Some(g) = out.grid {
             self.fill(&g, width, height, out);
         }
-        out.upper_left = homing::upper_left(&out.centres)
-            .into_iter()
-            .chain(homing::upper_left(&out.filled))
-            .min_by(|a, b| a[0].hypot(a[1]).total_cmp(&b[0].hypot(b[1])));
+        out.upper_left = homing::upper_left(out.centres.iter().chain(&out.filled).copied());
         Ok(())
     }
 
@@ -259,11 +253,7 @@ impl Calibrator {
         }
         let Some((lo, hi)) = span else { return };
         self.nodes.sort_unstable();
-        let (s, c) = g.angle_rad.sin_cos();
-        let ext = [
-            0.5 * (self.config.cup_w_px * c.abs() + self.config.cup_h_px * s.abs()),
-            0.5 * (self.config.cup_w_px * s.abs() + self.config.cup_h_px * c.abs()),
-        ];
+        let cup = CupOutline::new(self.config.cup_w_px, self.config.cup_h_px, g.angle_rad);
         out.filled.clear();
         for j in lo.1..=hi.1 {
             for i in lo.0..=hi.0 {
@@ -271,11 +261,7 @@ impl Calibrator {
                     continue;
                 }
                 let q = g.at(i, j);
-                let margin = (q[0] - ext[0] + 0.5)
-                    .min(width as f64 - 0.5 - (q[0] + ext[0]))
-                    .min(q[1] - ext[1] + 0.5)
-                    .min(height as f64 - 0.5 - (q[1] + ext[1]));
-                if margin >= 1.0 {
+                if cup.margin_px(q, [width, height]) >= 1.0 {
                     out.filled.push(q);
                 }
             }
@@ -302,6 +288,34 @@ impl Calibrator {
             });
         }
         Ok(())
+    }
+}
+
+/// A cup's rectangle turned by the grid angle, by its half extents along the image axes.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct CupOutline {
+    half: [f64; 2],
+}
+
+impl CupOutline {
+    pub(crate) fn new(cup_w_px: f64, cup_h_px: f64, angle_rad: f64) -> Self {
+        let (s, c) = angle_rad.sin_cos();
+        Self {
+            half: [
+                0.5 * (cup_w_px * c.abs() + cup_h_px * s.abs()),
+                0.5 * (cup_w_px * s.abs() + cup_h_px * c.abs()),
+            ],
+        }
+    }
+
+    /// The smallest distance from the cup centred at `p` to the edge of a frame `size`
+    /// px (pixel k covers [k − ½, k + ½), so the frame spans −½ … size − ½); negative
+    /// where the frame cuts it.
+    pub(crate) fn margin_px(&self, p: [f64; 2], size: [usize; 2]) -> f64 {
+        (p[0] - self.half[0] + 0.5)
+            .min(size[0] as f64 - 0.5 - (p[0] + self.half[0]))
+            .min(p[1] - self.half[1] + 0.5)
+            .min(size[1] as f64 - 0.5 - (p[1] + self.half[1]))
     }
 }
 

@@ -25,10 +25,8 @@ pub fn mean_std(pixels: &[u8]) -> (f64, f64) {
     if pixels.is_empty() {
         return (0.0, 0.0);
     }
-    let mut hist = [0u64; 256];
-    for &p in pixels {
-        hist[p as usize] += 1;
-    }
+    let mut hist = [0u32; 256];
+    crate::otsu::histogram(pixels, &mut hist);
     let n = pixels.len() as f64;
     let mean = hist.iter().enumerate().map(|(v, &c)| v as f64 * c as f64).sum::<f64>() / n;
     let var = hist

@@ -12,17 +12,34 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Schema version carried in every type name; bump it on any layout change.
-pub const SCHEMA_VERSION: u32 = 1;
+pub const SCHEMA_VERSION: u32 = 2;
 
 /// Default instance name: all services of one machine live under `servo/<instance>/`.
 pub const DEFAULT_INSTANCE: &str = "line0";
 
 /// Service suffixes (DESIGN.md §4); the full name is [`service_name`].
+///
+/// Every publish-subscribe service has an event service of the same name beside it: the
+/// publisher notifies it after each send, and event-driven subscribers wait on it in a
+/// WaitSet (with a deadline, so a silent publisher is noticed).
 pub mod service {
     /// camera-proc → vision-proc(s), monitor, recorder: `[u8]` pixels + [`super::FrameHeader`].
     pub const FRAMES: &str = "camera/frames";
     /// vision-proc → control, print, monitor: [`super::CentreSet`].
     pub const CENTRES: &str = "vision/centres";
+    /// every process → supervisor, monitor: [`super::Health`].
+    pub const HEALTH: &str = "health";
+    /// sim-proc → camera-proc (`sim` source), monitor, report: [`super::StageTruth`].
+    pub const SIM_TRUTH: &str = "sim/truth";
+    /// camera-proc's `sim` source → report, monitor: [`super::ViewTruth`], the truth of each
+    /// rendered frame. Simulation only: no production process reads it.
+    pub const FRAME_TRUTH: &str = "sim/frame-truth";
+    /// control-proc → drive (sim-proc): [`super::MotorCommand`].
+    pub const MOTOR_COMMAND: &str = "motor/command";
+    /// supervisor → camera-proc: [`super::CameraCommand`].
+    pub const CAMERA_CMD: &str = "camera/cmd";
+    /// supervisor → vision-proc(s): [`super::VisionCommand`].
+    pub const VISION_CMD: &str = "vision/cmd";
 }
 
 /// `servo/<instance>/<suffix>`.
@@ -56,8 +73,8 @@ pub enum FrameMode {
 ///     uint32_t exposure_ns;     // 44
 /// };                            // 48 bytes
 /// ```
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
-#[type_name("servo.FrameHeader.v1")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[type_name("servo.FrameHeader.v2")]
 #[repr(C)]
 pub struct FrameHeader {
     pub seq: u64,
@@ -108,7 +125,7 @@ pub const NO_CELL: u8 = 0xff;
 /// C layout (16 bytes):
 /// ```c
 /// struct CupCentre {
-///     float   x_px, y_px;   //  0, 4  image coordinates of the centre
+///     float   x_px, y_px;   //  0, 4  image coordinates of the centre (frame, not sensor)
 ///     float   residual_px;  //  8     edge-fit RMS residual (0 if not fitted)
 ///     uint8_t state;        // 12     CupState
 ///     uint8_t col, row;     // 13, 14 grid cell, 0xff = none
@@ -116,7 +133,7 @@ pub const NO_CELL: u8 = 0xff;
 /// };
 /// ```
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("servo.CupCentre.v1")]
+#[type_name("servo.CupCentre.v2")]
 #[repr(C)]
 pub struct CupCentre {
     pub x_px: f32,
@@ -136,29 +153,41 @@ pub const MAX_CUPS: usize = 16;
 
 /// The cups of one frame on `vision/centres`.
 ///
-/// C layout (304 bytes, 8-byte aligned):
+/// For a full (VGA) frame the cups are the measured ones nearest the upper-left cup, with
+/// their cells counted from it (cell (0, 0) is the upper-left cup), and `upper_left_px` is
+/// its position (measured or filled from the grid).
+///
+/// C layout (336 bytes, 8-byte aligned):
 /// ```c
 /// struct CentreSet {
-///     uint64_t seq;              //   0  the frame's sequence number
-///     uint64_t t_exposure_ns;    //   8  the frame's mid-exposure time
-///     uint64_t t_published_ns;   //  16  when vision-proc sent it
-///     uint32_t processing_ns;    //  24  detection time of this frame
-///     uint32_t instance;         //  28  producing vision-proc instance
-///     uint8_t  algorithm;        //  32  0 bbox, 1 ruler, 2 cog, 3 edgefit
-///     uint8_t  polarity;         //  33  1 bright, 2 dark, 0 unknown
-///     uint8_t  count;            //  34  valid entries of cups
-///     uint8_t  flags;            //  35  bit 0: angle measured, bit 1: work cap hit
-///     float    angle_rad;        //  36  grid angle: x axis (cos a, sin a)
-///     CupCentre cups[16];        //  40
-///     uint64_t reserved;         // 296
-/// };
+///     uint64_t seq;                  //   0  the frame's sequence number
+///     uint64_t t_exposure_ns;        //   8  the frame's mid-exposure time
+///     uint64_t t_frame_published_ns; //  16  when camera-proc sent the frame
+///     uint64_t t_frame_received_ns;  //  24  when vision-proc took it
+///     uint64_t t_published_ns;       //  32  when vision-proc sent this set
+///     uint32_t processing_ns;        //  40  detection time of this frame
+///     uint32_t instance;             //  44  producing vision-proc instance
+///     uint8_t  algorithm;            //  48  0 bbox, 1 ruler, 2 cog, 3 edgefit
+///     uint8_t  polarity;             //  49  1 bright, 2 dark, 0 unknown
+///     uint8_t  count;                //  50  valid entries of cups
+///     uint8_t  flags;                //  51  centre_flags
+///     uint8_t  mode;                 //  52  FrameMode of the frame
+///     uint8_t  pad[3];               //  53
+///     float    angle_rad;            //  56  grid angle: x axis (cos a, sin a)
+///     int32_t  offset_x, offset_y;   //  60, 64  the frame's origin on the sensor, px
+///     float    upper_left_px[2];     //  68  VGA: the upper-left cup, NaN if none
+///     uint32_t reserved;             //  76
+///     CupCentre cups[16];            //  80
+/// };                                 // 336
 /// ```
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("servo.CentreSet.v1")]
+#[type_name("servo.CentreSet.v2")]
 #[repr(C)]
 pub struct CentreSet {
     pub seq: u64,
     pub t_exposure_ns: u64,
+    pub t_frame_published_ns: u64,
+    pub t_frame_received_ns: u64,
     pub t_published_ns: u64,
     pub processing_ns: u32,
     pub instance: u32,
@@ -166,18 +195,33 @@ pub struct CentreSet {
     pub polarity: u8,
     pub count: u8,
     pub flags: u8,
+    pub mode: u8,
+    pub pad: [u8; 3],
     pub angle_rad: f32,
+    pub offset_x: i32,
+    pub offset_y: i32,
+    pub upper_left_px: [f32; 2],
+    pub reserved: u32,
     pub cups: [CupCentre; MAX_CUPS],
-    pub reserved: u64,
 }
 
-const _: () = assert!(size_of::<CentreSet>() == 304);
-const _: () = assert!(std::mem::offset_of!(CentreSet, cups) == 40);
+const _: () = assert!(size_of::<CentreSet>() == 336);
+const _: () = assert!(align_of::<CentreSet>() == 8);
+const _: () = assert!(std::mem::offset_of!(CentreSet, processing_ns) == 40);
+const _: () = assert!(std::mem::offset_of!(CentreSet, angle_rad) == 56);
+const _: () = assert!(std::mem::offset_of!(CentreSet, upper_left_px) == 68);
+const _: () = assert!(std::mem::offset_of!(CentreSet, cups) == 80);
 
 /// `CentreSet::flags` bits.
 pub mod centre_flags {
+    /// The grid angle was measured (at least one cup fitted).
     pub const ANGLE_MEASURED: u8 = 1;
+    /// A work cap of the detector was hit: the frame was not fully searched.
     pub const WORK_CAP_HIT: u8 = 2;
+    /// The frame missed vision's deadline (it came later than one period after the last).
+    pub const LATE_INPUT: u8 = 4;
+    /// The frame was refused as input (wrong size, blank, ...): no cups.
+    pub const BAD_FRAME: u8 = 8;
 }
 
 impl Default for CentreSet {
@@ -185,6 +229,8 @@ impl Default for CentreSet {
         Self {
             seq: 0,
             t_exposure_ns: 0,
+            t_frame_published_ns: 0,
+            t_frame_received_ns: 0,
             t_published_ns: 0,
             processing_ns: 0,
             instance: 0,
@@ -192,9 +238,14 @@ impl Default for CentreSet {
             polarity: 0,
             count: 0,
             flags: 0,
+            mode: 0,
+            pad: [0; 3],
             angle_rad: 0.0,
-            cups: [CupCentre::default(); MAX_CUPS],
+            offset_x: 0,
+            offset_y: 0,
+            upper_left_px: [f32::NAN; 2],
             reserved: 0,
+            cups: [CupCentre::default(); MAX_CUPS],
         }
     }
 }
@@ -217,6 +268,362 @@ impl CentreSet {
     }
 }
 
+/// The true state of the simulated stage on `sim/truth` (simulation only). Position is the
+/// view position v of DESIGN.md §3: the substrate point under the image centre.
+///
+/// C layout (96 bytes, 8-byte aligned):
+/// ```c
+/// struct StageTruth {
+///     uint64_t seq;               //  0  +1 per sample
+///     uint64_t t_ns;              //  8  CLOCK_MONOTONIC time of the state
+///     double   pos_um[2];         // 16  x, y
+///     double   vel_um_s[2];       // 32
+///     double   acc_um_s2[2];      // 48  over the last substep
+///     double   force_n[2];        // 64  force applied by the drive
+///     uint32_t flags;             // 80  stage_flags
+///     uint32_t motion;            // 84  0 hold, 1 scan, 2 external commands
+///     uint64_t last_command_seq;  // 88  last motor/command applied (0 = none)
+/// };
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("servo.StageTruth.v2")]
+#[repr(C)]
+pub struct StageTruth {
+    pub seq: u64,
+    pub t_ns: u64,
+    pub pos_um: [f64; 2],
+    pub vel_um_s: [f64; 2],
+    pub acc_um_s2: [f64; 2],
+    pub force_n: [f64; 2],
+    pub flags: u32,
+    pub motion: u32,
+    pub last_command_seq: u64,
+}
+
+const _: () = assert!(size_of::<StageTruth>() == 96);
+const _: () = assert!(std::mem::offset_of!(StageTruth, flags) == 80);
+
+/// `StageTruth::flags` bits.
+pub mod stage_flags {
+    /// The drive's watchdog is braking: motor commands stopped.
+    pub const WATCHDOG: u32 = 1;
+    /// The commanded force exceeded the limit and was clipped.
+    pub const FORCE_SATURATED: u32 = 2;
+    /// An axis is at its end stop.
+    pub const END_STOP: u32 = 4;
+}
+
+/// One cup of a [`ViewTruth`].
+///
+/// C layout (16 bytes): `float x_px, y_px, margin_px; int16_t row, col;`
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("servo.TrueCup.v2")]
+#[repr(C)]
+pub struct TrueCup {
+    /// Centre at mid-exposure in frame pixels.
+    pub x_px: f32,
+    pub y_px: f32,
+    /// Distance from the cup's rectangle to the frame's edge, px (negative: cut).
+    pub margin_px: f32,
+    /// Substrate cell.
+    pub row: i16,
+    pub col: i16,
+}
+
+const _: () = assert!(size_of::<TrueCup>() == 16);
+
+/// The truth of one rendered frame on `sim/frame-truth` (simulation only), for the report's
+/// vision error.
+///
+/// C layout (312 bytes, 8-byte aligned):
+/// ```c
+/// struct ViewTruth {
+///     uint64_t seq;              //   0  the frame's sequence number
+///     uint64_t t_exposure_ns;    //   8  mid-exposure
+///     double   view_um[2];       //  16  view position at mid-exposure
+///     float    motion_px[2];     //  32  image motion during the exposure
+///     float    angle_rad;        //  40  substrate rotation in the image
+///     uint16_t defective;        //  44  bit i: cups[i] is defective (missing, broken, dirt)
+///     uint8_t  count;            //  46  valid entries of cups
+///     uint8_t  mode;             //  47  FrameMode
+///     TrueCup  cups[16];         //  48  the cups nearest the frame centre
+///     uint64_t reserved;         // 304
+/// };
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("servo.ViewTruth.v2")]
+#[repr(C)]
+pub struct ViewTruth {
+    pub seq: u64,
+    pub t_exposure_ns: u64,
+    pub view_um: [f64; 2],
+    pub motion_px: [f32; 2],
+    pub angle_rad: f32,
+    pub defective: u16,
+    pub count: u8,
+    pub mode: u8,
+    pub cups: [TrueCup; MAX_CUPS],
+    pub reserved: u64,
+}
+
+const _: () = assert!(size_of::<ViewTruth>() == 312);
+const _: () = assert!(std::mem::offset_of!(ViewTruth, cups) == 48);
+
+impl Default for ViewTruth {
+    fn default() -> Self {
+        Self {
+            seq: 0,
+            t_exposure_ns: 0,
+            view_um: [0.0; 2],
+            motion_px: [0.0; 2],
+            angle_rad: 0.0,
+            defective: 0,
+            count: 0,
+            mode: 0,
+            cups: [TrueCup::default(); MAX_CUPS],
+            reserved: 0,
+        }
+    }
+}
+
+impl ViewTruth {
+    /// The valid cups.
+    pub fn cups(&self) -> &[TrueCup] {
+        &self.cups[..(self.count as usize).min(MAX_CUPS)]
+    }
+}
+
+/// Force command to the drive on `motor/command`.
+///
+/// C layout (40 bytes): `uint64_t seq, t_ns; double force_n[2]; uint32_t flags, reserved;`
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("servo.MotorCommand.v2")]
+#[repr(C)]
+pub struct MotorCommand {
+    pub seq: u64,
+    /// When control computed it.
+    pub t_ns: u64,
+    /// Per-axis force, N.
+    pub force_n: [f64; 2],
+    /// Bit 0: brake (decelerate to a stop and hold).
+    pub flags: u32,
+    pub reserved: u32,
+}
+
+const _: () = assert!(size_of::<MotorCommand>() == 40);
+
+/// Camera mode switch on `camera/cmd`: the mode and its window and rate.
+///
+/// C layout (32 bytes):
+/// ```c
+/// struct CameraCommand {
+///     uint64_t seq;                 //  0  acknowledged in Health::last_command_seq
+///     uint32_t mode;                //  8  FrameMode
+///     uint32_t width, height;       // 12, 16  window, px (the whole sensor for VGA)
+///     int32_t  offset_x, offset_y;  // 20, 24  window origin on the sensor, px
+///     float    fps;                 // 28  frame rate, Hz (0 = the mode's configured rate)
+/// };
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("servo.CameraCommand.v2")]
+#[repr(C)]
+pub struct CameraCommand {
+    pub seq: u64,
+    pub mode: u32,
+    pub width: u32,
+    pub height: u32,
+    pub offset_x: i32,
+    pub offset_y: i32,
+    pub fps: f32,
+}
+
+const _: () = assert!(size_of::<CameraCommand>() == 32);
+
+/// Algorithm switch on `vision/cmd`.
+///
+/// C layout (16 bytes): `uint64_t seq; uint32_t instance; uint8_t algorithm, pad[3];`
+/// (`instance` u32::MAX = every instance; `algorithm` as in `CentreSet`).
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("servo.VisionCommand.v2")]
+#[repr(C)]
+pub struct VisionCommand {
+    pub seq: u64,
+    pub instance: u32,
+    pub algorithm: u8,
+    pub pad: [u8; 3],
+}
+
+const _: () = assert!(size_of::<VisionCommand>() == 16);
+
+/// Process kinds in [`Health::process`].
+pub mod process_kind {
+    pub const SIM: u8 = 0;
+    pub const CAMERA: u8 = 1;
+    pub const VISION: u8 = 2;
+    pub const CONTROL: u8 = 3;
+    pub const PRINT: u8 = 4;
+    pub const SUPERVISOR: u8 = 5;
+
+    /// The binary's name of a kind.
+    pub fn name(kind: u8) -> &'static str {
+        match kind {
+            SIM => "sim-proc",
+            CAMERA => "camera-proc",
+            VISION => "vision-proc",
+            CONTROL => "control-proc",
+            PRINT => "print-proc",
+            SUPERVISOR => "servo",
+            _ => "unknown",
+        }
+    }
+}
+
+/// Process states in [`Health::state`].
+pub mod process_state {
+    pub const STARTING: u8 = 0;
+    pub const RUNNING: u8 = 1;
+    /// Running without its input (e.g. no frames within the deadline).
+    pub const WAITING: u8 = 2;
+    pub const STOPPING: u8 = 3;
+    pub const FAULT: u8 = 4;
+
+    pub fn name(state: u8) -> &'static str {
+        match state {
+            STARTING => "starting",
+            RUNNING => "running",
+            WAITING => "waiting",
+            STOPPING => "stopping",
+            FAULT => "fault",
+            _ => "unknown",
+        }
+    }
+}
+
+/// Percentiles of a latency or processing-time distribution since the process started, ns
+/// (0 when empty).
+///
+/// C layout (32 bytes): `uint64_t count; uint32_t p50_ns, p99_ns, p999_ns, max_ns; uint64_t reserved;`
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[type_name("servo.Percentiles.v2")]
+#[repr(C)]
+pub struct Percentiles {
+    pub count: u64,
+    pub p50_ns: u32,
+    pub p99_ns: u32,
+    pub p999_ns: u32,
+    pub max_ns: u32,
+    pub reserved: u64,
+}
+
+const _: () = assert!(size_of::<Percentiles>() == 32);
+
+/// Length of [`Health::last_error`].
+pub const ERROR_LEN: usize = 96;
+
+/// A process's heartbeat on `health`, about every 100 ms.
+///
+/// Counters are totals since the process started. For camera-proc `items` is frames
+/// published, `lost` frames never published (the source fell a period or more behind),
+/// `late` frames published more than the late tolerance after their slot; `latency` is
+/// exposure → published. For vision-proc `items` is centre sets published, `lost` frames
+/// skipped (sequence gaps seen on input), `late` frames that arrived after the deadline;
+/// `latency` is frame published → taken. `processing` is the per-item work time.
+///
+/// C layout (248 bytes, 8-byte aligned):
+/// ```c
+/// struct Health {
+///     uint64_t t_ns;               //   0  when sent
+///     uint32_t pid;                //   8
+///     uint32_t instance;           //  12  instance number of the process (vision: 0, 1, ...)
+///     uint8_t  process;            //  16  process_kind
+///     uint8_t  state;              //  17  process_state
+///     uint8_t  mode;               //  18  process-specific (camera: FrameMode; vision: algorithm)
+///     uint8_t  pad;                //  19
+///     int32_t  core;               //  20  pinned core, −1 unpinned
+///     uint64_t loops;              //  24  loop iterations
+///     uint64_t items, lost, late;  //  32, 40, 48
+///     uint64_t deadline_misses;    //  56
+///     uint64_t errors;             //  64
+///     uint64_t last_command_seq;   //  72
+///     Percentiles processing;      //  80
+///     Percentiles latency;         // 112
+///     uint64_t cpu_ns;             // 144  CPU time of the process so far
+///     uint8_t  last_error[96];     // 152  UTF-8, NUL-padded
+/// };                               // 248
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("servo.Health.v2")]
+#[repr(C)]
+pub struct Health {
+    pub t_ns: u64,
+    pub pid: u32,
+    pub instance: u32,
+    pub process: u8,
+    pub state: u8,
+    pub mode: u8,
+    pub pad: u8,
+    pub core: i32,
+    pub loops: u64,
+    pub items: u64,
+    pub lost: u64,
+    pub late: u64,
+    pub deadline_misses: u64,
+    pub errors: u64,
+    pub last_command_seq: u64,
+    pub processing: Percentiles,
+    pub latency: Percentiles,
+    pub cpu_ns: u64,
+    pub last_error: [u8; ERROR_LEN],
+}
+
+const _: () = assert!(size_of::<Health>() == 248);
+const _: () = assert!(std::mem::offset_of!(Health, processing) == 80);
+const _: () = assert!(std::mem::offset_of!(Health, last_error) == 152);
+
+impl Default for Health {
+    fn default() -> Self {
+        Self {
+            t_ns: 0,
+            pid: 0,
+            instance: 0,
+            process: 0,
+            state: 0,
+            mode: 0,
+            pad: 0,
+            core: -1,
+            loops: 0,
+            items: 0,
+            lost: 0,
+            late: 0,
+            deadline_misses: 0,
+            errors: 0,
+            last_command_seq: 0,
+            processing: Percentiles::default(),
+            latency: Percentiles::default(),
+            cpu_ns: 0,
+            last_error: [0; ERROR_LEN],
+        }
+    }
+}
+
+impl Health {
+    /// Stores `msg`, cut at a character boundary to fit.
+    pub fn set_error(&mut self, msg: &str) {
+        self.last_error = [0; ERROR_LEN];
+        let mut n = msg.len().min(ERROR_LEN);
+        while !msg.is_char_boundary(n) {
+            n -= 1;
+        }
+        self.last_error[..n].copy_from_slice(&msg.as_bytes()[..n]);
+    }
+
+    /// The last error, empty if none.
+    pub fn error(&self) -> &str {
+        let n = self.last_error.iter().position(|&b| b == 0).unwrap_or(ERROR_LEN);
+        std::str::from_utf8(&self.last_error[..n]).unwrap_or("")
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -231,7 +638,7 @@ mod tests {
                 <FrameHeader as ZeroCopySend>::type_name(),
             )
         };
-        assert_eq!(centres, "servo.CentreSet.v1");
+        assert_eq!(centres, "servo.CentreSet.v2");
         assert!(frames.ends_with(&format!(".v{SCHEMA_VERSION}")));
     }
 
@@ -247,5 +654,36 @@ mod tests {
         assert!(!s.push(CupCentre::default()));
         assert_eq!(s.cups().len(), MAX_CUPS);
         assert_eq!(CupState::from_u8(s.cups()[3].state), Some(CupState::Measured));
+    }
+
+    #[test]
+    fn every_type_name_carries_the_schema_version() {
+        // SAFETY: `type_name` only returns the name given by the derive attribute.
+        let names = unsafe {
+            [
+                <StageTruth as ZeroCopySend>::type_name(),
+                <ViewTruth as ZeroCopySend>::type_name(),
+                <Health as ZeroCopySend>::type_name(),
+                <MotorCommand as ZeroCopySend>::type_name(),
+                <CameraCommand as ZeroCopySend>::type_name(),
+                <VisionCommand as ZeroCopySend>::type_name(),
+                <CupCentre as ZeroCopySend>::type_name(),
+            ]
+        };
+        for n in names {
+            assert!(n.starts_with("servo.") && n.ends_with(&format!(".v{SCHEMA_VERSION}")), "{n}");
+        }
+    }
+
+    #[test]
+    fn health_error_is_cut_at_a_char_boundary() {
+        let mut h = Health::default();
+        assert_eq!(h.error(), "");
+        h.set_error("frame 640 × 480 refused");
+        assert_eq!(h.error(), "frame 640 × 480 refused");
+        let long = "é".repeat(60); // 120 bytes
+        h.set_error(&long);
+        assert_eq!(h.error().len(), 96);
+        assert!(h.error().chars().all(|c| c == 'é'));
     }
 }

@@ -1,0 +1,325 @@
+//! The machine's configuration: one TOML document, shared by `servo` and the processes it
+//! starts. An embedded default runs the simulated machine; a partial file is merged over it
+//! key by key (tables merge, values replace), and the result is checked against the types
+//! below (unknown keys are errors, naming the key).
+
+use anyhow::{anyhow, bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// The embedded default.
+pub const DEFAULT_TOML: &str = include_str!("default.toml");
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    pub run: RunConfig,
+    pub realtime: RealtimeConfig,
+    pub cores: Cores,
+    pub camera: CameraConfig,
+    pub vision: VisionConfig,
+    pub sim: SimConfig,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// `servo run` stops after this long, s (0 = until Ctrl-C).
+    pub duration_s: f64,
+    /// How long a child has to start (its first health message), s.
+    pub start_timeout_s: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Wait {
+    /// Event-driven waits in a WaitSet (the default: no core is burnt).
+    Event,
+    /// Busy polling; only for machines with a dedicated core per process.
+    Spin,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RealtimeConfig {
+    pub wait: Wait,
+    /// Ask for SCHED_FIFO at `fifo_priority` (falls back with one warning).
+    pub sched_fifo: bool,
+    pub fifo_priority: i32,
+    /// Lock all pages (falls back with one warning).
+    pub mlockall: bool,
+}
+
+/// The core of each process; absent = unpinned.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Cores {
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sim: Option<usize>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub camera: Option<usize>,
+    /// One core per vision instance, in order.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub vision: Vec<usize>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub supervisor: Option<usize>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CameraMode {
+    Roi,
+    Vga,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraConfig {
+    /// Frame source: "sim" (renders the simulated substrate at the stage's true position).
+    pub source: String,
+    /// Mode at start.
+    pub mode: CameraMode,
+    /// ROI frame rate, Hz.
+    pub roi_fps: f64,
+    /// Full-frame rate, Hz (the paper's camera: up to 197).
+    pub vga_fps: f64,
+    /// Exposure time, µs (motion blur integrates over it).
+    pub exposure_us: f64,
+    /// ROI window: width, height, and its origin on the 659 × 493 sensor, px.
+    pub roi_size: [u32; 2],
+    pub roi_offset: [i32; 2],
+    /// A frame published later than this after its exposure ended counts as late, µs.
+    pub late_after_us: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VisionConfig {
+    /// bbox, ruler, cog or edgefit.
+    pub algorithm: String,
+    /// Number of vision-proc instances on the frames.
+    pub instances: u32,
+    /// A frame not followed by another within this many frame periods is a missed deadline
+    /// (the WaitSet's deadline on the frames).
+    pub deadline_periods: f64,
+    /// Centres published later than this after the frame count as late, µs.
+    pub late_after_us: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimConfig {
+    /// Seeds the substrate, the lighting and the noise.
+    pub seed: u64,
+    /// The truth is published every tick, µs.
+    pub tick_us: f64,
+    pub scene: SceneConfig,
+    /// `sim::stage::StageConfig` (dynamics, drive watchdog, limits).
+    #[serde(default)]
+    pub stage: toml::Table,
+    /// `sim::stage::Motion`: the open-loop motion profile until control exists.
+    #[serde(default)]
+    pub motion: toml::Table,
+}
+
+/// The simulated substrate and optics (see `sim::render`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SceneConfig {
+    pub rows: usize,
+    pub cols: usize,
+    /// Substrate rotation in the image, degrees (after calibration, below 1°).
+    pub angle_deg: f64,
+    /// PSF width, px (1σ).
+    pub sigma_px: f64,
+    pub bank_level: f64,
+    pub cup_level: f64,
+    /// Shading coefficients (see `sim::render::Lighting`).
+    pub shading: [f64; 3],
+    pub read_noise: f64,
+    pub shot_noise: f64,
+    pub position_jitter_um: f64,
+    pub size_jitter_um: f64,
+    pub nonuniformity: f64,
+    pub p_missing: f64,
+    pub p_broken: f64,
+}
+
+impl SceneConfig {
+    /// The simulated scene for `seed`.
+    pub fn scene(&self, seed: u64) -> sim::Scene {
+        let config = sim::SubstrateConfig {
+            geometry: sim::Geometry::default(),
+            rows: self.rows,
+            cols: self.cols,
+            position_jitter_um: self.position_jitter_um,
+            size_jitter_um: self.size_jitter_um,
+            nonuniformity: self.nonuniformity,
+            p_missing: self.p_missing,
+            p_broken: self.p_broken,
+        };
+        sim::Scene {
+            substrate: sim::Substrate::random(&config, seed),
+            optics: sim::Optics {
+                um_per_px: sim::Optics::default().um_per_px,
+                sigma_px: self.sigma_px,
+            },
+            lighting: sim::Lighting {
+                bank_level: self.bank_level,
+                cup_level: self.cup_level,
+                shading: self.shading,
+            },
+            noise: sim::Noise {
+                read: self.read_noise,
+                shot: self.shot_noise,
+            },
+        }
+    }
+}
+
+/// Merges `over` into `base`: tables key by key, anything else replaced.
+pub fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
+impl Config {
+    /// The embedded default.
+    pub fn default_config() -> Self {
+        #[allow(clippy::expect_used)] // checked by a test
+        Self::from_toml(DEFAULT_TOML, "embedded default").expect("the embedded default parses")
+    }
+
+    /// Parses a complete document; `origin` names it in errors.
+    pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
+        let c: Config = toml::from_str(text).map_err(|e| anyhow!("{origin}: {e}"))?;
+        c.check().with_context(|| origin.to_string())?;
+        Ok(c)
+    }
+
+    /// The default with `path` merged over it.
+    pub fn load(path: Option<&Path>) -> Result<Self> {
+        let Some(path) = path else {
+            return Ok(Self::default_config());
+        };
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        Self::merged(&text, &path.display().to_string())
+    }
+
+    /// The default with the partial document `text` merged over it.
+    pub fn merged(text: &str, origin: &str) -> Result<Self> {
+        let over: toml::Table = toml::from_str(text).map_err(|e| anyhow!("{origin}: {e}"))?;
+        #[allow(clippy::expect_used)] // checked by a test
+        let mut base: toml::Table = toml::from_str(DEFAULT_TOML).expect("the embedded default parses");
+        merge(&mut base, over);
+        let merged = toml::to_string(&base)?;
+        Self::from_toml(&merged, origin)
+    }
+
+    /// The effective configuration as TOML.
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).unwrap_or_default()
+    }
+
+    fn check(&self) -> Result<()> {
+        let c = &self.camera;
+        if c.source != "sim" {
+            bail!("camera.source: \"{}\" is not a source of this build (sim)", c.source);
+        }
+        if !(c.roi_fps > 0.0 && c.roi_fps <= 20_000.0) {
+            bail!("camera.roi_fps: {} outside (0, 20000]", c.roi_fps);
+        }
+        if !(c.vga_fps > 0.0 && c.vga_fps <= 200.0) {
+            bail!("camera.vga_fps: {} outside (0, 200]", c.vga_fps);
+        }
+        if !(c.exposure_us > 0.0 && c.exposure_us * c.roi_fps < 1e6) {
+            bail!("camera.exposure_us: {} does not fit in a frame period", c.exposure_us);
+        }
+        let [w, h] = c.roi_size;
+        let [ox, oy] = c.roi_offset;
+        if w == 0 || h == 0 || ox < 0 || oy < 0 || ox as u32 + w > 659 || oy as u32 + h > 493 {
+            bail!("camera.roi_size/roi_offset: {w}×{h} at ({ox}, {oy}) is not inside the 659 × 493 sensor");
+        }
+        if vision_algorithm(&self.vision.algorithm).is_none() {
+            bail!(
+                "vision.algorithm: \"{}\" is not one of bbox, ruler, cog, edgefit",
+                self.vision.algorithm
+            );
+        }
+        if !(1..=4).contains(&self.vision.instances) {
+            bail!("vision.instances: {} outside 1..=4", self.vision.instances);
+        }
+        if !(self.sim.tick_us >= 20.0 && self.sim.tick_us <= 1000.0) {
+            bail!("sim.tick_us: {} outside [20, 1000]", self.sim.tick_us);
+        }
+        Ok(())
+    }
+
+    /// Frame period of the configured start mode, ns.
+    pub fn frame_period_ns(&self, mode: CameraMode) -> u64 {
+        let fps = match mode {
+            CameraMode::Roi => self.camera.roi_fps,
+            CameraMode::Vga => self.camera.vga_fps,
+        };
+        (1e9 / fps).round() as u64
+    }
+}
+
+/// The wire code of an algorithm name (as in `CentreSet::algorithm`).
+pub fn vision_algorithm(name: &str) -> Option<u8> {
+    match name {
+        "bbox" => Some(0),
+        "ruler" => Some(1),
+        "cog" => Some(2),
+        "edgefit" => Some(3),
+        _ => None,
+    }
+}
+
+/// The name of an algorithm wire code.
+pub fn vision_algorithm_name(code: u8) -> &'static str {
+    match code {
+        0 => "bbox",
+        1 => "ruler",
+        2 => "cog",
+        3 => "edgefit",
+        _ => "unknown",
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_default_parses_and_round_trips() {
+        let c = Config::default_config();
+        assert_eq!(c.camera.roi_fps, 1000.0);
+        let again = Config::from_toml(&c.to_toml(), "printed").expect("round trip");
+        assert_eq!(again, c);
+    }
+
+    #[test]
+    fn a_partial_file_merges_over_the_default() {
+        let c = Config::merged("[camera]\nroi_fps = 500.0\n[cores]\nvision = [1]\n", "part.toml").expect("merge");
+        assert_eq!(c.camera.roi_fps, 500.0);
+        assert_eq!(c.camera.exposure_us, Config::default_config().camera.exposure_us);
+        assert_eq!(c.cores.vision, vec![1]);
+    }
+
+    #[test]
+    fn errors_name_the_file_and_the_key() {
+        let e = format!("{:#}", Config::merged("[camera]\nfps = 500.0\n", "part.toml").unwrap_err());
+        assert!(e.contains("part.toml") && e.contains("fps"), "{e}");
+        let e = format!("{:#}", Config::merged("[vision]\nalgorithm = \"magic\"\n", "p.toml").unwrap_err());
+        assert!(e.contains("vision.algorithm") && e.contains("magic"), "{e}");
+        let e = format!("{:#}", Config::merged("[camera]\nroi_offset = [600, 0]\n", "p.toml").unwrap_err());
+        assert!(e.contains("sensor"), "{e}");
+    }
+}

@@ -1,0 +1,345 @@
+//! iceoryx2 plumbing shared by every process: nodes named after the instance, and each
+//! service of DESIGN.md §4 as a publish-subscribe service paired with an event service of
+//! the same name. Publishers notify after each send; event-driven subscribers wait on the
+//! listener in a WaitSet with a deadline.
+//!
+//! The settings of each service live here, once: iceoryx2 refuses an opener whose
+//! requirements exceed the creator's, so every process must ask for the same. All use safe
+//! overflow (a full subscriber buffer drops its oldest sample, never blocks the publisher),
+//! so a stalled monitor cannot slow the loop. Nodes and services use iceoryx2's standard
+//! configuration lookup (`Config::global_config`), so the stock `iox2` tool sees them.
+
+use anyhow::{anyhow, Result};
+use iceoryx2::node::{NodeState, NodeView};
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use shm_schema::{service, service_name, FrameHeader};
+use std::fmt::Debug;
+
+/// The service variant used everywhere: inter-process, shared memory.
+pub type Svc = ipc::Service;
+
+/// Largest frame payload: the full VGA frame of the paper's camera (659 × 493).
+pub const MAX_FRAME_BYTES: usize = 659 * 493;
+
+/// Queue and port limits of one service.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Spec {
+    pub max_publishers: usize,
+    pub max_subscribers: usize,
+    /// Samples a subscriber holds before safe overflow drops the oldest.
+    pub buffer: usize,
+    /// Samples a late subscriber gets on connecting.
+    pub history: usize,
+}
+
+/// The settings of a service suffix (see [`shm_schema::service`]).
+pub fn spec(suffix: &str) -> Spec {
+    let s = |max_publishers, max_subscribers, buffer, history| Spec {
+        max_publishers,
+        max_subscribers,
+        buffer,
+        history,
+    };
+    match suffix {
+        // Two publishers: a restarted camera-proc may overlap its predecessor's node for a
+        // moment. Four frames of buffer: vision takes the newest and counts the skipped.
+        service::FRAMES => s(2, 8, 4, 0),
+        // Two vision instances plus one being swapped in.
+        service::CENTRES => s(4, 8, 16, 0),
+        // Every process at ~10 Hz; the supervisor drains every 50 ms.
+        service::HEALTH => s(16, 4, 64, 0),
+        // At 4 kHz of truth camera-proc reads a few per frame; the report drains less often.
+        service::SIM_TRUTH => s(2, 8, 64, 0),
+        service::FRAME_TRUTH => s(2, 4, 256, 0),
+        service::MOTOR_COMMAND => s(2, 4, 4, 0),
+        // Commands keep the last one as history: a restarted process takes up the mode the
+        // supervisor last asked for.
+        service::CAMERA_CMD | service::VISION_CMD => s(4, 8, 8, 1),
+        _ => s(4, 8, 16, 0),
+    }
+}
+
+/// A node `servo/<instance>/<name>` with iceoryx2's termination-signal handling (SIGINT and
+/// SIGTERM end WaitSet loops cleanly), after removing the resources of dead nodes.
+pub fn node(instance: &str, name: &str) -> Result<Node<Svc>> {
+    let node_name = format!("servo/{instance}/{name}");
+    let node = NodeBuilder::new()
+        .name(&NodeName::new(&node_name).map_err(|e| anyhow!("node name {node_name}: {e:?}"))?)
+        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+        .create::<Svc>()
+        .map_err(|e| anyhow!("creating node {node_name}: {e:?}"))?;
+    cleanup_dead_nodes();
+    Ok(node)
+}
+
+/// Removes the shared-memory resources of nodes whose process died; returns how many.
+pub fn cleanup_dead_nodes() -> usize {
+    let mut dead = Vec::new();
+    let _ = Node::<Svc>::list(Config::global_config(), |state| {
+        if let NodeState::Dead(view) = state {
+            dead.push(view);
+        }
+        CallbackProgression::Continue
+    });
+    dead.into_iter()
+        .filter(|v| v.clone().try_remove_stale_resources().is_ok())
+        .count()
+}
+
+/// Names of the live nodes of `instance` (`servo/<instance>/…`).
+pub fn live_nodes(instance: &str) -> Vec<String> {
+    let prefix = format!("servo/{instance}/");
+    let mut names = Vec::new();
+    let _ = Node::<Svc>::list(Config::global_config(), |state| {
+        if let NodeState::Alive(view) = state {
+            if let Some(d) = NodeView::details(&view) {
+                let n = d.name().to_string();
+                if n.starts_with(&prefix) {
+                    names.push(n);
+                }
+            }
+        }
+        CallbackProgression::Continue
+    });
+    names
+}
+
+/// Names of the existing services of `instance`.
+pub fn services_of(instance: &str) -> Vec<String> {
+    let prefix = format!("servo/{instance}/");
+    let mut names = Vec::new();
+    let _ = <Svc as Service>::list(Config::global_config(), |s| {
+        let n = s.static_details.name().to_string();
+        if n.starts_with(&prefix) {
+            names.push(n);
+        }
+        CallbackProgression::Continue
+    });
+    names
+}
+
+fn iox_name(instance: &str, suffix: &str) -> Result<ServiceName> {
+    let full = service_name(instance, suffix);
+    ServiceName::new(&full).map_err(|e| anyhow!("service name {full}: {e:?}"))
+}
+
+fn event_service(
+    node: &Node<Svc>,
+    instance: &str,
+    suffix: &str,
+) -> Result<iceoryx2::service::port_factory::event::PortFactory<Svc>> {
+    node.service_builder(&iox_name(instance, suffix)?)
+        .event()
+        .max_notifiers(16)
+        .max_listeners(16)
+        .max_nodes(32)
+        .open_or_create()
+        .map_err(|e| anyhow!("event service {}: {e:?}", service_name(instance, suffix)))
+}
+
+/// Publisher + notifier of a fixed-size message.
+#[derive(Debug)]
+pub struct Outlet<T: Debug + ZeroCopySend + Copy + 'static> {
+    publisher: Publisher<Svc, T, ()>,
+    notifier: Notifier<Svc>,
+}
+
+/// Subscriber + listener of a fixed-size message.
+#[derive(Debug)]
+pub struct Inlet<T: Debug + ZeroCopySend + Copy + 'static> {
+    subscriber: Subscriber<Svc, T, ()>,
+    listener: Listener<Svc>,
+}
+
+fn pubsub<T: Debug + ZeroCopySend + Copy + 'static>(
+    node: &Node<Svc>,
+    instance: &str,
+    suffix: &str,
+) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, T, ()>> {
+    let sp = spec(suffix);
+    node.service_builder(&iox_name(instance, suffix)?)
+        .publish_subscribe::<T>()
+        .enable_safe_overflow(true)
+        .max_publishers(sp.max_publishers)
+        .max_subscribers(sp.max_subscribers)
+        .subscriber_max_buffer_size(sp.buffer)
+        .history_size(sp.history)
+        .max_nodes(32)
+        .open_or_create()
+        .map_err(|e| {
+            anyhow!(
+                "service {}: {e:?} (a peer built with another schema than v{} is refused here)",
+                service_name(instance, suffix),
+                shm_schema::SCHEMA_VERSION
+            )
+        })
+}
+
+impl<T: Debug + ZeroCopySend + Copy + 'static> Outlet<T> {
+    pub fn new(node: &Node<Svc>, instance: &str, suffix: &str) -> Result<Self> {
+        let publisher = pubsub::<T>(node, instance, suffix)?
+            .publisher_builder()
+            .create()
+            .map_err(|e| anyhow!("publisher on {suffix}: {e:?}"))?;
+        let notifier = event_service(node, instance, suffix)?
+            .notifier_builder()
+            .create()
+            .map_err(|e| anyhow!("notifier on {suffix}: {e:?}"))?;
+        Ok(Self { publisher, notifier })
+    }
+
+    /// Sends a copy and wakes the listeners.
+    pub fn send(&self, value: T) -> Result<()> {
+        let sample = self.publisher.loan_uninit().map_err(|e| anyhow!("loan: {e:?}"))?;
+        sample.write_payload(value).send().map_err(|e| anyhow!("send: {e:?}"))?;
+        self.notifier.notify().map_err(|e| anyhow!("notify: {e:?}"))?;
+        Ok(())
+    }
+}
+
+impl<T: Debug + ZeroCopySend + Copy + 'static> Inlet<T> {
+    pub fn new(node: &Node<Svc>, instance: &str, suffix: &str) -> Result<Self> {
+        let subscriber = pubsub::<T>(node, instance, suffix)?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| anyhow!("subscriber on {suffix}: {e:?}"))?;
+        let listener = event_service(node, instance, suffix)?
+            .listener_builder()
+            .create()
+            .map_err(|e| anyhow!("listener on {suffix}: {e:?}"))?;
+        Ok(Self { subscriber, listener })
+    }
+
+    /// The listener to attach to a WaitSet.
+    pub fn listener(&self) -> &Listener<Svc> {
+        &self.listener
+    }
+
+    /// Consumes pending wake-ups (call after the WaitSet fired for this inlet).
+    pub fn drain_events(&self) {
+        let _ = self.listener.try_wait(|_| {});
+    }
+
+    /// The next message, oldest first.
+    pub fn recv(&self) -> Result<Option<T>> {
+        Ok(self
+            .subscriber
+            .receive()
+            .map_err(|e| anyhow!("receive: {e:?}"))?
+            .map(|s| *s.payload()))
+    }
+
+    /// Every pending message in order into `f`; returns how many.
+    pub fn drain(&self, mut f: impl FnMut(T)) -> Result<usize> {
+        let mut n = 0;
+        while let Some(v) = self.recv()? {
+            f(v);
+            n += 1;
+        }
+        Ok(n)
+    }
+}
+
+/// Publisher + notifier of frames: `[u8]` with a [`FrameHeader`], loaned and written in
+/// place.
+#[derive(Debug)]
+pub struct FrameOutlet {
+    publisher: Publisher<Svc, [u8], FrameHeader>,
+    notifier: Notifier<Svc>,
+}
+
+/// Subscriber + listener of frames.
+#[derive(Debug)]
+pub struct FrameInlet {
+    subscriber: Subscriber<Svc, [u8], FrameHeader>,
+    listener: Listener<Svc>,
+}
+
+/// A received frame, borrowed from shared memory until dropped.
+pub type FrameSample = iceoryx2::sample::Sample<Svc, [u8], FrameHeader>;
+/// A loaned frame being written.
+pub type FrameLoan = iceoryx2::sample_mut::SampleMut<Svc, [u8], FrameHeader>;
+
+fn frames_service(
+    node: &Node<Svc>,
+    instance: &str,
+) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u8], FrameHeader>> {
+    let sp = spec(service::FRAMES);
+    node.service_builder(&iox_name(instance, service::FRAMES)?)
+        .publish_subscribe::<[u8]>()
+        .user_header::<FrameHeader>()
+        .enable_safe_overflow(true)
+        .max_publishers(sp.max_publishers)
+        .max_subscribers(sp.max_subscribers)
+        .subscriber_max_buffer_size(sp.buffer)
+        .history_size(sp.history)
+        .max_nodes(32)
+        .open_or_create()
+        .map_err(|e| {
+            anyhow!(
+                "service {}: {e:?} (a peer built with another schema than v{} is refused here)",
+                service_name(instance, service::FRAMES),
+                shm_schema::SCHEMA_VERSION
+            )
+        })
+}
+
+impl FrameOutlet {
+    pub fn new(node: &Node<Svc>, instance: &str) -> Result<Self> {
+        let publisher = frames_service(node, instance)?
+            .publisher_builder()
+            .initial_max_slice_len(MAX_FRAME_BYTES)
+            .create()
+            .map_err(|e| anyhow!("frame publisher: {e:?}"))?;
+        let notifier = event_service(node, instance, service::FRAMES)?
+            .notifier_builder()
+            .create()
+            .map_err(|e| anyhow!("frame notifier: {e:?}"))?;
+        Ok(Self { publisher, notifier })
+    }
+
+    /// Loans `len` bytes of shared memory (zeroed) to render into.
+    pub fn loan(&self, len: usize) -> Result<FrameLoan> {
+        self.publisher
+            .loan_slice(len)
+            .map_err(|e| anyhow!("frame loan of {len} bytes: {e:?}"))
+    }
+
+    /// Sends a written frame and wakes the listeners.
+    pub fn send(&self, sample: FrameLoan) -> Result<()> {
+        sample.send().map_err(|e| anyhow!("frame send: {e:?}"))?;
+        self.notifier.notify().map_err(|e| anyhow!("frame notify: {e:?}"))?;
+        Ok(())
+    }
+}
+
+impl FrameInlet {
+    pub fn new(node: &Node<Svc>, instance: &str) -> Result<Self> {
+        let subscriber = frames_service(node, instance)?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| anyhow!("frame subscriber: {e:?}"))?;
+        let listener = event_service(node, instance, service::FRAMES)?
+            .listener_builder()
+            .create()
+            .map_err(|e| anyhow!("frame listener: {e:?}"))?;
+        Ok(Self { subscriber, listener })
+    }
+
+    pub fn listener(&self) -> &Listener<Svc> {
+        &self.listener
+    }
+
+    pub fn drain_events(&self) {
+        let _ = self.listener.try_wait(|_| {});
+    }
+
+    /// The next frame, oldest first.
+    pub fn recv(&self) -> Result<Option<FrameSample>> {
+        self.subscriber.receive().map_err(|e| anyhow!("frame receive: {e:?}"))
+    }
+}

@@ -1,0 +1,20 @@
+//! What every servo process shares, kept out of the pure algorithm crates (DESIGN.md §2:
+//! algorithm code never touches iceoryx2, clocks or the file system):
+//!
+//! - [`clock`]: `CLOCK_MONOTONIC` nanoseconds and absolute-time sleeps;
+//! - [`rt`]: core pinning, `SCHED_FIFO` and `mlockall`, each falling back with one warning;
+//! - [`ipc`]: iceoryx2 nodes and the publish-subscribe + event channel pairs of every
+//!   service, with the settings all openers must agree on (safe overflow everywhere);
+//! - [`hist`]: latency histograms (hdrhistogram) and their percentiles;
+//! - [`health`]: the `health` heartbeat every process publishes;
+//! - [`config`]: the machine's TOML configuration, shared by `servo` and its children.
+
+pub mod clock;
+pub mod config;
+pub mod health;
+pub mod hist;
+pub mod ipc;
+pub mod rt;
+
+pub use clock::{now_ns, sleep_until_ns};
+pub use config::Config;

@@ -26,9 +26,7 @@ pub fn sleep_until_ns(t_ns: u64) {
     loop {
         // SAFETY: `ts` is a valid timespec; the remainder pointer may be null with
         // TIMER_ABSTIME.
-        let r = unsafe {
-            libc::clock_nanosleep(libc::CLOCK_MONOTONIC, libc::TIMER_ABSTIME, &ts, std::ptr::null_mut())
-        };
+        let r = unsafe { libc::clock_nanosleep(libc::CLOCK_MONOTONIC, libc::TIMER_ABSTIME, &ts, std::ptr::null_mut()) };
         if r != libc::EINTR {
             return;
         }

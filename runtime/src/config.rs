@@ -315,11 +315,20 @@ mod tests {
 
     #[test]
     fn errors_name_the_file_and_the_key() {
-        let e = format!("{:#}", Config::merged("[camera]\nfps = 500.0\n", "part.toml").unwrap_err());
+        let e = format!(
+            "{:#}",
+            Config::merged("[camera]\nfps = 500.0\n", "part.toml").expect_err("refused")
+        );
         assert!(e.contains("part.toml") && e.contains("fps"), "{e}");
-        let e = format!("{:#}", Config::merged("[vision]\nalgorithm = \"magic\"\n", "p.toml").unwrap_err());
+        let e = format!(
+            "{:#}",
+            Config::merged("[vision]\nalgorithm = \"magic\"\n", "p.toml").expect_err("refused")
+        );
         assert!(e.contains("vision.algorithm") && e.contains("magic"), "{e}");
-        let e = format!("{:#}", Config::merged("[camera]\nroi_offset = [600, 0]\n", "p.toml").unwrap_err());
+        let e = format!(
+            "{:#}",
+            Config::merged("[camera]\nroi_offset = [600, 0]\n", "p.toml").expect_err("refused")
+        );
         assert!(e.contains("sensor"), "{e}");
     }
 }

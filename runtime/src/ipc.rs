@@ -48,11 +48,12 @@ pub fn spec(suffix: &str) -> Spec {
         // Two publishers: a restarted camera-proc may overlap its predecessor's node for a
         // moment. Four frames of buffer: vision takes the newest and counts the skipped.
         service::FRAMES => s(2, 8, 4, 0),
-        // Two vision instances plus one being swapped in.
-        service::CENTRES => s(4, 8, 16, 0),
+        // Two vision instances plus one being swapped in; 64 ms of sets for a subscriber
+        // held off the CPU.
+        service::CENTRES => s(4, 8, 64, 0),
         // Every process at ~10 Hz; the supervisor drains every 50 ms.
         service::HEALTH => s(16, 4, 64, 0),
-        // At 4 kHz of truth camera-proc reads a few per frame; the report drains less often.
+        // At 2 kHz of truth camera-proc reads two or three per frame.
         service::SIM_TRUTH => s(2, 8, 64, 0),
         service::FRAME_TRUTH => s(2, 4, 256, 0),
         service::MOTOR_COMMAND => s(2, 4, 4, 0),
@@ -65,7 +66,12 @@ pub fn spec(suffix: &str) -> Spec {
 
 /// A node `servo/<instance>/<name>` with iceoryx2's termination-signal handling (SIGINT and
 /// SIGTERM end WaitSet loops cleanly), after removing the resources of dead nodes.
+///
+/// iceoryx2's own log goes to stderr from level Error (its warning that no config file was
+/// found, and so the defaults are used, would otherwise open every process's output);
+/// `IOX2_LOG_LEVEL` sets another level.
 pub fn node(instance: &str, name: &str) -> Result<Node<Svc>> {
+    set_log_level_from_env_or(LogLevel::Error);
     let node_name = format!("servo/{instance}/{name}");
     let node = NodeBuilder::new()
         .name(&NodeName::new(&node_name).map_err(|e| anyhow!("node name {node_name}: {e:?}"))?)

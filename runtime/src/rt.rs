@@ -35,13 +35,21 @@ impl RtReport {
 }
 
 /// Applies `req` to the calling thread (pinning, scheduling) and process (memory lock).
+///
+/// Always, and needing no privilege: the thread's timer slack goes from Linux's default
+/// 50 µs to 1 µs, so that absolute-time sleeps (the camera's frame clock, the stage's tick)
+/// wake when asked rather than up to 50 µs later to batch with other timers.
 pub fn apply(req: &RtRequest) -> RtReport {
+    // SAFETY: PR_SET_TIMERSLACK takes a value in ns and touches only this thread.
+    unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1000 as libc::c_ulong) };
     let mut report = RtReport::default();
     if let Some(core) = req.core {
         let present = core_affinity::get_core_ids().unwrap_or_default();
         match present.iter().find(|c| c.id == core) {
             Some(&id) if core_affinity::set_for_current(id) => report.core = Some(core),
-            Some(_) => report.refused.push(format!("not pinned to core {core} (sched_setaffinity refused)")),
+            Some(_) => report
+                .refused
+                .push(format!("not pinned to core {core} (sched_setaffinity refused)")),
             None => report.refused.push(format!(
                 "not pinned: core {core} is not present ({} cores), running unpinned",
                 present.len()
@@ -67,10 +75,26 @@ pub fn apply(req: &RtRequest) -> RtReport {
         if r == 0 {
             report.locked = true;
         } else {
-            report
-                .refused
-                .push(format!("mlockall refused ({}), memory may page", std::io::Error::last_os_error()));
+            report.refused.push(format!(
+                "mlockall refused ({}), memory may page",
+                std::io::Error::last_os_error()
+            ));
         }
+    }
+    report
+}
+
+/// Applies the configuration's real-time request for a process pinned to `core` (if any)
+/// and prints the one warning line for what was refused.
+pub fn apply_configured(config: &crate::Config, core: Option<usize>, process: &str) -> RtReport {
+    let r = &config.realtime;
+    let report = apply(&RtRequest {
+        core,
+        fifo_priority: r.sched_fifo.then_some(r.fifo_priority),
+        mlockall: r.mlockall,
+    });
+    if let Some(w) = report.warning(process) {
+        eprintln!("{w}");
     }
     report
 }
@@ -87,6 +111,8 @@ mod tests {
     #[test]
     fn nothing_asked_nothing_refused() {
         let r = apply(&RtRequest::default());
+        // SAFETY: reads this thread's timer slack.
+        assert_eq!(unsafe { libc::prctl(libc::PR_GET_TIMERSLACK) }, 1000);
         assert_eq!(r, RtReport::default());
         assert!(r.warning("x").is_none());
         assert_eq!(r.core_i32(), -1);

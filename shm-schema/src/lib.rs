@@ -281,7 +281,7 @@ impl CentreSet {
 ///     double   acc_um_s2[2];      // 48  over the last substep
 ///     double   force_n[2];        // 64  force applied by the drive
 ///     uint32_t flags;             // 80  stage_flags
-///     uint32_t motion;            // 84  0 hold, 1 scan, 2 external commands
+///     uint32_t motion;            // 84  1 the drive's own profile, 2 motor commands
 ///     uint64_t last_command_seq;  // 88  last motor/command applied (0 = none)
 /// };
 /// ```
@@ -303,14 +303,22 @@ pub struct StageTruth {
 const _: () = assert!(size_of::<StageTruth>() == 96);
 const _: () = assert!(std::mem::offset_of!(StageTruth, flags) == 80);
 
-/// `StageTruth::flags` bits.
+/// `StageTruth::flags` bits (the simulated drive's, `sim::stage::flags`).
 pub mod stage_flags {
-    /// The drive's watchdog is braking: motor commands stopped.
-    pub const WATCHDOG: u32 = 1;
-    /// The commanded force exceeded the limit and was clipped.
-    pub const FORCE_SATURATED: u32 = 2;
-    /// An axis is at its end stop.
-    pub const END_STOP: u32 = 4;
+    /// The drive's watchdog tripped (no motor command for `watchdog_ms`): braking or held.
+    pub const WATCHDOG: u32 = 1 << 0;
+    /// With `WATCHDOG`: stopped and held.
+    pub const STOPPED: u32 = 1 << 1;
+    /// The x / y force asked for exceeded the limit and was clipped.
+    pub const SATURATED_X: u32 = 1 << 2;
+    pub const SATURATED_Y: u32 = 1 << 3;
+    /// The x / y axis hit its end stop.
+    pub const END_STOP_X: u32 = 1 << 4;
+    pub const END_STOP_Y: u32 = 1 << 5;
+    /// The drive follows its own open-loop profile, not motor commands.
+    pub const PROFILE: u32 = 1 << 6;
+    /// The last command had a non-finite force (applied as 0 N).
+    pub const BAD_COMMAND: u32 = 1 << 7;
 }
 
 /// One cup of a [`ViewTruth`].
@@ -671,7 +679,10 @@ mod tests {
             ]
         };
         for n in names {
-            assert!(n.starts_with("servo.") && n.ends_with(&format!(".v{SCHEMA_VERSION}")), "{n}");
+            assert!(
+                n.starts_with("servo.") && n.ends_with(&format!(".v{SCHEMA_VERSION}")),
+                "{n}"
+            );
         }
     }
 

@@ -56,7 +56,7 @@ impl GaussLut {
     /// Interpolated (Φ(t), G(t), H(t)); beyond ±T_MAX the asymptotes (0, 0, 0) and
     /// (1, t, (t² + 1)/2).
     #[inline(always)]
-    fn eval3(&self, t: f64) -> [f64; 3] {
+    pub(crate) fn eval3(&self, t: f64) -> [f64; 3] {
         if t <= -T_MAX {
             return [0.0; 3];
         }

@@ -129,8 +129,9 @@ impl CupTruth {
     }
 }
 
-/// Ground truth of a rendered frame.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// Ground truth of a rendered frame. The default is an empty frame, for a caller that
+/// reuses one truth across frames ([`crate::live::LiveRenderer`]).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct FrameTruth {
     pub width: usize,
     pub height: usize,
@@ -157,7 +158,7 @@ impl Default for Renderer {
 }
 
 /// Beyond this many PSF widths a blurred edge contributes nothing visible.
-const REACH_SIGMAS: f64 = 5.0;
+pub(crate) const REACH_SIGMAS: f64 = 5.0;
 
 impl Renderer {
     pub fn new() -> Self {
@@ -179,6 +180,20 @@ impl Renderer {
         out: &mut [u8],
     ) -> FrameTruth {
         assert!(out.len() >= width * height, "output buffer too small");
+        let (truth, signal) = self.render_expected(scene, view, width, height);
+        for (o, &signal) in out[..width * height].iter_mut().zip(signal) {
+            let sd_noise = (scene.noise.read * scene.noise.read + scene.noise.shot * signal).sqrt();
+            let v = signal + sd_noise * noise_rng.normal();
+            // Round to nearest (the clamp makes the value non-negative).
+            *o = (v.clamp(0.0, 255.0) + 0.5) as u8;
+        }
+        truth
+    }
+
+    /// The noise-free expected signal of every pixel (grey levels, row-major, before
+    /// quantisation), as [`Renderer::render`] adds noise to it, with the frame's truth: the
+    /// reference a faster renderer is checked against.
+    pub fn render_expected(&mut self, scene: &Scene, view: &View, width: usize, height: usize) -> (FrameTruth, &[f64]) {
         self.acc.clear();
         self.acc.resize(width * height, 0.0);
         let k = scene.optics.um_per_px;
@@ -277,14 +292,10 @@ impl Renderer {
                 }
                 let (xn, yn) = ((x - cx) / nx, (y - cy) / ny);
                 let shade = 1.0 + shading[0] * xn + shading[1] * yn + shading[2] * (xn * xn + yn * yn);
-                let signal = (radiance * shade).max(0.0);
-                let sd_noise = (scene.noise.read * scene.noise.read + scene.noise.shot * signal).sqrt();
-                let v = signal + sd_noise * noise_rng.normal();
-                // Round to nearest (the clamp makes the value non-negative).
-                out[idx] = (v.clamp(0.0, 255.0) + 0.5) as u8;
+                self.acc[idx] = (radiance * shade).max(0.0);
             }
         }
-        FrameTruth {
+        let truth = FrameTruth {
             width,
             height,
             sigma_px: sigma,
@@ -292,7 +303,8 @@ impl Renderer {
             polarity: if contrast >= 0.0 { "bright" } else { "dark" }.to_string(),
             contrast: contrast.abs(),
             cups: truths,
-        }
+        };
+        (truth, &self.acc[..width * height])
     }
 
     /// Adds `amp` × (blurred, pixel-integrated cup with its reflectance) into the

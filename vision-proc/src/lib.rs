@@ -15,6 +15,7 @@ mod edgefit;
 pub mod edges;
 mod frame;
 pub mod grid;
+pub mod live;
 pub mod message;
 pub mod otsu;
 pub mod rectfit;

@@ -1,10 +1,10 @@
 //! `vision-proc`: the offline CLI around the detection library (`detect`, `calibrate`,
-//! `focus`, `eval`, `annotate`). The live
-//! process comes with the pipeline.
+//! `focus`, `eval`, `annotate`) and the live process (`run`, in `process`).
 
 mod calibrate;
 mod eval;
 mod eval_calib;
+mod process;
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
@@ -104,6 +104,10 @@ enum Command {
         #[arg(required = true)]
         images: Vec<PathBuf>,
     },
+    /// The live vision process: frames from `servo/<instance>/camera/frames`, centre sets to
+    /// `vision/centres`, algorithm switches from `vision/cmd`, heartbeats to `health`. Runs
+    /// until SIGTERM or SIGINT (exit 0); a startup error exits 2.
+    Run(process::RunArgs),
 }
 
 /// Largest image `detect` accepts (bounds memory and time on any input).
@@ -318,6 +322,7 @@ fn main() -> Result<()> {
             out,
             images,
         } => annotate(&algo, &polarity, scale, calibrate, &out, &images),
+        Command::Run(args) => std::process::exit(process::run(&args)),
     }
 }
 

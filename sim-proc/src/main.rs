@@ -1,5 +1,7 @@
-//! `sim-proc`: the simulated world. For now it renders frames with ground truth; the
-//! real-time stage process comes with the live pipeline.
+//! `sim-proc`: the simulated world. `run` is the real-time process (the stage and its
+//! drive, published on `sim/truth`); `render` and `vga` write frames with ground truth.
+
+mod run;
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
@@ -15,6 +17,10 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
+    /// The real-time simulated stage: advances the drive in real time, publishes its true
+    /// state on `sim/truth` every tick, takes force commands from `motor/command` (with the
+    /// drive's watchdog) and, until then, follows the configured open-loop motion profile.
+    Run(run::RunArgs),
     /// Render seeded ROI frames as PNG, each with a JSON ground-truth file beside it.
     Render {
         /// clean, low-contrast, dark, defects or scan.
@@ -81,6 +87,12 @@ fn parse_sweep(s: &str) -> Result<[f64; 3], String> {
 fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
+        Command::Run(args) => {
+            if let Err(e) = run::run(&args) {
+                eprintln!("sim-proc: {e:#}");
+                std::process::exit(2);
+            }
+        }
         Command::Render {
             preset,
             seed,

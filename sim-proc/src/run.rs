@@ -1,0 +1,150 @@
+//! `sim-proc run`: the stage in real time.
+//!
+//! Every tick (default 250 µs) the drive is advanced to the present and its true state is
+//! published on `sim/truth`; camera-proc's `sim` source places each exposure from these
+//! samples. Force commands on `motor/command` switch the drive to external mode, watched by
+//! its watchdog (DESIGN.md §4); before any command the drive follows the configured
+//! open-loop motion on its own encoder, so that vision sees moving frames before control
+//! exists.
+
+use anyhow::{anyhow, Result};
+use clap::Args;
+use serde::Deserialize;
+use servo_runtime::config::Config;
+use servo_runtime::health::Reporter;
+use servo_runtime::ipc::{self, Inlet, Outlet};
+use servo_runtime::rt;
+use servo_runtime::{now_ns, sleep_until_ns};
+use shm_schema::{process_kind, process_state, service, MotorCommand, StageTruth, DEFAULT_INSTANCE};
+use sim::stage::{Drive, Motion, StageConfig};
+use std::path::PathBuf;
+use std::time::Duration;
+
+#[derive(Args, Debug)]
+pub struct RunArgs {
+    /// Instance: all services live under servo/<instance>/.
+    #[arg(long, default_value = DEFAULT_INSTANCE)]
+    instance: String,
+    /// Configuration (TOML), merged over the embedded default.
+    #[arg(long)]
+    config: Option<PathBuf>,
+}
+
+/// The stage and motion sections of the configuration, typed.
+pub fn stage_of(config: &Config) -> Result<(StageConfig, Motion)> {
+    let stage = StageConfig::deserialize(toml::Value::Table(config.sim.stage.clone()))
+        .map_err(|e| anyhow!("sim.stage: {e}"))?;
+    stage.validate().map_err(|e| anyhow!("sim.stage: {e}"))?;
+    let motion = if config.sim.motion.is_empty() {
+        Motion::default()
+    } else {
+        Motion::deserialize(toml::Value::Table(config.sim.motion.clone())).map_err(|e| anyhow!("sim.motion: {e}"))?
+    };
+    motion.validate().map_err(|e| anyhow!("sim.motion: {e}"))?;
+    Ok((stage, motion))
+}
+
+pub fn run(args: &RunArgs) -> Result<()> {
+    let config = Config::load(args.config.as_deref())?;
+    let (stage, motion) = stage_of(&config)?;
+    let rt = rt::apply_configured(&config, config.cores.sim, "sim-proc");
+    let instance = &args.instance;
+    let node = ipc::node(instance, "sim-proc")?;
+    let truth_out = Outlet::<StageTruth>::new(&node, instance, service::SIM_TRUTH)?;
+    let commands = Inlet::<MotorCommand>::new(&node, instance, service::MOTOR_COMMAND)?;
+    let mut health = Reporter::new(&node, instance, process_kind::SIM, 0, rt.core_i32())?;
+
+    let tick_ns = (config.sim.tick_us * 1e3).round() as u64;
+    let t0 = now_ns();
+    let mut drive =
+        Drive::new(stage, config.sim.seed, t0, motion.initial_um()).map_err(|e| anyhow!("sim.stage: {e}"))?;
+    drive.follow(t0, motion).map_err(|e| anyhow!("sim.motion: {e}"))?;
+    health.set_state(t0, process_state::RUNNING);
+    let mut seq = 0u64;
+    let mut last_command_seq = 0u64;
+    let mut next = t0 + tick_ns;
+    loop {
+        sleep_until_ns(next);
+        if node.wait(Duration::ZERO).is_err() {
+            break;
+        }
+        let now = now_ns();
+        health.latency.record_between(next, now);
+        commands.drain_events();
+        commands.drain(|c| {
+            // Commands apply from their own time; one stamped in the future (another
+            // clock) applies now.
+            drive.command(c.t_ns.min(now), c.force_n);
+            last_command_seq = c.seq;
+        })?;
+        drive.advance(now);
+        let t = drive.truth();
+        seq += 1;
+        truth_out.send(StageTruth {
+            seq,
+            t_ns: t.t_ns,
+            pos_um: t.position_um,
+            vel_um_s: t.velocity_um_s,
+            acc_um_s2: t.acceleration_um_s2,
+            force_n: t.force_n,
+            flags: t.flags,
+            motion: if drive.reference().is_some() { 1 } else { 2 },
+            last_command_seq,
+        })?;
+        let done = now_ns();
+        health.processing.record_between(now, done);
+        health.health.loops += 1;
+        health.health.items = seq;
+        health.health.last_command_seq = last_command_seq;
+        // A tick overrun by more than a tick is skipped, not caught up in a burst.
+        next += tick_ns;
+        if done > next {
+            health.health.late += 1;
+            next = done + tick_ns;
+        }
+        health.tick(done);
+    }
+    health.health.state = process_state::STOPPING;
+    health.publish(now_ns());
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_schema_names_the_drives_flag_bits() {
+        use shm_schema::stage_flags as s;
+        use sim::stage::flags as d;
+        let pairs = [
+            (s::WATCHDOG, d::WATCHDOG),
+            (s::STOPPED, d::STOPPED),
+            (s::SATURATED_X, d::SATURATED_X),
+            (s::SATURATED_Y, d::SATURATED_Y),
+            (s::END_STOP_X, d::END_STOP_X),
+            (s::END_STOP_Y, d::END_STOP_Y),
+            (s::PROFILE, d::PROFILE),
+            (s::BAD_COMMAND, d::BAD_COMMAND),
+        ];
+        for (a, b) in pairs {
+            assert_eq!(a, b);
+        }
+    }
+
+    #[test]
+    fn the_default_configuration_gives_the_raster() {
+        let (stage, motion) = stage_of(&Config::default_config()).expect("typed");
+        assert_eq!(stage.watchdog_ms, 5.0);
+        match motion {
+            Motion::Scan(scan) => {
+                assert_eq!((scan.rows, scan.velocity_um_s, scan.repeat), (40, 10_000.0, true));
+            }
+            other => panic!("{other:?}"),
+        }
+        let mut c = Config::default_config();
+        c.sim.stage.insert("mass_kg".into(), toml::Value::Float(2.0));
+        let e = format!("{:#}", stage_of(&c).expect_err("a scalar for a pair"));
+        assert!(e.contains("sim.stage"), "{e}");
+    }
+}

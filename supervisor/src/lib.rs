@@ -1,0 +1,19 @@
+//! `servo`, the supervisor of the servo machine (DESIGN.md §2): starts the processes of an
+//! instance in order, watches them on `health`, measures the chain on `vision/centres`
+//! against the simulator's frame truth, stops everything in order and reports.
+//!
+//! - [`rundir`]: the run directory of an instance and its lock (one run per instance);
+//! - [`children`]: starting, watching and stopping the child processes;
+//! - [`collect`]: the pure measurements (hops, lost frames, vision error);
+//! - [`run`]: `servo run`, the phases and the loop;
+//! - [`status`]: `status.json` and `servo status`;
+//! - [`summary`]: the report and its JSON schema;
+//! - [`bench`]: `servo bench pipeline` and its raw iceoryx2 pair.
+
+pub mod bench;
+pub mod children;
+pub mod collect;
+pub mod run;
+pub mod rundir;
+pub mod status;
+pub mod summary;

@@ -1,0 +1,186 @@
+//! `servo`: the one command a user runs (DESIGN.md §2).
+//!
+//! Exit codes: 0 success; 1 a runtime failure (a child failed to start, died, had to be
+//! killed; the instance is already running; `servo status` of an instance that is not
+//! running); 2 a configuration or usage error (the message names the file and the key).
+
+use clap::{Parser, Subcommand};
+use servo_runtime::config::Config;
+use shm_schema::DEFAULT_INSTANCE;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use supervisor::run::{Failure, RunOptions};
+use supervisor::{bench, run, rundir, status};
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "servo",
+    version,
+    about = "Runs, watches and measures the servo machine's processes",
+    after_help = "Exit codes: 0 success; 1 runtime failure (a child failed to start or died, the instance is \
+                  already running, status of an instance not running); 2 configuration or usage error.\n\
+                  Child binaries are looked for beside servo, or in $SERVO_BIN_DIR."
+)]
+struct Cli {
+    /// Instance: all services live under servo/<instance>/, the run directory is
+    /// $XDG_RUNTIME_DIR/servo/<instance>/ (or /tmp/servo-<uid>/<instance>/); two instances
+    /// never meet.
+    #[arg(long, global = true, default_value = DEFAULT_INSTANCE)]
+    instance: String,
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+#[derive(Subcommand, Debug)]
+enum Cmd {
+    /// Print the effective configuration (TOML): the embedded default with FILE merged over it.
+    Config {
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+    /// Start sim-proc, vision-proc × N and camera-proc, measure the chain, stop them in
+    /// order and print a summary. Ctrl-C (SIGINT) or SIGTERM stops the run cleanly.
+    Run {
+        /// Partial configuration (TOML) merged over the default.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Seconds of frames: from the start of camera-proc to its stop (overrides run.duration_s;
+        /// 0 = until Ctrl-C).
+        #[arg(long)]
+        duration: Option<f64>,
+        /// Also write the summary as JSON to FILE (schema: frames, centres, latency_us, cpu, ...).
+        #[arg(long, value_name = "FILE")]
+        summary_json: Option<PathBuf>,
+    },
+    /// List the processes of a running instance (from its status.json, pids checked now).
+    /// Exits 1 when the instance is not running (with --json after printing
+    /// {"instance": ..., "running": false, "processes": []}).
+    Status {
+        /// JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Benchmarks.
+    Bench {
+        #[command(subcommand)]
+        bench: BenchCmd,
+    },
+}
+
+#[derive(Subcommand, Debug)]
+enum BenchCmd {
+    /// Run the chain as `servo run` does and, in the same run, a raw iceoryx2
+    /// publisher → subscriber pair with the same payload, rate and wait; compare the hops.
+    Pipeline {
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Seconds of frames (from the start of camera-proc).
+        #[arg(long, default_value_t = 10.0)]
+        duration: f64,
+        /// Write the comparison as JSON to FILE.
+        #[arg(long, value_name = "FILE")]
+        json: Option<PathBuf>,
+    },
+    /// (internal) The raw pair's publisher.
+    #[command(hide = true)]
+    RawPub {
+        /// Samples per second (absolute-time sleeps).
+        #[arg(long, default_value_t = 1000.0)]
+        rate_hz: f64,
+    },
+    /// (internal) The raw pair's subscriber; writes its histogram to FILE at SIGTERM.
+    #[command(hide = true)]
+    RawSub {
+        #[arg(long, value_name = "FILE")]
+        out: PathBuf,
+    },
+}
+
+fn report(f: Failure) -> ExitCode {
+    eprintln!("servo: {:#}", f.error);
+    ExitCode::from(f.code)
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    if let Err(e) = rundir::check_instance(&cli.instance) {
+        eprintln!("servo: {e:#}");
+        return ExitCode::from(2);
+    }
+    match cli.command {
+        Cmd::Config { config } => match Config::load(config.as_deref()) {
+            Ok(c) => {
+                print!("{}", c.to_toml());
+                ExitCode::SUCCESS
+            }
+            Err(e) => {
+                eprintln!("servo: {e:#}");
+                ExitCode::from(2)
+            }
+        },
+        Cmd::Run {
+            config,
+            duration,
+            summary_json,
+        } => {
+            let opts = RunOptions {
+                instance: cli.instance,
+                config,
+                duration_s: duration,
+                bench_raw: false,
+            };
+            let r = match run::run(&opts) {
+                Ok(r) => r,
+                Err(f) => return report(f),
+            };
+            r.summary.print();
+            if let Some(path) = summary_json {
+                let written = serde_json::to_string_pretty(&r.summary)
+                    .map_err(anyhow::Error::from)
+                    .and_then(|t| std::fs::write(&path, t).map_err(Into::into));
+                if let Err(e) = written {
+                    eprintln!("servo: writing {}: {e:#}", path.display());
+                    return ExitCode::from(1);
+                }
+            }
+            if let Some(f) = &r.failure {
+                eprintln!("servo: {f}");
+            }
+            ExitCode::from(r.summary.exit_code)
+        }
+        Cmd::Status { json } => match status::command(&cli.instance, json) {
+            Ok(code) => ExitCode::from(code),
+            Err(e) => {
+                eprintln!("servo: {e:#}");
+                ExitCode::from(1)
+            }
+        },
+        Cmd::Bench { bench } => match bench {
+            BenchCmd::Pipeline { config, duration, json } => {
+                let opts = RunOptions {
+                    instance: cli.instance,
+                    config,
+                    duration_s: Some(duration),
+                    bench_raw: true,
+                };
+                match bench::pipeline(&opts, json.as_deref()) {
+                    Ok(code) => ExitCode::from(code),
+                    Err(f) => report(f),
+                }
+            }
+            BenchCmd::RawPub { rate_hz } => child_result(bench::raw_pub(&cli.instance, rate_hz)),
+            BenchCmd::RawSub { out } => child_result(bench::raw_sub(&cli.instance, &out)),
+        },
+    }
+}
+
+/// The raw pair follow the children's contract: 0 on SIGTERM, 2 with a message on error.
+fn child_result(r: anyhow::Result<()>) -> ExitCode {
+    match r {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("servo bench: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}

@@ -1,0 +1,638 @@
+//! `servo run`: start the chain, measure what it does, stop it in order, report.
+//!
+//! 1. The configuration (file merged over the default; `--duration` over `run.duration_s`)
+//!    is written to the run directory, whose lock refuses a second run of the instance.
+//! 2. servo's own real-time request (`cores.supervisor`, FIFO, mlockall) with one warning
+//!    for what is refused, and one for configured cores this machine does not have.
+//! 3. Its node and subscribers (health, centres, frame truth) exist before any child, so
+//!    nothing a child publishes is missed.
+//! 4. Children in order sim-proc, vision-proc × N, camera-proc (no frame before vision
+//!    listens), each waited for until its health says it runs (`run.start_timeout_s`).
+//! 5. An event-driven loop (WaitSet: the centres listener, and a 50 ms interval for
+//!    health, children, status and silence checks) until the duration ends or SIGINT /
+//!    SIGTERM (iceoryx2's handler; the WaitSet reports it).
+//! 6. Stop: camera-proc, then ~100 ms for the last centre sets, then vision, then sim; each
+//!    SIGTERM, 2 s, SIGKILL; all reaped. Then no node or service of the instance may be left.
+
+use crate::children::{self, BaseMask, ChildSpec, Phase, Supervised};
+use crate::collect::Collector;
+use crate::rundir::{self, RunLock};
+use crate::summary::{Event, Summary};
+use anyhow::{anyhow, Context};
+use iceoryx2::prelude::*;
+use iceoryx2::waitset::WaitSetRunResult;
+use servo_runtime::clock::now_ns;
+use servo_runtime::config::Config;
+use servo_runtime::ipc::{self, Inlet, Svc};
+use servo_runtime::rt::{self, RtRequest};
+use shm_schema::{process_kind, process_state, service, CentreSet, Health, ViewTruth};
+use std::collections::BTreeMap;
+use std::os::unix::process::ExitStatusExt;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+mod report;
+use report::{build_summary, leftovers, write_status};
+
+/// Housekeeping period of the collect loop (health, children, status, silences).
+const TICK: Duration = Duration::from_millis(50);
+/// A child gets this long to exit after SIGTERM before SIGKILL.
+const STOP_TIMEOUT: Duration = Duration::from_secs(2);
+/// After camera-proc has stopped, the last frames' centre sets still arrive for this long.
+const DRAIN: Duration = Duration::from_millis(100);
+/// Centre sets stopping for this long (while the camera runs) is a silence, ns.
+const SILENCE_NS: u64 = 100_000_000;
+/// A running child without health for this long is reported, ns.
+const HEALTH_SILENCE_NS: u64 = 1_000_000_000;
+
+/// What to run.
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    pub instance: String,
+    pub config: Option<PathBuf>,
+    /// Overrides `run.duration_s` (0 = until SIGINT/SIGTERM), s.
+    pub duration_s: Option<f64>,
+    /// Also run the raw iceoryx2 pair of `servo bench pipeline`.
+    pub bench_raw: bool,
+}
+
+/// The outcome of a run that got as far as its run directory.
+#[derive(Debug)]
+pub struct RunResult {
+    pub summary: Summary,
+    /// The raw pair's report (`servo bench raw-sub --out`), when asked for.
+    pub raw: Option<serde_json::Value>,
+    /// The first failure, for the error message (None on a clean run).
+    pub failure: Option<String>,
+}
+
+/// A run that could not start: what to print and the exit code (2: configuration or
+/// usage, 1: anything else).
+#[derive(Debug)]
+pub struct Failure {
+    pub code: u8,
+    pub error: anyhow::Error,
+}
+
+fn fail(code: u8) -> impl FnOnce(anyhow::Error) -> Failure {
+    move |error| Failure { code, error }
+}
+
+/// servo's subscribers; created before any child.
+struct Ports {
+    node: Node<Svc>,
+    health: Inlet<Health>,
+    centres: Inlet<CentreSet>,
+    truth: Inlet<ViewTruth>,
+}
+
+/// Everything the loop keeps.
+struct State {
+    instance: String,
+    dir: PathBuf,
+    t0_ns: u64,
+    children: Vec<Supervised>,
+    /// Processes of the instance seen on health that servo did not start, by pid.
+    external: BTreeMap<u32, (Health, u64)>,
+    vision_instances: u32,
+    collector: Collector,
+    events: Vec<Event>,
+    failure: Option<String>,
+    silent: bool,
+    silences: u64,
+    health_silent: BTreeMap<u32, bool>,
+    next_status_ns: u64,
+    stop: bool,
+}
+
+impl State {
+    fn event(&mut self, process: &str, pid: u32, what: String) {
+        let t_s = now_ns().saturating_sub(self.t0_ns) as f64 / 1e9;
+        eprintln!("servo: {process} (pid {pid}): {what}");
+        self.events.push(Event {
+            t_s,
+            process: process.to_string(),
+            pid,
+            what,
+        });
+    }
+
+    fn failed(&mut self, msg: String) {
+        if self.failure.is_none() {
+            self.failure = Some(msg);
+        }
+    }
+
+    fn name_of_kind(&self, h: &Health) -> String {
+        let base = process_kind::name(h.process);
+        if h.process == process_kind::VISION && self.vision_instances > 1 {
+            format!("{base}-{}", h.instance)
+        } else {
+            base.to_string()
+        }
+    }
+}
+
+/// Runs the chain; see the module documentation.
+pub fn run(opts: &RunOptions) -> Result<RunResult, Failure> {
+    rundir::check_instance(&opts.instance).map_err(fail(2))?;
+    let mut config = Config::load(opts.config.as_deref()).map_err(fail(2))?;
+    if let Some(d) = opts.duration_s {
+        if !(d.is_finite() && d >= 0.0) {
+            return Err(fail(2)(anyhow!("--duration {d}: must be a number of seconds ≥ 0")));
+        }
+        config.run.duration_s = d;
+    }
+    let bin_dir = children::bin_dir().map_err(fail(1))?;
+    let specs = child_specs(&config, &opts.instance, &bin_dir, opts.bench_raw).map_err(fail(1))?;
+
+    let lock = RunLock::acquire(&opts.instance).map_err(|e| fail(1)(e.into()))?;
+    let dir = lock.dir().to_path_buf();
+    let config_path = rundir::config_path(&dir);
+    std::fs::write(&config_path, config.to_toml())
+        .with_context(|| format!("writing {}", config_path.display()))
+        .map_err(fail(1))?;
+
+    // Children start from the CPU mask servo had before pinning itself.
+    let mask = BaseMask::current();
+    apply_rt(&config);
+
+    let t0_ns = now_ns();
+    let mut st = State {
+        instance: opts.instance.clone(),
+        dir: dir.clone(),
+        t0_ns,
+        children: Vec::new(),
+        external: BTreeMap::new(),
+        vision_instances: config.vision.instances,
+        collector: Collector::new(t0_ns),
+        events: Vec::new(),
+        failure: None,
+        silent: false,
+        silences: 0,
+        health_silent: BTreeMap::new(),
+        next_status_ns: 0,
+        stop: false,
+    };
+    write_status(&mut st, true);
+    let (measure_s, raw) = {
+        let ports = open_ports(&opts.instance).map_err(fail(1))?;
+        // Installs iceoryx2's SIGINT/SIGTERM handler now (it is installed on first use),
+        // so a Ctrl-C from here on stops the children in order.
+        let _ = ports.node.wait(Duration::ZERO);
+        let measure_s = phases(&ports, &mut st, specs, &config, mask).map_err(fail(1))?;
+        drop(ports);
+        let raw_path = dir.join("bench-raw.json");
+        let raw = opts
+            .bench_raw
+            .then(|| std::fs::read_to_string(&raw_path).ok())
+            .flatten()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
+        (measure_s, raw)
+    };
+    let leftover = leftovers(&opts.instance);
+    if !leftover.nodes.is_empty() || !leftover.services.is_empty() {
+        eprintln!(
+            "servo: left behind by the instance: nodes {:?}, services {:?}",
+            leftover.nodes, leftover.services
+        );
+    }
+    lock.remove();
+    let summary = build_summary(&st, measure_s, leftover);
+    Ok(RunResult {
+        summary,
+        raw,
+        failure: st.failure.clone(),
+    })
+}
+
+fn apply_rt(config: &Config) {
+    let req = RtRequest {
+        core: config.cores.supervisor,
+        fifo_priority: config.realtime.sched_fifo.then_some(config.realtime.fifo_priority),
+        mlockall: config.realtime.mlockall,
+    };
+    if let Some(w) = rt::apply(&req).warning("servo") {
+        eprintln!("{w}");
+    }
+    // The children warn for their own cores; one line here says the configuration does
+    // not fit this machine (servo's own core was in the line above).
+    let n = rt::cores_present();
+    let c = &config.cores;
+    let mut absent: Vec<String> = Vec::new();
+    absent.extend(c.sim.filter(|&k| k >= n).map(|k| format!("sim {k}")));
+    absent.extend(c.camera.filter(|&k| k >= n).map(|k| format!("camera {k}")));
+    for (i, &k) in c.vision.iter().enumerate() {
+        if k >= n {
+            absent.push(format!("vision[{i}] {k}"));
+        }
+    }
+    if !absent.is_empty() {
+        eprintln!(
+            "warning: servo: configured cores not present on this machine ({n} cores): {}; those processes run unpinned",
+            absent.join(", ")
+        );
+    }
+}
+
+fn open_ports(instance: &str) -> anyhow::Result<Ports> {
+    let node = ipc::node(instance, "servo")?;
+    let health = Inlet::new(&node, instance, service::HEALTH)?;
+    let centres = Inlet::new(&node, instance, service::CENTRES)?;
+    let truth = Inlet::new(&node, instance, service::FRAME_TRUTH)?;
+    Ok(Ports {
+        node,
+        health,
+        centres,
+        truth,
+    })
+}
+
+/// The children in start order (stop order is the reverse).
+fn child_specs(config: &Config, instance: &str, bin_dir: &Path, bench_raw: bool) -> anyhow::Result<Vec<ChildSpec>> {
+    let cfg = rundir::config_path(&rundir::run_dir(instance)).display().to_string();
+    let common = ["--instance".to_string(), instance.to_string(), "--config".into(), cfg];
+    let running = vec![process_state::RUNNING];
+    let mut specs = Vec::new();
+    let spec = |name: String, binary: &str, pre: &[&str], post: Vec<String>, kind, id, ready: Vec<u8>| {
+        let path = children::find_binary(bin_dir, binary)?;
+        let mut args: Vec<String> = pre.iter().map(|s| s.to_string()).collect();
+        args.extend(common.iter().cloned());
+        args.extend(post);
+        anyhow::Ok(ChildSpec {
+            name,
+            binary: binary.to_string(),
+            path,
+            args,
+            kind,
+            id,
+            ready_states: ready,
+        })
+    };
+    specs.push(spec(
+        "sim-proc".into(),
+        "sim-proc",
+        &["run"],
+        vec![],
+        Some(process_kind::SIM),
+        0,
+        running.clone(),
+    )?);
+    let n = config.vision.instances;
+    for id in 0..n {
+        let name = if n == 1 {
+            "vision-proc".to_string()
+        } else {
+            format!("vision-proc-{id}")
+        };
+        // Vision runs before its frames exist: WAITING (no input yet) counts as started.
+        let ready = vec![process_state::RUNNING, process_state::WAITING];
+        specs.push(spec(
+            name,
+            "vision-proc",
+            &["run"],
+            vec!["--id".into(), id.to_string()],
+            Some(process_kind::VISION),
+            id,
+            ready,
+        )?);
+    }
+    specs.push(spec(
+        "camera-proc".into(),
+        "camera-proc",
+        &[],
+        vec![],
+        Some(process_kind::CAMERA),
+        0,
+        running,
+    )?);
+    if bench_raw {
+        specs.extend(crate::bench::raw_specs(instance)?);
+    }
+    Ok(specs)
+}
+
+/// Drains the frame truth, then the centre sets (the wake-ups first: a set sent between
+/// the two reads wakes the next wait instead of waiting for the tick).
+fn pump(ports: &Ports, st: &mut State) {
+    ports.centres.drain_events();
+    let _ = ports.truth.drain(|t| st.collector.on_truth(t));
+    while let Ok(Some(set)) = ports.centres.recv() {
+        st.collector.on_centres(set, now_ns());
+    }
+    st.collector.settle(false);
+}
+
+/// Health messages to their children (or to the external processes of the instance).
+fn take_health(ports: &Ports, st: &mut State) {
+    let mut fresh = Vec::new();
+    let _ = ports.health.drain(|h| fresh.push(h));
+    let now = now_ns();
+    for h in fresh {
+        if st.children.iter_mut().any(|c| c.offer(&h, now)) {
+            continue;
+        }
+        if h.pid == std::process::id() {
+            continue;
+        }
+        if !st.external.contains_key(&h.pid) {
+            let name = st.name_of_kind(&h);
+            st.event(&name, h.pid, "seen on health, not started by servo".into());
+        }
+        st.external.insert(h.pid, (h, now));
+    }
+}
+
+/// Children that exited on their own: reported and their dead nodes cleaned (restarts come
+/// with #6).
+fn watch_children(st: &mut State) {
+    let mut died = Vec::new();
+    for (i, c) in st.children.iter_mut().enumerate() {
+        let starting = c.phase == Phase::Starting;
+        if let Some(status) = c.poll() {
+            if c.phase == Phase::Died {
+                died.push((i, children::describe(&status), starting));
+            }
+        }
+    }
+    for (i, status, starting) in died {
+        let (name, pid, tail) = {
+            let c = &st.children[i];
+            (c.spec.name.clone(), c.pid, c.stderr_tail())
+        };
+        let how = if starting {
+            "failed to start"
+        } else {
+            "exited unexpectedly"
+        };
+        let what = if tail.is_empty() {
+            format!("{how} ({status})")
+        } else {
+            format!("{how} ({status}); stderr: {tail}")
+        };
+        st.failed(format!("{name} (pid {pid}) {what}"));
+        st.event(&name, pid, what);
+        ipc::cleanup_dead_nodes();
+    }
+}
+
+fn housekeeping(ports: &Ports, st: &mut State) {
+    take_health(ports, st);
+    watch_children(st);
+    let now = now_ns();
+    // Centres that stop while the camera runs.
+    let camera_running = st
+        .children
+        .iter()
+        .any(|c| c.spec.kind == Some(process_kind::CAMERA) && c.phase == Phase::Running);
+    let last = st.collector.last_receive_ns;
+    if camera_running && last > 0 {
+        let quiet = now.saturating_sub(last);
+        if !st.silent && quiet >= SILENCE_NS {
+            st.silent = true;
+            st.silences += 1;
+            st.event(
+                "vision/centres",
+                0,
+                format!("no centre set for {} ms", quiet / 1_000_000),
+            );
+        }
+    }
+    if st.silent && now.saturating_sub(last) < SILENCE_NS {
+        st.silent = false;
+        st.event("vision/centres", 0, "centre sets resumed".into());
+    }
+    // Children whose health stops.
+    let mut newly = Vec::new();
+    for c in &st.children {
+        if c.phase != Phase::Running || c.spec.kind.is_none() {
+            continue;
+        }
+        let since = c.health.as_ref().map_or(c.started_ns, |(_, t)| *t);
+        let silent = now.saturating_sub(since) >= HEALTH_SILENCE_NS;
+        let was = st.health_silent.get(&c.pid).copied().unwrap_or(false);
+        if silent != was {
+            newly.push((c.spec.name.clone(), c.pid, silent));
+        }
+    }
+    for (name, pid, silent) in newly {
+        st.health_silent.insert(pid, silent);
+        let what = if silent { "no health for 1 s" } else { "health resumed" };
+        st.event(&name, pid, what.into());
+    }
+    write_status(st, false);
+}
+
+/// How the WaitSet woke up.
+enum Wake {
+    Events { tick: bool },
+    Stop,
+}
+
+/// The start, collect and stop phases; returns the measured duration, s.
+fn phases(
+    ports: &Ports,
+    st: &mut State,
+    specs: Vec<ChildSpec>,
+    config: &Config,
+    mask: BaseMask,
+) -> anyhow::Result<f64> {
+    let waitset = WaitSetBuilder::new()
+        .create::<Svc>()
+        .map_err(|e| anyhow!("creating the WaitSet: {e:?}"))?;
+    let centres_guard = waitset
+        .attach_notification(ports.centres.listener())
+        .map_err(|e| anyhow!("attaching the centres listener: {e:?}"))?;
+    let tick_guard = waitset
+        .attach_interval(TICK)
+        .map_err(|e| anyhow!("attaching the interval: {e:?}"))?;
+    let wait = |timeout: Duration| -> anyhow::Result<Wake> {
+        let mut tick = false;
+        let r = waitset
+            .wait_and_process_once_with_timeout(
+                |id| {
+                    if id.has_event_from(&tick_guard) {
+                        tick = true;
+                    }
+                    let _ = id.has_event_from(&centres_guard);
+                    CallbackProgression::Continue
+                },
+                timeout,
+            )
+            .map_err(|e| anyhow!("WaitSet: {e:?}"))?;
+        Ok(match r {
+            WaitSetRunResult::TerminationRequest => Wake::Stop,
+            // A signal interrupted the wait: the next wait reports it if it was SIGINT or
+            // SIGTERM (others, like SIGCONT, only wake us).
+            _ => Wake::Events { tick },
+        })
+    };
+
+    // Start, in order, each waited for.
+    let start_timeout_ns = (config.run.start_timeout_s.max(0.1) * 1e9) as u64;
+    'start: for spec in specs {
+        let name = spec.name.clone();
+        let c = match children::spawn(spec, mask) {
+            Ok(c) => c,
+            Err(e) => {
+                st.failed(format!("{name} could not be started: {e:#}"));
+                break;
+            }
+        };
+        st.children.push(c);
+        write_status(st, true);
+        let i = st.children.len() - 1;
+        let deadline = now_ns() + start_timeout_ns;
+        loop {
+            if let Wake::Stop = wait(Duration::from_millis(10))? {
+                st.stop = true;
+                st.event(
+                    "servo",
+                    std::process::id(),
+                    format!("stop requested while starting {name}"),
+                );
+                break 'start;
+            }
+            pump(ports, st);
+            take_health(ports, st);
+            watch_children(st);
+            if st.failure.is_some() {
+                break 'start;
+            }
+            let c = &st.children[i];
+            if c.ready() {
+                let core = c.health.as_ref().map(|(h, _)| h.core).unwrap_or(-1);
+                eprintln!(
+                    "servo: {} started (pid {}, {})",
+                    c.spec.name,
+                    c.pid,
+                    if core >= 0 {
+                        format!("core {core}")
+                    } else {
+                        "unpinned".into()
+                    }
+                );
+                break;
+            }
+            if now_ns() >= deadline {
+                let last = match &c.health {
+                    Some((h, _)) => format!(
+                        "its last health says {}{}",
+                        process_state::name(h.state),
+                        if h.error().is_empty() {
+                            String::new()
+                        } else {
+                            format!(", last error: {}", h.error())
+                        }
+                    ),
+                    None => "no health message came".into(),
+                };
+                let msg = format!(
+                    "{} (pid {}) did not report running within {} s ({last})",
+                    c.spec.name, c.pid, config.run.start_timeout_s
+                );
+                let (n, p) = (c.spec.name.clone(), c.pid);
+                st.failed(msg.clone());
+                st.event(&n, p, msg);
+                break 'start;
+            }
+        }
+    }
+    write_status(st, true);
+
+    // Collect.
+    // The run lasts `duration_s` from the start of camera-proc, the source of the frames:
+    // that many seconds of frames, whatever the start of the other children took.
+    let t_measure = st
+        .children
+        .iter()
+        .find(|c| c.spec.kind == Some(process_kind::CAMERA))
+        .map_or_else(now_ns, |c| c.started_ns);
+    let end_ns = (config.run.duration_s > 0.0).then(|| t_measure + (config.run.duration_s * 1e9) as u64);
+    let mut next_tick = 0u64;
+    if st.failure.is_none() && !st.stop {
+        eprintln!(
+            "servo: instance {} running{}",
+            st.instance,
+            end_ns.map_or(" until Ctrl-C".into(), |_| format!(" for {} s", config.run.duration_s))
+        );
+        loop {
+            let w = wait(TICK)?;
+            pump(ports, st);
+            let now = now_ns();
+            let tick = matches!(w, Wake::Events { tick: true });
+            if tick || now >= next_tick {
+                housekeeping(ports, st);
+                next_tick = now + TICK.as_nanos() as u64;
+            }
+            if matches!(w, Wake::Stop) {
+                st.stop = true;
+                st.event("servo", std::process::id(), "stop requested (SIGINT/SIGTERM)".into());
+                break;
+            }
+            if end_ns.is_some_and(|e| now >= e) {
+                break;
+            }
+        }
+    }
+    let measured_s = now_ns().saturating_sub(t_measure) as f64 / 1e9;
+
+    // Stop in the reverse order of the start, the last frames' centres drained after the
+    // camera.
+    for i in (0..st.children.len()).rev() {
+        stop_child(ports, st, i);
+        if st.children[i].spec.kind == Some(process_kind::CAMERA) {
+            let end = now_ns() + DRAIN.as_nanos() as u64;
+            while now_ns() < end {
+                let _ = wait(Duration::from_millis(10))?;
+                pump(ports, st);
+            }
+        }
+    }
+    pump(ports, st);
+    take_health(ports, st);
+    st.collector.settle(true);
+    for c in &mut st.children {
+        c.join_relays();
+    }
+    write_status(st, true);
+    Ok(measured_s)
+}
+
+/// SIGTERM, up to [`STOP_TIMEOUT`] for the exit (draining meanwhile), then SIGKILL.
+fn stop_child(ports: &Ports, st: &mut State, i: usize) {
+    if st.children[i].exited() {
+        return;
+    }
+    st.children[i].terminate();
+    let end = now_ns() + STOP_TIMEOUT.as_nanos() as u64;
+    loop {
+        st.children[i].poll();
+        if st.children[i].exited() {
+            break;
+        }
+        if now_ns() >= end {
+            st.children[i].kill();
+            break;
+        }
+        pump(ports, st);
+        take_health(ports, st);
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let c = &st.children[i];
+    let (name, pid, status, killed) = (c.spec.name.clone(), c.pid, c.exit_text(), c.killed);
+    let term_before_ready = !c.was_ready && c.exit.as_ref().and_then(|x| x.signal()) == Some(libc::SIGTERM);
+    if term_before_ready {
+        // Stopped (a Ctrl-C during the start) before it had set up its signal handling:
+        // the default action of SIGTERM is what it got, not a failure of the child.
+        st.event(&name, pid, "stopped before it had started (SIGTERM)".into());
+    } else if killed {
+        let msg = format!("did not exit within {} s of SIGTERM: killed", STOP_TIMEOUT.as_secs());
+        st.failed(format!("{name} (pid {pid}) {msg}"));
+        st.event(&name, pid, msg);
+    } else if status != "exit 0" {
+        let msg = format!("ended with {status} after SIGTERM (expected exit 0)");
+        st.failed(format!("{name} (pid {pid}) {msg}"));
+        st.event(&name, pid, msg);
+    }
+}

@@ -1,0 +1,297 @@
+//! The real `servo` binary with the real child binaries (`cargo test --workspace --release`
+//! builds them all into one target directory; a missing one fails the test).
+
+mod util;
+
+use std::time::Duration;
+use util::*;
+
+/// Long enough for a loaded 2-core machine; only a watchdog, never a timing assert.
+const WATCHDOG: Duration = Duration::from_secs(120);
+
+fn f64_at(v: &serde_json::Value, path: &[&str]) -> f64 {
+    let mut x = v;
+    for k in path {
+        x = &x[*k];
+    }
+    x.as_f64()
+        .unwrap_or_else(|| panic!("{path:?} is not a number in {v:#}"))
+}
+
+#[test]
+fn config_prints_toml_that_parses() {
+    let out = servo_output(&["config"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8(out.stdout).expect("utf-8");
+    let table: toml::Table = toml::from_str(&text).expect("servo config prints TOML");
+    assert!(table["camera"]["roi_fps"].as_float().is_some(), "{text}");
+    let parsed = servo_runtime::Config::from_toml(&text, "servo config").expect("a complete configuration");
+    assert_eq!(parsed, servo_runtime::Config::default_config());
+
+    // A partial file is merged over the default.
+    let part = TempFile::new("part.toml", "[vision]\ninstances = 2\n");
+    let out = servo_output(&["config", "--config", part.str()]);
+    assert!(out.status.success());
+    let table: toml::Table = toml::from_str(&String::from_utf8_lossy(&out.stdout)).expect("TOML");
+    assert_eq!(table["vision"]["instances"].as_integer(), Some(2));
+}
+
+#[test]
+fn a_bad_config_is_refused_naming_the_key() {
+    let name = instance("badconfig");
+    for (file, text, key) in [
+        ("bad1.toml", "[camera]\nfps = 500.0\n", "fps"),
+        ("bad2.toml", "[vision]\nalgorithm = \"magic\"\n", "vision.algorithm"),
+    ] {
+        let f = TempFile::new(file, text);
+        let out = servo_output(&["run", "--instance", &name, "--config", f.str(), "--duration", "1"]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{err}");
+        assert!(err.contains(key) && err.contains(f.str()), "{err}");
+    }
+    assert!(!run_dir(&name).exists());
+    assert!(pids_of_instance(&name).is_empty());
+}
+
+#[test]
+fn status_of_an_instance_not_running_exits_1() {
+    let name = instance("nostatus");
+    let out = servo_output(&["status", "--instance", &name]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("not running"));
+    let out = servo_output(&["status", "--instance", &name, "--json"]);
+    assert_eq!(out.status.code(), Some(1));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    assert_eq!(v["running"], false);
+    assert_eq!(v["processes"].as_array().map(Vec::len), Some(0));
+}
+
+#[test]
+fn a_three_second_run_measures_the_chain_and_leaves_nothing() {
+    require_children();
+    let _machine = chain_lock();
+    let name = instance("run3");
+    let summary = TempFile::empty("run3.json");
+    let mut servo = Guard::servo(
+        &name,
+        &[
+            "run",
+            "--instance",
+            &name,
+            "--duration",
+            "3",
+            "--summary-json",
+            summary.str(),
+        ],
+    );
+    let out = servo.wait_output(WATCHDOG);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(0), "servo run failed:\n{stderr}");
+    let text = std::fs::read_to_string(summary.path()).expect("the summary JSON");
+    let s: serde_json::Value = serde_json::from_str(&text).expect("summary parses");
+
+    let published = f64_at(&s, &["frames", "published"]);
+    assert!(
+        (2700.0..=3300.0).contains(&published),
+        "frames published {published}\n{text}"
+    );
+    let lost = f64_at(&s, &["frames", "lost"]);
+    let late = f64_at(&s, &["frames", "late"]);
+    assert!(
+        lost + late <= 0.05 * published,
+        "lost {lost} + late {late} of {published}\n{text}"
+    );
+    assert!(f64_at(&s, &["centres", "published"]) > 0.9 * published, "{text}");
+    assert!(f64_at(&s, &["centres", "vision_error_px", "matched"]) > 0.0, "{text}");
+    let rms = f64_at(&s, &["centres", "vision_error_px", "rms"]);
+    assert!(rms <= 0.05, "vision error rms {rms} px\n{text}");
+    f64_at(&s, &["centres", "vision_error_px", "max"]);
+    for hop in ["exposure_to_published", "published_to_centres", "exposure_to_centres"] {
+        for q in ["p50", "p99", "p999", "max"] {
+            let v = f64_at(&s, &["latency_us", hop, q]);
+            assert!(v > 0.0, "{hop}.{q} = {v}\n{text}");
+        }
+    }
+    for p in ["sim-proc", "camera-proc", "vision-proc", "servo"] {
+        f64_at(&s, &["cpu", p, "percent"]);
+    }
+    assert_eq!(s["leftover"]["nodes"].as_array().map(Vec::len), Some(0), "{text}");
+    assert_eq!(s["leftover"]["services"].as_array().map(Vec::len), Some(0), "{text}");
+
+    // Nothing of the instance is left: processes, iceoryx2 services, run directory.
+    assert!(
+        pids_of_instance(&name).is_empty(),
+        "left: {:?}",
+        pids_of_instance(&name)
+    );
+    servo_runtime::ipc::cleanup_dead_nodes();
+    assert!(
+        servo_runtime::ipc::services_of(&name).is_empty(),
+        "{:?}",
+        servo_runtime::ipc::services_of(&name)
+    );
+    assert!(servo_runtime::ipc::live_nodes(&name).is_empty());
+    assert!(!run_dir(&name).exists());
+}
+
+#[test]
+fn status_lists_a_running_instance_and_a_second_run_is_refused() {
+    require_children();
+    let _machine = chain_lock();
+    let name = instance("status");
+    let mut servo = Guard::servo(&name, &["run", "--instance", &name, "--duration", "0"]);
+    let status = wait_for(
+        "sim-proc, camera-proc and vision-proc running in servo status",
+        WATCHDOG,
+        || {
+            let s = status_json(&name)?;
+            let running = |c: &str| {
+                pid_in_status(&s, c).is_some()
+                    && s["processes"]
+                        .as_array()
+                        .is_some_and(|a| a.iter().any(|p| p["name"] == c && p["state"] == "running"))
+            };
+            CHILDREN.iter().all(|c| running(c)).then_some(s)
+        },
+    );
+    for c in CHILDREN {
+        let pid = pid_in_status(&status, c).expect("listed");
+        assert!(std::path::Path::new(&format!("/proc/{pid}")).exists(), "{c} pid {pid}");
+        let p = status["processes"]
+            .as_array()
+            .and_then(|a| a.iter().find(|p| p["name"] == c))
+            .expect("entry");
+        assert!(p["core"].is_null() || p["core"].is_u64(), "{p}");
+        assert!(p["state"].is_string(), "{p}");
+    }
+
+    let out = servo_output(&["run", "--instance", &name, "--duration", "1"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_ne!(out.status.code(), Some(0));
+    assert!(err.contains("already running"), "{err}");
+    // The refused run touched nothing: the first one still runs.
+    assert!(status_json(&name).is_some_and(|s| s["running"] == true));
+
+    kill(servo.pid(), libc::SIGTERM);
+    let out = servo.wait_output(WATCHDOG);
+    assert_eq!(
+        out.status.code(),
+        Some(0),
+        "SIGTERM is a clean stop:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(pids_of_instance(&name).is_empty());
+    assert_eq!(servo_output(&["status", "--instance", &name]).status.code(), Some(1));
+}
+
+#[test]
+fn a_vision_proc_killed_and_started_again_resumes_the_centres() {
+    require_children();
+    let _machine = chain_lock();
+    let name = instance("restart");
+    let summary = TempFile::empty("restart.json");
+    let mut servo = Guard::servo(
+        &name,
+        &[
+            "run",
+            "--instance",
+            &name,
+            "--duration",
+            "6",
+            "--summary-json",
+            summary.str(),
+        ],
+    );
+    let vision = wait_for("vision-proc publishing centres", WATCHDOG, || {
+        let s = status_json(&name)?;
+        let pid = pid_in_status(&s, "vision-proc")?;
+        let items = s["processes"].as_array()?.iter().find(|p| p["pid"] == pid)?["items"].as_u64()?;
+        (items > 200).then_some(pid)
+    });
+    kill(vision, libc::SIGKILL);
+    wait_for("the killed vision-proc gone", WATCHDOG, || {
+        (!supervisor::status::pid_alive(vision)).then_some(())
+    });
+
+    let config = run_dir(&name).join("config.toml");
+    let mut cmd = std::process::Command::new(bin_dir().join("vision-proc"));
+    cmd.args(["run", "--instance", &name, "--config"])
+        .arg(&config)
+        .args(["--id", "0"]);
+    let _again = Guard::command(&name, cmd);
+
+    let out = servo.wait_output(WATCHDOG);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    // A child died: the run says so in its exit code, and carried on.
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    let text = std::fs::read_to_string(summary.path()).expect("the summary JSON");
+    let s: serde_json::Value = serde_json::from_str(&text).expect("summary parses");
+    let events = s["events"].as_array().expect("events");
+    let died = events
+        .iter()
+        .find(|e| e["process"] == "vision-proc" && e["pid"] == vision)
+        .unwrap_or_else(|| panic!("no event for the killed vision-proc\n{text}"));
+    assert!(died["what"].as_str().is_some_and(|w| w.contains("SIGKILL")), "{died}");
+    let back = events
+        .iter()
+        .find(|e| e["what"].as_str().is_some_and(|w| w.contains("not started by servo")))
+        .unwrap_or_else(|| panic!("the new vision-proc was not seen\n{text}"));
+    let t_back = back["t_s"].as_f64().expect("t_s");
+    // Centres after the restart: every whole second from the one after it came back.
+    let per_second: Vec<u64> = s["centres"]["per_second"]
+        .as_array()
+        .expect("per_second")
+        .iter()
+        .map(|v| v.as_u64().unwrap_or(0))
+        .collect();
+    let after: u64 = per_second.iter().skip(t_back.ceil() as usize).sum();
+    assert!(
+        after > 500,
+        "centres after the restart at {t_back} s: {per_second:?}\n{text}"
+    );
+    let external = s["processes"]
+        .as_array()
+        .and_then(|a| {
+            a.iter()
+                .find(|p| p["supervised"] == false && p["name"] == "vision-proc")
+        })
+        .unwrap_or_else(|| panic!("no external vision-proc in the summary\n{text}"));
+    assert!(external["items"].as_u64().is_some_and(|n| n > 500), "{external}");
+}
+
+#[test]
+fn bench_pipeline_compares_our_hop_with_raw_iceoryx2() {
+    require_children();
+    let _machine = chain_lock();
+    let name = instance("bench");
+    let json = TempFile::empty("bench.json");
+    let mut servo = Guard::servo(
+        &name,
+        &[
+            "bench",
+            "pipeline",
+            "--instance",
+            &name,
+            "--duration",
+            "2",
+            "--json",
+            json.str(),
+        ],
+    );
+    let out = servo.wait_output(WATCHDOG);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(0), "{stderr}");
+    let text = std::fs::read_to_string(json.path()).expect("the bench JSON");
+    let b: serde_json::Value = serde_json::from_str(&text).expect("bench JSON parses");
+    for q in ["p50", "p99", "p999", "max"] {
+        assert!(f64_at(&b, &["ours", "hop_us", q]) > 0.0, "{text}");
+        assert!(f64_at(&b, &["raw", "hop_us", q]) > 0.0, "{text}");
+        f64_at(&b, &["ours", "published_to_centres_us", q]);
+        f64_at(&b, &["ours", "vision_processing_us", q]);
+    }
+    assert!(f64_at(&b, &["raw", "received"]) > 1000.0, "{text}");
+    assert!(f64_at(&b, &["ratio_p50"]) > 0.0, "{text}");
+    f64_at(&b, &["frames_lost"]);
+    assert!(pids_of_instance(&name).is_empty());
+    assert!(servo_runtime::ipc::services_of(&name).is_empty());
+}

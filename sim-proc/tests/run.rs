@@ -45,8 +45,14 @@ fn the_stage_publishes_its_truth_and_stops_on_sigterm() {
     // The default raster: the drive's own profile, along x at up to 10 mm/s on row 10.
     let last = got[got.len() - 1];
     assert!(last.flags & stage_flags::PROFILE != 0 && last.motion == 1, "{last:?}");
-    assert!(last.vel_um_s[0].abs() <= 10_050.0 && (last.pos_um[1] - 900.0).abs() < 5.0, "{last:?}");
-    assert!(got.iter().any(|t| t.vel_um_s[0].abs() > 1000.0), "the stage does not move");
+    assert!(
+        last.vel_um_s[0].abs() <= 10_050.0 && (last.pos_um[1] - 900.0).abs() < 5.0,
+        "{last:?}"
+    );
+    assert!(
+        got.iter().any(|t| t.vel_um_s[0].abs() > 1000.0),
+        "the stage does not move"
+    );
 
     // SAFETY: a signal to our own child.
     unsafe { libc::kill(child.0.id() as i32, libc::SIGTERM) };
@@ -61,7 +67,11 @@ fn the_stage_publishes_its_truth_and_stops_on_sigterm() {
     assert_eq!(code, Some(0));
     drop(truth);
     drop(node);
-    assert!(ipc::services_of(&instance).is_empty(), "{:?}", ipc::services_of(&instance));
+    assert!(
+        ipc::services_of(&instance).is_empty(),
+        "{:?}",
+        ipc::services_of(&instance)
+    );
 }
 
 #[test]

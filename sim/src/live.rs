@@ -31,7 +31,7 @@
 //! Nothing is allocated per frame once the buffers have grown to the frame size.
 
 use crate::erf_lut::GaussLut;
-use crate::render::{CupTruth, FrameTruth, Lighting, Noise, Optics, Scene, View, REACH_SIGMAS};
+use crate::render::{CupTruth, FrameGeometry, FrameTruth, Lighting, Noise, Optics, Scene, View, REACH_SIGMAS};
 use crate::rng::FastNormal;
 use crate::substrate::{Blemish, Cup, DefectKind, Substrate};
 
@@ -389,27 +389,21 @@ impl LiveRenderer {
         let scene = &live.scene;
         self.acc.clear();
         self.acc.resize(width * height, scene.lighting.bank_level as f32);
-        // The frame's geometry, as `Renderer::render_expected` derives it.
-        let k = scene.optics.um_per_px;
-        let sigma = scene.optics.sigma_px.max(0.05);
-        let at = view
-            .at_px
-            .unwrap_or([(width as f64 - 1.0) / 2.0, (height as f64 - 1.0) / 2.0]);
-        let (sa, ca) = view.angle_rad.sin_cos();
-        let to_image = |s: [f64; 2]| -> [f64; 2] {
-            let d = [(s[0] - view.centre_um[0]) / k, (s[1] - view.centre_um[1]) / k];
-            [at[0] + ca * d[0] - sa * d[1], at[1] + sa * d[0] + ca * d[1]]
-        };
-        let contrast = scene.lighting.cup_level - scene.lighting.bank_level;
-        let corner_px = scene.substrate.config.geometry.corner_radius_um / k;
-        let motion_u = ca * view.motion_px[0] + sa * view.motion_px[1];
-        let motion_v = -sa * view.motion_px[0] + ca * view.motion_px[1];
-        let motion_u = if motion_u.abs() >= 0.05 { motion_u.abs() } else { 0.0 };
-        let steps = if motion_v.abs() >= 0.05 {
-            ((motion_v.abs() / 0.25).ceil() as usize).clamp(1, 32)
-        } else {
-            1
-        };
+        // The frame's geometry, derived as the offline renderer derives it.
+        let g = FrameGeometry::new(scene, view, width, height);
+        let FrameGeometry {
+            k,
+            sigma,
+            at,
+            sa,
+            ca,
+            contrast,
+            corner_px,
+            motion_u,
+            motion_v,
+            steps,
+        } = g;
+        let to_image = |s: [f64; 2]| g.to_image(view, s);
         self.still.prepare(&self.lut, sigma, 0.0);
         if motion_u > 0.0 {
             self.moving.prepare(&self.lut, sigma, motion_u);

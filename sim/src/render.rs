@@ -160,6 +160,67 @@ impl Default for Renderer {
 /// Beyond this many PSF widths a blurred edge contributes nothing visible.
 pub(crate) const REACH_SIGMAS: f64 = 5.0;
 
+/// What both renderers derive from the scene and the view before drawing a frame: scale,
+/// PSF, where the view appears, the rotation, the contrast, and the motion blur split into
+/// the part along the cups' long axis u (integrated in closed form, a box along u, see
+/// `GaussLut::moving_pixel_box`) and the part across (v, small in a scan along a row:
+/// sub-exposures at most 0.25 px apart).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct FrameGeometry {
+    /// µm per px.
+    pub k: f64,
+    /// PSF width, px (at least 0.05).
+    pub sigma: f64,
+    /// Image point of the view position, px.
+    pub at: [f64; 2],
+    pub sa: f64,
+    pub ca: f64,
+    /// Cup level − bank level, grey levels (negative: dark cups).
+    pub contrast: f64,
+    pub corner_px: f64,
+    /// |motion along u|, px, or 0 below 0.05 px.
+    pub motion_u: f64,
+    /// Motion across (v), px, signed.
+    pub motion_v: f64,
+    /// Sub-exposures for the motion across.
+    pub steps: usize,
+}
+
+impl FrameGeometry {
+    pub(crate) fn new(scene: &Scene, view: &View, width: usize, height: usize) -> Self {
+        let k = scene.optics.um_per_px;
+        let at = view
+            .at_px
+            .unwrap_or([(width as f64 - 1.0) / 2.0, (height as f64 - 1.0) / 2.0]);
+        let (sa, ca) = view.angle_rad.sin_cos();
+        let motion_u = ca * view.motion_px[0] + sa * view.motion_px[1];
+        let motion_v = -sa * view.motion_px[0] + ca * view.motion_px[1];
+        Self {
+            k,
+            sigma: scene.optics.sigma_px.max(0.05),
+            at,
+            sa,
+            ca,
+            contrast: scene.lighting.cup_level - scene.lighting.bank_level,
+            corner_px: scene.substrate.config.geometry.corner_radius_um / k,
+            motion_u: if motion_u.abs() >= 0.05 { motion_u.abs() } else { 0.0 },
+            motion_v,
+            steps: if motion_v.abs() >= 0.05 {
+                ((motion_v.abs() / 0.25).ceil() as usize).clamp(1, 32)
+            } else {
+                1
+            },
+        }
+    }
+
+    /// Image position of substrate point `s` (µm), px.
+    pub(crate) fn to_image(self, view: &View, s: [f64; 2]) -> [f64; 2] {
+        let (k, at, sa, ca) = (self.k, self.at, self.sa, self.ca);
+        let d = [(s[0] - view.centre_um[0]) / k, (s[1] - view.centre_um[1]) / k];
+        [at[0] + ca * d[0] - sa * d[1], at[1] + sa * d[0] + ca * d[1]]
+    }
+}
+
 impl Renderer {
     pub fn new() -> Self {
         Self {
@@ -196,29 +257,20 @@ impl Renderer {
     pub fn render_expected(&mut self, scene: &Scene, view: &View, width: usize, height: usize) -> (FrameTruth, &[f64]) {
         self.acc.clear();
         self.acc.resize(width * height, 0.0);
-        let k = scene.optics.um_per_px;
-        let sigma = scene.optics.sigma_px.max(0.05);
-        let at = view
-            .at_px
-            .unwrap_or([(width as f64 - 1.0) / 2.0, (height as f64 - 1.0) / 2.0]);
-        let (sa, ca) = view.angle_rad.sin_cos();
-        let to_image = |s: [f64; 2]| -> [f64; 2] {
-            let d = [(s[0] - view.centre_um[0]) / k, (s[1] - view.centre_um[1]) / k];
-            [at[0] + ca * d[0] - sa * d[1], at[1] + sa * d[0] + ca * d[1]]
-        };
-        let contrast = scene.lighting.cup_level - scene.lighting.bank_level;
-        let corner_px = scene.substrate.config.geometry.corner_radius_um / k;
-        // Motion blur: the part along the cups' long axis u is integrated in closed form
-        // (a box along u, see `GaussLut::moving_pixel_box`); the part across (v, small in a
-        // scan along a row) by sub-exposures at most 0.25 px apart.
-        let motion_u = ca * view.motion_px[0] + sa * view.motion_px[1];
-        let motion_v = -sa * view.motion_px[0] + ca * view.motion_px[1];
-        let motion_u = if motion_u.abs() >= 0.05 { motion_u.abs() } else { 0.0 };
-        let steps = if motion_v.abs() >= 0.05 {
-            ((motion_v.abs() / 0.25).ceil() as usize).clamp(1, 32)
-        } else {
-            1
-        };
+        let g = FrameGeometry::new(scene, view, width, height);
+        let FrameGeometry {
+            k,
+            sigma,
+            at: _,
+            sa,
+            ca,
+            contrast,
+            corner_px,
+            motion_u,
+            motion_v,
+            steps,
+        } = g;
+        let to_image = |s: [f64; 2]| g.to_image(view, s);
         let mut truths = Vec::new();
         for cup in &scene.substrate.cups {
             let c = to_image(cup.centre_um);

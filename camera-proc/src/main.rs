@@ -6,14 +6,19 @@
 //! passed unseen are lost and counted, frames published after the tolerance are late and
 //! counted (`health`). Modes switch on `camera/cmd`: the ROI at 1 kHz for servoing, the
 //! full frame at up to 200 fps for calibration and homing.
+//!
+//! The clock runs on every core of `cores.camera` (one thread each, [`clock`]): the first
+//! thread awake after a slot ends takes the camera and the frame, so one core held off by
+//! the machine does not delay it. The ports are iceoryx2's thread-safe variant for that.
 
-use anyhow::{bail, Context, Result};
+use anyhow::{anyhow, bail, Context, Result};
 use camera_proc::schedule::Schedule;
 use camera_proc::source::{Exposure, FrameSource, SimSource, Window};
 use clap::Parser;
+use iceoryx2::node::Node;
 use servo_runtime::config::{CameraMode, Config};
 use servo_runtime::health::Reporter;
-use servo_runtime::ipc::{self, FrameOutlet, Inlet, Outlet};
+use servo_runtime::ipc::{self, FrameOutlet, Inlet, Outlet, SvcThreads};
 use servo_runtime::rt;
 use servo_runtime::{now_ns, sleep_until_ns};
 use shm_schema::{
@@ -22,6 +27,8 @@ use shm_schema::{
 };
 use std::path::PathBuf;
 use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Mutex, TryLockError};
 use std::time::Duration;
 
 #[derive(Parser, Debug)]
@@ -107,19 +114,224 @@ fn commanded(config: &Config, c: &CameraCommand) -> Result<(Window, u64)> {
     Ok((w, period))
 }
 
+/// The camera's whole state: one frame clock at a time steps it (under the mutex).
+struct Camera {
+    config: Config,
+    /// Stop after this many frames (0 = until SIGTERM).
+    frame_limit: u64,
+    node: Node<SvcThreads>,
+    frames: FrameOutlet<SvcThreads>,
+    truth_out: Outlet<ViewTruth, SvcThreads>,
+    truth_in: Inlet<StageTruth, SvcThreads>,
+    cmd_in: Inlet<CameraCommand, SvcThreads>,
+    health: Reporter<SvcThreads>,
+    source: SimSource,
+    exposure_ns: u64,
+    late_after_ns: u64,
+    window: Window,
+    schedule: Schedule,
+    /// Frame sequence numbers run on across mode switches: seq = base + slot index.
+    seq_base: u64,
+    lost_before: u64,
+    late_before: u64,
+    published: u64,
+    /// Frames each clock took.
+    by_clock: Vec<u64>,
+}
+
+/// What a step leaves to the clocks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Flow {
+    Continue,
+    Stop,
+}
+
+impl Camera {
+    /// One slot: called by `clock` once the schedule's next slot has ended.
+    fn step(&mut self, clock: usize) -> Result<Flow> {
+        if self.node.wait(Duration::ZERO).is_err() {
+            return Ok(Flow::Stop);
+        }
+        let now = now_ns();
+        let slot = self.schedule.take(now);
+        let source = &mut self.source;
+        self.truth_in.drain(|s| {
+            // A restarted sim-proc starts its own clock of samples over.
+            if source.truth.newest().is_some_and(|n| s.seq < n.seq) {
+                source.truth.clear();
+            }
+            source.truth.push(s)
+        })?;
+        self.cmd_in.drain_events();
+        // The heartbeat (about every 100 ms) before the frame, not between its send and the
+        // sleep: the percentiles it computes would hold up the vision-proc it woke.
+        self.health.tick(now);
+        let mut switched = None;
+        while let Some(c) = self.cmd_in.recv()? {
+            if c.seq <= self.health.health.last_command_seq {
+                continue; // the history sample of a command already applied
+            }
+            self.health.health.last_command_seq = c.seq;
+            match commanded(&self.config, &c) {
+                Ok(x) => switched = Some(x),
+                Err(e) => self.health.error(now, &format!("{e:#}")),
+            }
+        }
+        if let Some((w, period_ns)) = switched {
+            self.window = w;
+            self.lost_before += self.schedule.lost;
+            self.late_before += self.schedule.late;
+            self.seq_base += slot.index;
+            self.schedule = Schedule::new(now_ns(), period_ns, self.exposure_ns, self.late_after_ns);
+            self.health.health.mode = w.mode as u8;
+            self.health.publish(now);
+            return Ok(Flow::Continue);
+        }
+        let exposure = Exposure {
+            seq: self.seq_base + slot.index,
+            t_start_ns: slot.t_start_ns,
+            t_mid_ns: slot.t_mid_ns,
+            t_end_ns: slot.t_end_ns,
+        };
+        let stale = self
+            .source
+            .truth
+            .newest()
+            .is_none_or(|n| slot.t_end_ns > n.t_ns + TRUTH_STALE_NS);
+        if stale {
+            self.schedule.failed(&slot);
+            if self.health.health.state != process_state::WAITING {
+                self.health.error(now, "no stage truth for 20 ms: frames are not taken");
+            }
+            self.health.set_state(now, process_state::WAITING);
+        } else {
+            let t_render = now_ns();
+            let window = self.window;
+            let mut sample = self.frames.loan(window.bytes())?;
+            match self.source.capture(&window, &exposure, sample.payload_mut()) {
+                Ok(vt) => {
+                    self.health.processing.record(now_ns() - t_render);
+                    // The frame's truth goes first: its reader (servo) is not on the
+                    // frame's path, and after the frame is sent this process does nothing
+                    // but sleep, leaving its core to the vision-proc it just woke.
+                    if let Some(vt) = vt {
+                        self.truth_out.send(vt)?;
+                    }
+                    self.published += 1;
+                    self.by_clock[clock] += 1;
+                    self.health.set_state(now, process_state::RUNNING);
+                    let t_published_ns = now_ns();
+                    *sample.user_header_mut() = FrameHeader {
+                        seq: exposure.seq,
+                        t_exposure_ns: exposure.t_mid_ns,
+                        t_published_ns,
+                        width: window.width,
+                        height: window.height,
+                        offset_x: window.offset_x,
+                        offset_y: window.offset_y,
+                        mode: window.mode as u32,
+                        exposure_ns: self.exposure_ns as u32,
+                    };
+                    self.frames.send(sample).context("publishing a frame")?;
+                    self.schedule.published(&slot, t_published_ns);
+                    self.health.latency.record_between(exposure.t_mid_ns, t_published_ns);
+                }
+                Err(e) => {
+                    self.schedule.failed(&slot);
+                    self.health.error(now, &e.to_string());
+                }
+            }
+        }
+        let h = &mut self.health.health;
+        h.loops += 1;
+        h.items = self.published;
+        h.lost = self.lost_before + self.schedule.lost;
+        h.late = self.late_before + self.schedule.late;
+        Ok(if self.frame_limit > 0 && self.published >= self.frame_limit {
+            Flow::Stop
+        } else {
+            Flow::Continue
+        })
+    }
+}
+
+/// What the frame clocks share besides the camera.
+struct Clocks {
+    camera: Mutex<Camera>,
+    /// When the schedule's next slot ends, ns (the clocks sleep until then).
+    next_end_ns: AtomicU64,
+    period_ns: AtomicU64,
+    stop: AtomicBool,
+}
+
+/// A frame clock: sleeps until the next slot ends and, unless another clock is already on
+/// it, takes the frame. With clocks on two cores, a core the machine holds off (a
+/// hypervisor descheduling its vCPU, a kernel thread that does not yield) no longer delays
+/// the frame: the other clock takes it, as a real camera's sensor exposes on its own clock
+/// whatever the host does.
+fn clock(clocks: &Clocks, index: usize) -> Result<()> {
+    while !clocks.stop.load(Ordering::Acquire) {
+        let due = clocks.next_end_ns.load(Ordering::Acquire);
+        sleep_until_ns(due);
+        if clocks.stop.load(Ordering::Acquire) {
+            break;
+        }
+        let mut camera = match clocks.camera.try_lock() {
+            Ok(c) => c,
+            // The other clock is taking this slot's frame: wait for the next one.
+            Err(TryLockError::WouldBlock) => {
+                let next = due + clocks.period_ns.load(Ordering::Acquire);
+                if clocks.next_end_ns.load(Ordering::Acquire) <= due {
+                    sleep_until_ns(next);
+                }
+                continue;
+            }
+            Err(TryLockError::Poisoned(_)) => {
+                clocks.stop.store(true, Ordering::Release);
+                bail!("the other frame clock panicked");
+            }
+        };
+        if now_ns() < camera.schedule.next_end_ns() {
+            continue; // the other clock took it while this one woke
+        }
+        let flow = camera.step(index);
+        clocks
+            .next_end_ns
+            .store(camera.schedule.next_end_ns(), Ordering::Release);
+        clocks.period_ns.store(camera.schedule.period_ns(), Ordering::Release);
+        drop(camera);
+        match flow {
+            Ok(Flow::Continue) => {}
+            Ok(Flow::Stop) => break,
+            Err(e) => {
+                clocks.stop.store(true, Ordering::Release);
+                return Err(e);
+            }
+        }
+    }
+    clocks.stop.store(true, Ordering::Release);
+    Ok(())
+}
+
 fn run(cli: &Cli) -> Result<()> {
     let config = Config::load(cli.config.as_deref())?;
     let source_name = cli.source.clone().unwrap_or_else(|| config.camera.source.clone());
     if source_name != "sim" {
         bail!("source {source_name:?} is not in this build (sim)");
     }
-    let rt = rt::apply_configured(&config, config.cores.camera, "camera-proc");
+    // One frame clock per configured core (one unpinned clock when none is).
+    let cores: Vec<Option<usize>> = if config.cores.camera.is_empty() {
+        vec![None]
+    } else {
+        config.cores.camera.iter().map(|&c| Some(c)).collect()
+    };
+    let rt = rt::apply_configured(&config, cores[0], "camera-proc");
     let instance = &cli.instance;
-    let node = ipc::node(instance, "camera-proc")?;
+    let node = ipc::node_of::<SvcThreads>(instance, "camera-proc")?;
     let frames = FrameOutlet::new(&node, instance)?;
-    let truth_out = Outlet::<ViewTruth>::new(&node, instance, service::FRAME_TRUTH)?;
-    let truth_in = Inlet::<StageTruth>::new(&node, instance, service::SIM_TRUTH)?;
-    let cmd_in = Inlet::<CameraCommand>::new(&node, instance, service::CAMERA_CMD)?;
+    let truth_out = Outlet::new(&node, instance, service::FRAME_TRUTH)?;
+    let truth_in = Inlet::new(&node, instance, service::SIM_TRUTH)?;
+    let cmd_in = Inlet::new(&node, instance, service::CAMERA_CMD)?;
     let mut health = Reporter::new(&node, instance, process_kind::CAMERA, 0, rt.core_i32())?;
 
     let scene = config.sim.scene.scene(config.sim.seed);
@@ -130,8 +342,8 @@ fn run(cli: &Cli) -> Result<()> {
     );
     let exposure_ns = (config.camera.exposure_us * 1e3).round() as u64;
     let late_after_ns = (config.camera.late_after_us * 1e3).round() as u64;
-    let mut window = window_of(&config, config.camera.mode);
-    let mut period_ns = config.frame_period_ns(config.camera.mode);
+    let window = window_of(&config, config.camera.mode);
+    let period_ns = config.frame_period_ns(config.camera.mode);
     health.health.mode = window.mode as u8;
 
     // No frame before the world exists: wait for the first stage truth.
@@ -145,113 +357,71 @@ fn run(cli: &Cli) -> Result<()> {
     }
     health.set_state(now_ns(), process_state::RUNNING);
 
-    let mut schedule = Schedule::new(now_ns(), period_ns, exposure_ns, late_after_ns);
-    // Frame sequence numbers run on across mode switches: seq = base + slot index.
-    let mut seq_base = 0u64;
-    let (mut lost_before, mut late_before) = (0u64, 0u64);
-    let mut published = 0u64;
-    loop {
-        sleep_until_ns(schedule.next_end_ns());
-        if node.wait(Duration::ZERO).is_err() {
-            break;
+    let schedule = Schedule::new(now_ns(), period_ns, exposure_ns, late_after_ns);
+    let clock_config = config.clone();
+    let clocks = Clocks {
+        next_end_ns: AtomicU64::new(schedule.next_end_ns()),
+        period_ns: AtomicU64::new(period_ns),
+        stop: AtomicBool::new(false),
+        camera: Mutex::new(Camera {
+            config,
+            frame_limit: cli.frames,
+            node,
+            frames,
+            truth_out,
+            truth_in,
+            cmd_in,
+            health,
+            source,
+            exposure_ns,
+            late_after_ns,
+            window,
+            schedule,
+            seq_base: 0,
+            lost_before: 0,
+            late_before: 0,
+            published: 0,
+            by_clock: vec![0; cores.len()],
+        }),
+    };
+    let result = std::thread::scope(|scope| {
+        let others: Vec<_> = cores
+            .iter()
+            .enumerate()
+            .skip(1)
+            .map(|(i, &core)| {
+                let clocks = &clocks;
+                let config = &clock_config;
+                scope.spawn(move || {
+                    rt::apply_configured(config, core, &format!("camera-proc (frame clock {i})"));
+                    clock(clocks, i)
+                })
+            })
+            .collect();
+        let mut result = clock(&clocks, 0);
+        for t in others {
+            let r = t.join().unwrap_or_else(|_| Err(anyhow!("a frame clock panicked")));
+            result = result.and(r);
         }
-        let now = now_ns();
-        let slot = schedule.take(now);
-        truth_in.drain(|s| {
-            // A restarted sim-proc starts its own clock of samples over.
-            if source.truth.newest().is_some_and(|n| s.seq < n.seq) {
-                source.truth.clear();
-            }
-            source.truth.push(s)
-        })?;
-        cmd_in.drain_events();
-        let mut switched = false;
-        while let Some(c) = cmd_in.recv()? {
-            if c.seq <= health.health.last_command_seq {
-                continue; // the history sample of a command already applied
-            }
-            health.health.last_command_seq = c.seq;
-            match commanded(&config, &c) {
-                Ok((w, p)) => {
-                    window = w;
-                    period_ns = p;
-                    switched = true;
-                }
-                Err(e) => health.error(now, &format!("{e:#}")),
-            }
-        }
-        if switched {
-            lost_before += schedule.lost;
-            late_before += schedule.late;
-            seq_base += slot.index;
-            schedule = Schedule::new(now_ns(), period_ns, exposure_ns, late_after_ns);
-            health.health.mode = window.mode as u8;
-            health.publish(now);
-            continue;
-        }
-        let exposure = Exposure {
-            seq: seq_base + slot.index,
-            t_start_ns: slot.t_start_ns,
-            t_mid_ns: slot.t_mid_ns,
-            t_end_ns: slot.t_end_ns,
-        };
-        let stale = source
-            .truth
-            .newest()
-            .is_none_or(|n| slot.t_end_ns > n.t_ns + TRUTH_STALE_NS);
-        if stale {
-            schedule.failed(&slot);
-            if health.health.state != process_state::WAITING {
-                health.error(now, "no stage truth for 20 ms: frames are not taken");
-            }
-            health.set_state(now, process_state::WAITING);
-        } else {
-            let t_render = now_ns();
-            let mut sample = frames.loan(window.bytes())?;
-            match source.capture(&window, &exposure, sample.payload_mut()) {
-                Ok(vt) => {
-                    let t_rendered = now_ns();
-                    health.processing.record(t_rendered - t_render);
-                    let t_published_ns = now_ns();
-                    *sample.user_header_mut() = FrameHeader {
-                        seq: exposure.seq,
-                        t_exposure_ns: exposure.t_mid_ns,
-                        t_published_ns,
-                        width: window.width,
-                        height: window.height,
-                        offset_x: window.offset_x,
-                        offset_y: window.offset_y,
-                        mode: window.mode as u32,
-                        exposure_ns: exposure_ns as u32,
-                    };
-                    frames.send(sample).context("publishing a frame")?;
-                    schedule.published(&slot, t_published_ns);
-                    health.latency.record_between(exposure.t_mid_ns, t_published_ns);
-                    if let Some(vt) = vt {
-                        truth_out.send(vt)?;
-                    }
-                    published += 1;
-                    health.set_state(now, process_state::RUNNING);
-                }
-                Err(e) => {
-                    schedule.failed(&slot);
-                    health.error(now, &e.to_string());
-                }
-            }
-        }
-        health.health.loops += 1;
-        health.health.items = published;
-        health.health.lost = lost_before + schedule.lost;
-        health.health.late = late_before + schedule.late;
-        health.tick(now_ns());
-        if cli.frames > 0 && published >= cli.frames {
-            break;
-        }
+        result
+    });
+    let mut camera = clocks
+        .camera
+        .into_inner()
+        .map_err(|_| anyhow!("a frame clock panicked"))?;
+    if camera.by_clock.len() > 1 {
+        let taken: Vec<String> = cores
+            .iter()
+            .zip(&camera.by_clock)
+            .map(|(c, n)| format!("{n} on core {}", c.map_or("-".into(), |c| c.to_string())))
+            .collect();
+        eprintln!("camera-proc: frames taken by the frame clocks: {}", taken.join(", "));
     }
-    stop(&mut health)
+    result?;
+    stop(&mut camera.health)
 }
 
-fn stop(health: &mut Reporter) -> Result<()> {
+fn stop(health: &mut Reporter<SvcThreads>) -> Result<()> {
     health.health.state = process_state::STOPPING;
     health.publish(now_ns());
     Ok(())

@@ -46,6 +46,15 @@ fn terminate(c: &mut Child) -> Option<i32> {
     None
 }
 
+/// `sim-proc run` with `args`.
+fn spawn_sim(args: &[&str]) -> Child {
+    Command::new(sim_proc())
+        .arg("run")
+        .args(args)
+        .spawn()
+        .expect("sim-proc")
+}
+
 fn config_file(name: &str, body: &str) -> PathBuf {
     let p = std::env::temp_dir().join(format!("camera-live-{}-{name}.toml", std::process::id()));
     std::fs::write(&p, body).expect("config");
@@ -60,15 +69,8 @@ fn frames_flow_at_rate_and_switch_to_full_frames_and_back() {
     let frames = FrameInlet::new(&node, &instance).expect("frames");
     let truths = Inlet::<ViewTruth>::new(&node, &instance, service::FRAME_TRUTH).expect("truth");
     let cmd = Outlet::<CameraCommand>::new(&node, &instance, service::CAMERA_CMD).expect("cmd");
-    let mut procs = Procs(vec![]);
     let args = ["--instance", &instance, "--config", cfg.to_str().expect("utf-8")];
-    procs.0.push(
-        Command::new(sim_proc())
-            .arg("run")
-            .args(args)
-            .spawn()
-            .expect("sim-proc"),
-    );
+    let mut procs = Procs(vec![spawn_sim(&args)]);
     procs
         .0
         .push(Command::new(CAMERA).args(args).spawn().expect("camera-proc"));
@@ -158,5 +160,66 @@ fn frames_flow_at_rate_and_switch_to_full_frames_and_back() {
         "{:?}",
         ipc::services_of(&instance)
     );
+    let _ = std::fs::remove_file(cfg);
+}
+
+#[test]
+fn two_frame_clocks_take_each_slot_once() {
+    // Both clocks on core 0, so that they wake together and one must leave the slot to the
+    // other (on a machine without core 0 both run unpinned, with a warning).
+    let instance = format!("t-cam2-{}", std::process::id());
+    let cfg = config_file("b", "[cores]\ncamera = [0, 0]\n");
+    let node = ipc::node(&instance, "test").expect("node");
+    let frames = FrameInlet::new(&node, &instance).expect("frames");
+    let args = ["--instance", &instance, "--config", cfg.to_str().expect("utf-8")];
+    let mut procs = Procs(vec![spawn_sim(&args)]);
+    let camera = Command::new(CAMERA)
+        .args(args)
+        .args(["--frames", "1500"])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("camera-proc");
+    procs.0.push(camera);
+
+    let mut seqs = Vec::new();
+    let start = Instant::now();
+    loop {
+        assert!(start.elapsed() < Duration::from_secs(20), "camera-proc did not finish");
+        while let Some(f) = frames.recv().expect("recv") {
+            seqs.push(f.user_header().seq);
+        }
+        if let Ok(Some(status)) = procs.0[1].try_wait() {
+            assert!(status.success(), "camera-proc: {status}");
+            while let Some(f) = frames.recv().expect("recv") {
+                seqs.push(f.user_header().seq);
+            }
+            break;
+        }
+        std::thread::sleep(Duration::from_micros(300));
+    }
+    // Never the same slot twice, always in order.
+    assert!(
+        seqs.windows(2).all(|w| w[0] < w[1]),
+        "a slot taken twice or out of order"
+    );
+    assert!(seqs.len() >= 1350, "{} of 1500 frames received", seqs.len());
+    let mut err = String::new();
+    std::io::Read::read_to_string(&mut procs.0[1].stderr.take().expect("stderr"), &mut err).expect("stderr");
+    let line = err
+        .lines()
+        .find(|l| l.contains("frames taken by the frame clocks"))
+        .unwrap_or_else(|| panic!("no frame-clock report in: {err}"));
+    let taken: u64 = line
+        .split(|c: char| !c.is_ascii_digit())
+        .filter(|w| !w.is_empty())
+        .collect::<Vec<_>>()
+        .chunks(2)
+        .map(|c| c[0].parse::<u64>().expect("count"))
+        .sum();
+    assert_eq!(taken, 1500, "{line}");
+
+    assert_eq!(terminate(&mut procs.0[0]), Some(0), "sim-proc exit code");
+    drop(frames);
+    drop(node);
     let _ = std::fs::remove_file(cfg);
 }

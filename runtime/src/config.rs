@@ -30,6 +30,20 @@ pub struct RunConfig {
     pub start_timeout_s: f64,
 }
 
+/// A core or a list of cores.
+fn one_or_many<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Vec<usize>, D::Error> {
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum OneOrMany {
+        One(usize),
+        Many(Vec<usize>),
+    }
+    Ok(match OneOrMany::deserialize(d)? {
+        OneOrMany::One(c) => vec![c],
+        OneOrMany::Many(v) => v,
+    })
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Wait {
@@ -48,6 +62,10 @@ pub struct RealtimeConfig {
     pub fifo_priority: i32,
     /// Lock all pages (falls back with one warning).
     pub mlockall: bool,
+    /// While `servo` runs, idle CPUs stay in states that wake within this many µs (PM QoS,
+    /// `/dev/cpu_dma_latency`; 0 = they poll); negative = leave them alone. Falls back
+    /// with one warning.
+    pub cpu_dma_latency_us: i64,
 }
 
 /// The core of each process; absent = unpinned.
@@ -56,8 +74,10 @@ pub struct RealtimeConfig {
 pub struct Cores {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub sim: Option<usize>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub camera: Option<usize>,
+    /// One frame clock per core (`camera = 1` or `camera = [0, 1]`): the first clock to
+    /// wake for a slot takes its frame, so one core held off does not delay it.
+    #[serde(default, deserialize_with = "one_or_many", skip_serializing_if = "Vec::is_empty")]
+    pub camera: Vec<usize>,
     /// One core per vision instance, in order.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub vision: Vec<usize>,
@@ -311,6 +331,42 @@ mod tests {
         assert_eq!(c.camera.roi_fps, 500.0);
         assert_eq!(c.camera.exposure_us, Config::default_config().camera.exposure_us);
         assert_eq!(c.cores.vision, vec![1]);
+        assert_eq!(c.cores.camera, vec![0, 1], "the default's two frame clocks");
+    }
+
+    #[test]
+    fn the_camera_takes_one_core_or_a_list() {
+        let one = Config::merged(
+            "[cores]
+camera = 3
+",
+            "p.toml",
+        )
+        .expect("one core");
+        assert_eq!(one.cores.camera, vec![3]);
+        let list = Config::merged(
+            "[cores]
+camera = [2, 3]
+",
+            "p.toml",
+        )
+        .expect("a list");
+        assert_eq!(list.cores.camera, vec![2, 3]);
+        let none = Config::merged(
+            "[cores]
+camera = []
+",
+            "p.toml",
+        )
+        .expect("unpinned");
+        assert!(none.cores.camera.is_empty());
+        assert!(Config::merged(
+            "[cores]
+camera = \"all\"
+",
+            "p.toml"
+        )
+        .is_err());
     }
 
     #[test]

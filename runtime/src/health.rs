@@ -5,6 +5,7 @@ use crate::hist::Hist;
 use crate::ipc::{Outlet, Svc};
 use anyhow::Result;
 use iceoryx2::node::Node;
+use iceoryx2::service::Service;
 use shm_schema::{process_state, service, Health};
 
 /// Period of the heartbeat, ns.
@@ -12,8 +13,8 @@ pub const PERIOD_NS: u64 = 100_000_000;
 
 /// A process's health record and its publisher.
 #[derive(Debug)]
-pub struct Reporter {
-    outlet: Outlet<Health>,
+pub struct Reporter<S: Service = Svc> {
+    outlet: Outlet<Health, S>,
     /// The record; the process updates the counters in place.
     pub health: Health,
     /// Per-item work time.
@@ -23,8 +24,8 @@ pub struct Reporter {
     next_ns: u64,
 }
 
-impl Reporter {
-    pub fn new(node: &Node<Svc>, instance: &str, process: u8, instance_no: u32, core: i32) -> Result<Self> {
+impl<S: Service> Reporter<S> {
+    pub fn new(node: &Node<S>, instance: &str, process: u8, instance_no: u32, core: i32) -> Result<Self> {
         let health = Health {
             pid: std::process::id(),
             instance: instance_no,

@@ -22,6 +22,11 @@ use std::fmt::Debug;
 /// The service variant used everywhere: inter-process, shared memory.
 pub type Svc = ipc::Service;
 
+/// The same inter-process services with ports that may be shared by the threads of a
+/// process (`Send + Sync`, guarded by a mutex inside iceoryx2). It differs from [`Svc`]
+/// only in that in-process policy, so its ports talk to [`Svc`] ports of other processes.
+pub type SvcThreads = ipc_threadsafe::Service;
+
 /// Largest frame payload: the full VGA frame of the paper's camera (659 × 493).
 pub const MAX_FRAME_BYTES: usize = 659 * 493;
 
@@ -71,12 +76,17 @@ pub fn spec(suffix: &str) -> Spec {
 /// found, and so the defaults are used, would otherwise open every process's output);
 /// `IOX2_LOG_LEVEL` sets another level.
 pub fn node(instance: &str, name: &str) -> Result<Node<Svc>> {
+    node_of::<Svc>(instance, name)
+}
+
+/// [`node`] of another service variant: [`SvcThreads`] for ports shared by threads.
+pub fn node_of<S: Service>(instance: &str, name: &str) -> Result<Node<S>> {
     set_log_level_from_env_or(LogLevel::Error);
     let node_name = format!("servo/{instance}/{name}");
     let node = NodeBuilder::new()
         .name(&NodeName::new(&node_name).map_err(|e| anyhow!("node name {node_name}: {e:?}"))?)
         .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
-        .create::<Svc>()
+        .create::<S>()
         .map_err(|e| anyhow!("creating node {node_name}: {e:?}"))?;
     cleanup_dead_nodes();
     Ok(node)
@@ -133,11 +143,11 @@ fn iox_name(instance: &str, suffix: &str) -> Result<ServiceName> {
     ServiceName::new(&full).map_err(|e| anyhow!("service name {full}: {e:?}"))
 }
 
-fn event_service(
-    node: &Node<Svc>,
+fn event_service<S: Service>(
+    node: &Node<S>,
     instance: &str,
     suffix: &str,
-) -> Result<iceoryx2::service::port_factory::event::PortFactory<Svc>> {
+) -> Result<iceoryx2::service::port_factory::event::PortFactory<S>> {
     node.service_builder(&iox_name(instance, suffix)?)
         .event()
         .max_notifiers(16)
@@ -149,23 +159,23 @@ fn event_service(
 
 /// Publisher + notifier of a fixed-size message.
 #[derive(Debug)]
-pub struct Outlet<T: Debug + ZeroCopySend + Copy + 'static> {
-    publisher: Publisher<Svc, T, ()>,
-    notifier: Notifier<Svc>,
+pub struct Outlet<T: Debug + ZeroCopySend + Copy + 'static, S: Service = Svc> {
+    publisher: Publisher<S, T, ()>,
+    notifier: Notifier<S>,
 }
 
 /// Subscriber + listener of a fixed-size message.
 #[derive(Debug)]
-pub struct Inlet<T: Debug + ZeroCopySend + Copy + 'static> {
-    subscriber: Subscriber<Svc, T, ()>,
-    listener: Listener<Svc>,
+pub struct Inlet<T: Debug + ZeroCopySend + Copy + 'static, S: Service = Svc> {
+    subscriber: Subscriber<S, T, ()>,
+    listener: Listener<S>,
 }
 
-fn pubsub<T: Debug + ZeroCopySend + Copy + 'static>(
-    node: &Node<Svc>,
+fn pubsub<T: Debug + ZeroCopySend + Copy + 'static, S: Service>(
+    node: &Node<S>,
     instance: &str,
     suffix: &str,
-) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, T, ()>> {
+) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<S, T, ()>> {
     let sp = spec(suffix);
     node.service_builder(&iox_name(instance, suffix)?)
         .publish_subscribe::<T>()
@@ -185,9 +195,9 @@ fn pubsub<T: Debug + ZeroCopySend + Copy + 'static>(
         })
 }
 
-impl<T: Debug + ZeroCopySend + Copy + 'static> Outlet<T> {
-    pub fn new(node: &Node<Svc>, instance: &str, suffix: &str) -> Result<Self> {
-        let publisher = pubsub::<T>(node, instance, suffix)?
+impl<T: Debug + ZeroCopySend + Copy + 'static, S: Service> Outlet<T, S> {
+    pub fn new(node: &Node<S>, instance: &str, suffix: &str) -> Result<Self> {
+        let publisher = pubsub::<T, S>(node, instance, suffix)?
             .publisher_builder()
             .create()
             .map_err(|e| anyhow!("publisher on {suffix}: {e:?}"))?;
@@ -207,9 +217,9 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> Outlet<T> {
     }
 }
 
-impl<T: Debug + ZeroCopySend + Copy + 'static> Inlet<T> {
-    pub fn new(node: &Node<Svc>, instance: &str, suffix: &str) -> Result<Self> {
-        let subscriber = pubsub::<T>(node, instance, suffix)?
+impl<T: Debug + ZeroCopySend + Copy + 'static, S: Service> Inlet<T, S> {
+    pub fn new(node: &Node<S>, instance: &str, suffix: &str) -> Result<Self> {
+        let subscriber = pubsub::<T, S>(node, instance, suffix)?
             .subscriber_builder()
             .create()
             .map_err(|e| anyhow!("subscriber on {suffix}: {e:?}"))?;
@@ -221,13 +231,18 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> Inlet<T> {
     }
 
     /// The listener to attach to a WaitSet.
-    pub fn listener(&self) -> &Listener<Svc> {
+    pub fn listener(&self) -> &Listener<S> {
         &self.listener
     }
 
     /// Consumes pending wake-ups (call after the WaitSet fired for this inlet).
     pub fn drain_events(&self) {
         let _ = self.listener.try_wait(|_| {});
+    }
+
+    /// Whether a message is waiting (false on error: the next `recv` reports it).
+    pub fn has_samples(&self) -> bool {
+        self.subscriber.has_samples().unwrap_or(false)
     }
 
     /// The next message, oldest first.
@@ -253,27 +268,27 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> Inlet<T> {
 /// Publisher + notifier of frames: `[u8]` with a [`FrameHeader`], loaned and written in
 /// place.
 #[derive(Debug)]
-pub struct FrameOutlet {
-    publisher: Publisher<Svc, [u8], FrameHeader>,
-    notifier: Notifier<Svc>,
+pub struct FrameOutlet<S: Service = Svc> {
+    publisher: Publisher<S, [u8], FrameHeader>,
+    notifier: Notifier<S>,
 }
 
 /// Subscriber + listener of frames.
 #[derive(Debug)]
-pub struct FrameInlet {
-    subscriber: Subscriber<Svc, [u8], FrameHeader>,
-    listener: Listener<Svc>,
+pub struct FrameInlet<S: Service = Svc> {
+    subscriber: Subscriber<S, [u8], FrameHeader>,
+    listener: Listener<S>,
 }
 
 /// A received frame, borrowed from shared memory until dropped.
-pub type FrameSample = iceoryx2::sample::Sample<Svc, [u8], FrameHeader>;
+pub type FrameSample<S = Svc> = iceoryx2::sample::Sample<S, [u8], FrameHeader>;
 /// A loaned frame being written.
-pub type FrameLoan = iceoryx2::sample_mut::SampleMut<Svc, [u8], FrameHeader>;
+pub type FrameLoan<S = Svc> = iceoryx2::sample_mut::SampleMut<S, [u8], FrameHeader>;
 
-fn frames_service(
-    node: &Node<Svc>,
+fn frames_service<S: Service>(
+    node: &Node<S>,
     instance: &str,
-) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u8], FrameHeader>> {
+) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<S, [u8], FrameHeader>> {
     let sp = spec(service::FRAMES);
     node.service_builder(&iox_name(instance, service::FRAMES)?)
         .publish_subscribe::<[u8]>()
@@ -294,8 +309,8 @@ fn frames_service(
         })
 }
 
-impl FrameOutlet {
-    pub fn new(node: &Node<Svc>, instance: &str) -> Result<Self> {
+impl<S: Service> FrameOutlet<S> {
+    pub fn new(node: &Node<S>, instance: &str) -> Result<Self> {
         let publisher = frames_service(node, instance)?
             .publisher_builder()
             .initial_max_slice_len(MAX_FRAME_BYTES)
@@ -309,22 +324,22 @@ impl FrameOutlet {
     }
 
     /// Loans `len` bytes of shared memory (zeroed) to render into.
-    pub fn loan(&self, len: usize) -> Result<FrameLoan> {
+    pub fn loan(&self, len: usize) -> Result<FrameLoan<S>> {
         self.publisher
             .loan_slice(len)
             .map_err(|e| anyhow!("frame loan of {len} bytes: {e:?}"))
     }
 
     /// Sends a written frame and wakes the listeners.
-    pub fn send(&self, sample: FrameLoan) -> Result<()> {
+    pub fn send(&self, sample: FrameLoan<S>) -> Result<()> {
         sample.send().map_err(|e| anyhow!("frame send: {e:?}"))?;
         self.notifier.notify().map_err(|e| anyhow!("frame notify: {e:?}"))?;
         Ok(())
     }
 }
 
-impl FrameInlet {
-    pub fn new(node: &Node<Svc>, instance: &str) -> Result<Self> {
+impl<S: Service> FrameInlet<S> {
+    pub fn new(node: &Node<S>, instance: &str) -> Result<Self> {
         let subscriber = frames_service(node, instance)?
             .subscriber_builder()
             .create()
@@ -336,7 +351,7 @@ impl FrameInlet {
         Ok(Self { subscriber, listener })
     }
 
-    pub fn listener(&self) -> &Listener<Svc> {
+    pub fn listener(&self) -> &Listener<S> {
         &self.listener
     }
 
@@ -345,7 +360,7 @@ impl FrameInlet {
     }
 
     /// The next frame, oldest first.
-    pub fn recv(&self) -> Result<Option<FrameSample>> {
+    pub fn recv(&self) -> Result<Option<FrameSample<S>>> {
         self.subscriber.receive().map_err(|e| anyhow!("frame receive: {e:?}"))
     }
 }

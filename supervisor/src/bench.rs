@@ -12,8 +12,10 @@
 //!
 //! Output of `servo bench pipeline --json FILE`:
 //! ```json
-//! {"ours": {"hop_us": S, "published_to_centres_us": S, "vision_processing_us": S},
-//!  "raw": {"hop_us": S, "received": n, "gaps": n},
+//! {"ours": {"hop_us": S, "published_to_centres_us": S, "vision_processing_us": S,
+//!           "transport_us": S},
+//!  "raw": {"hop_us": S, "received": n, "gaps": n, "late": n, "wake_late_us": S},
+//!  "budget_p50_us": 2 × raw.hop.p50 + vision_processing.p50,
 //!  "frames_lost": n, "ratio_p50": 1.1, "duration_s": 10.0, "exit_code": 0,
 //!  "summary": {…the servo run summary…}}
 //! ```
@@ -37,6 +39,26 @@ use shm_schema::{service, FrameHeader, FrameMode};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
+/// Arguments of `servo bench clocks`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct Clocks {
+    /// Seconds in all (half pinned, half unpinned).
+    #[arg(long, default_value_t = 40.0)]
+    pub duration: f64,
+    /// The clock's period, µs.
+    #[arg(long, default_value_t = 1000.0)]
+    pub period_us: f64,
+    /// Work after each wake (the camera's render), µs.
+    #[arg(long, default_value_t = 70.0)]
+    pub work_us: f64,
+    /// A wake later than this after the slot was due is late, µs.
+    #[arg(long, default_value_t = 500.0)]
+    pub late_after_us: f64,
+    /// Write the result as JSON to FILE.
+    #[arg(long, value_name = "FILE")]
+    pub json: Option<PathBuf>,
+}
+
 /// Suffix of the raw pair's services (under `servo/<instance>/`).
 pub const RAW_SUFFIX: &str = "bench/raw";
 
@@ -50,7 +72,7 @@ pub fn raw_out_path(instance: &str) -> PathBuf {
 }
 
 /// The raw pair as children of the run: the subscriber first, so the publisher finds it.
-pub fn raw_specs(instance: &str) -> Result<Vec<ChildSpec>> {
+pub fn raw_specs(instance: &str, config: &servo_runtime::config::Config) -> Result<Vec<ChildSpec>> {
     let exe = std::env::current_exe().context("locating the servo executable")?;
     let out = raw_out_path(instance).display().to_string();
     let mk = |name: &str, args: Vec<String>| ChildSpec {
@@ -69,8 +91,15 @@ pub fn raw_specs(instance: &str) -> Result<Vec<ChildSpec>> {
             .collect()
     };
     let mut sub = base("raw-sub");
-    sub.extend(["--out".to_string(), out]);
-    Ok(vec![mk("raw-sub", sub), mk("raw-pub", base("raw-pub"))])
+    sub.extend([
+        "--out".to_string(),
+        out,
+        "--late-after-us".into(),
+        config.camera.late_after_us.to_string(),
+    ]);
+    let mut publisher = base("raw-pub");
+    publisher.extend(["--rate-hz".to_string(), config.camera.roi_fps.to_string()]);
+    Ok(vec![mk("raw-sub", sub), mk("raw-pub", publisher)])
 }
 
 /// The raw pair's publish-subscribe service.
@@ -131,17 +160,29 @@ pub fn raw_pub(instance: &str, rate_hz: f64) -> Result<()> {
         }
     }
     let period_ns = (1e9 / rate_hz).round() as u64;
-    let mut t = now_ns() + period_ns;
-    let mut seq = 0u64;
+    let t0 = now_ns();
+    // Slot k is due at t0 + (k + 1)·period; its number is the sample's seq, so the
+    // subscriber sees skipped slots as gaps.
+    let mut slot = 0u64;
     loop {
-        sleep_until_ns(t);
+        let due = t0 + (slot + 1) * period_ns;
+        sleep_until_ns(due);
         if node.wait(Duration::ZERO).is_err() {
             return Ok(());
         }
+        // Slots whose successor is also due are skipped, as the camera's are (lost): no
+        // burst. The wake-up lateness of this do-nothing process is the machine's floor
+        // for the camera's frame clock under the same load.
+        let now = now_ns();
+        let newest_due = (now - t0) / period_ns;
+        if newest_due > slot + 1 {
+            slot = newest_due - 1;
+        }
+        let due = t0 + (slot + 1) * period_ns;
         let mut sample = publisher.loan_slice(len).map_err(|e| anyhow!("raw loan: {e:?}"))?;
         *sample.user_header_mut() = FrameHeader {
-            seq,
-            t_exposure_ns: t,
+            seq: slot,
+            t_exposure_ns: due,
             t_published_ns: now_ns(),
             width: RAW_WIDTH,
             height: RAW_HEIGHT,
@@ -150,19 +191,14 @@ pub fn raw_pub(instance: &str, rate_hz: f64) -> Result<()> {
         };
         sample.send().map_err(|e| anyhow!("raw send: {e:?}"))?;
         notifier.notify().map_err(|e| anyhow!("raw notify: {e:?}"))?;
-        seq += 1;
-        t += period_ns;
-        // Slots passed while descheduled are skipped, as the camera's are: no burst.
-        let now = now_ns();
-        if now > t + period_ns {
-            t += (now - t) / period_ns * period_ns;
-        }
+        slot += 1;
     }
 }
 
 /// `servo bench raw-sub`: takes the samples as they are notified, records send → take,
 /// writes the report to `out` at SIGTERM.
-pub fn raw_sub(instance: &str, out: &Path) -> Result<()> {
+pub fn raw_sub(instance: &str, out: &Path, late_after_us: f64) -> Result<()> {
+    let late_after_ns = (late_after_us.max(0.0) * 1e3) as u64;
     let node = ipc::node(instance, "bench-raw-sub")?;
     let (factory, name) = raw_service(&node, instance)?;
     let subscriber: Subscriber<Svc, [u8], FrameHeader> = factory
@@ -184,7 +220,8 @@ pub fn raw_sub(instance: &str, out: &Path) -> Result<()> {
         .attach_interval(Duration::from_millis(100))
         .map_err(|e| anyhow!("attach: {e:?}"))?;
     let mut hop = Hist::new();
-    let (mut received, mut gaps, mut last_seq) = (0u64, 0u64, None::<u64>);
+    let mut wake = Hist::new();
+    let (mut received, mut gaps, mut late, mut last_seq) = (0u64, 0u64, 0u64, None::<u64>);
     loop {
         let r = waitset
             .wait_and_process_once(|_| CallbackProgression::Continue)
@@ -197,6 +234,8 @@ pub fn raw_sub(instance: &str, out: &Path) -> Result<()> {
             let taken = now_ns();
             let h = sample.user_header();
             hop.record_between(h.t_published_ns, taken);
+            wake.record_between(h.t_exposure_ns, h.t_published_ns);
+            late += (h.t_published_ns > h.t_exposure_ns + late_after_ns) as u64;
             if let Some(l) = last_seq {
                 gaps += h.seq.saturating_sub(l + 1);
             }
@@ -204,7 +243,13 @@ pub fn raw_sub(instance: &str, out: &Path) -> Result<()> {
             received += 1;
         }
     }
-    let report = serde_json::json!({"hop_us": hop.stats_us(), "received": received, "gaps": gaps});
+    let report = serde_json::json!({
+        "hop_us": hop.stats_us(),
+        "received": received,
+        "gaps": gaps,
+        "late": late,
+        "wake_late_us": wake.stats_us(),
+    });
     std::fs::write(out, serde_json::to_string_pretty(&report)?)
         .with_context(|| format!("writing {}", out.display()))?;
     Ok(())
@@ -240,10 +285,44 @@ pub fn pipeline(opts: &RunOptions, json: Option<&Path>) -> Result<u8, Failure> {
     }
     row("ours published → centres", &s.latency_us.published_to_centres);
     row("ours vision processing", &s.latency_us.vision_processing);
+    row("ours … less processing", &s.latency_us.transport);
+    // The issue's bound on the chain: two raw hops and the vision time, medians.
+    let budget = raw.map(|x| 2.0 * x.p50 + s.latency_us.vision_processing.p50);
+    if let Some(b) = budget {
+        let p = s.latency_us.published_to_centres.p50;
+        println!(
+            "published → centres p50 {p:.1} µs vs 2 × raw p50 + vision p50 = {b:.1} µs ({:.2}); less each set's processing {:.1} µs vs 2 × raw {:.1} µs",
+            p / b,
+            s.latency_us.transport.p50,
+            b - s.latency_us.vision_processing.p50
+        );
+    }
     println!(
         "frames lost {}, ratio p50 ours/raw {}",
         s.frames.lost,
         ratio.map_or("-".into(), |x| format!("{x:.2}"))
+    );
+    // The floor: what a process doing nothing but wake on the same absolute frame clock
+    // loses and is late by on this machine, in the same run.
+    let floor = r.raw.as_ref().and_then(|v| {
+        let n = |k: &str| v.get(k).and_then(|x| x.as_u64());
+        Some((n("received")?, n("gaps")?, n("late")?))
+    });
+    let cam = s.frames.lost_at_camera + s.frames.late;
+    let pct = |x: u64, of: u64| 100.0 * x as f64 / of.max(1) as f64;
+    let floor_text = floor.map_or("-".into(), |(rx, gaps, late)| {
+        format!(
+            "{gaps} lost + {late} late of {} slots ({:.3} %)",
+            rx + gaps,
+            pct(gaps + late, rx + gaps)
+        )
+    });
+    println!(
+        "camera lost + late: ours {} + {} of {} slots ({:.3} %); raw timer floor {floor_text}",
+        s.frames.lost_at_camera,
+        s.frames.late,
+        s.frames.published + s.frames.lost_at_camera,
+        pct(cam, s.frames.published + s.frames.lost_at_camera),
     );
     if let Some(f) = &r.failure {
         eprintln!("servo: {f}");
@@ -257,7 +336,9 @@ pub fn pipeline(opts: &RunOptions, json: Option<&Path>) -> Result<u8, Failure> {
             "hop_us": ours,
             "published_to_centres_us": s.latency_us.published_to_centres,
             "vision_processing_us": s.latency_us.vision_processing,
+            "transport_us": s.latency_us.transport,
         },
+        "budget_p50_us": budget,
         "raw": raw_json,
         "frames_lost": s.frames.lost,
         "ratio_p50": ratio,

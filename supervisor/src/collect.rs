@@ -39,6 +39,9 @@ pub struct Hops {
     pub vision_processing: Hist,
     /// Centre set published by vision-proc → received here.
     pub centres_to_servo: Hist,
+    /// `published_to_centres` less the set's own processing time: what the two hops and
+    /// vision-proc's handling around its algorithm cost.
+    pub transport: Hist,
 }
 
 impl Hops {
@@ -53,6 +56,8 @@ impl Hops {
             self.vision_processing.record(u64::from(set.processing_ns));
         }
         self.centres_to_servo.record_between(set.t_published_ns, receive_ns);
+        self.transport
+            .record_between(set.t_frame_published_ns + u64::from(set.processing_ns), receive_ns);
     }
 }
 
@@ -315,17 +320,24 @@ impl Collector {
     /// Scores the sets whose truth has arrived since; gives up on those whose truth can no
     /// longer come (the ring has moved past them), or on all of them when `last`.
     pub fn settle(&mut self, last: bool) {
-        let mut keep = VecDeque::with_capacity(self.pending.len());
-        while let Some(set) = self.pending.pop_front() {
-            if let Some(t) = self.truth.get(set.seq) {
-                score_set(&set, t, &mut self.errors);
-            } else if last || self.truth.newest() >= set.seq + TRUTH_RING as u64 / 2 {
-                self.sets_without_truth += 1;
+        let Self {
+            pending,
+            truth,
+            errors,
+            sets_without_truth,
+            ..
+        } = self;
+        pending.retain(|set| {
+            if let Some(t) = truth.get(set.seq) {
+                score_set(set, t, errors);
+                false
+            } else if last || truth.newest() >= set.seq + TRUTH_RING as u64 / 2 {
+                *sets_without_truth += 1;
+                false
             } else {
-                keep.push_back(set);
+                true
             }
-        }
-        self.pending = keep;
+        });
     }
 }
 

@@ -12,6 +12,7 @@
 
 pub mod bench;
 pub mod children;
+pub mod clocks;
 pub mod collect;
 pub mod run;
 pub mod rundir;

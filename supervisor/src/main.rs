@@ -10,7 +10,7 @@ use shm_schema::DEFAULT_INSTANCE;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use supervisor::run::{Failure, RunOptions};
-use supervisor::{bench, run, rundir, status};
+use supervisor::{bench, clocks, run, rundir, status};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -81,6 +81,9 @@ enum BenchCmd {
         #[arg(long, value_name = "FILE")]
         json: Option<PathBuf>,
     },
+    /// How often this machine holds a 1 kHz frame clock off its core: one clock, and two
+    /// clocks on two cores (camera-proc's `cores.camera`), pinned and unpinned.
+    Clocks(bench::Clocks),
     /// (internal) The raw pair's publisher.
     #[command(hide = true)]
     RawPub {
@@ -93,6 +96,9 @@ enum BenchCmd {
     RawSub {
         #[arg(long, value_name = "FILE")]
         out: PathBuf,
+        /// A sample published later than this after its due time is late, µs.
+        #[arg(long, default_value_t = 500.0)]
+        late_after_us: f64,
     },
 }
 
@@ -156,6 +162,13 @@ fn main() -> ExitCode {
             }
         },
         Cmd::Bench { bench } => match bench {
+            BenchCmd::Clocks(c) => match clocks::clocks(&c, c.json.as_deref()) {
+                Ok(code) => ExitCode::from(code),
+                Err(e) => {
+                    eprintln!("servo: {e:#}");
+                    ExitCode::from(2)
+                }
+            },
             BenchCmd::Pipeline { config, duration, json } => {
                 let opts = RunOptions {
                     instance: cli.instance,
@@ -169,7 +182,7 @@ fn main() -> ExitCode {
                 }
             }
             BenchCmd::RawPub { rate_hz } => child_result(bench::raw_pub(&cli.instance, rate_hz)),
-            BenchCmd::RawSub { out } => child_result(bench::raw_sub(&cli.instance, &out)),
+            BenchCmd::RawSub { out, late_after_us } => child_result(bench::raw_sub(&cli.instance, &out, late_after_us)),
         },
     }
 }

@@ -13,7 +13,7 @@
 //!                                  "sets": 3050}},
 //!  "latency_us": {"exposure_to_published": S, "published_to_centres": S,
 //!                 "exposure_to_centres": S, "frame_to_vision": S, "vision_processing": S,
-//!                 "centres_to_servo": S},
+//!                 "centres_to_servo": S, "transport": S},
 //!  "cpu": {"servo": C, "sim-proc": C, "camera-proc": C, "vision-proc": C},
 //!  "processes": [{"name": "camera-proc", "pid": 1, "core": null, "supervised": true,
 //!                 "exit": "exit 0", "killed": false, "items": 3050, "lost": 0, "late": 0,
@@ -84,6 +84,9 @@ pub struct LatencyUs {
     pub frame_to_vision: StatsUs,
     pub vision_processing: StatsUs,
     pub centres_to_servo: StatsUs,
+    /// `published_to_centres` less each set's own `vision_processing`: the two hops and
+    /// vision-proc's handling around its algorithm.
+    pub transport: StatsUs,
 }
 
 #[derive(Debug, Clone, Default, Serialize)]
@@ -196,6 +199,7 @@ impl Summary {
             ("vision processing", &l.vision_processing),
             ("centres → servo", &l.centres_to_servo),
             ("published → centres", &l.published_to_centres),
+            ("  less processing", &l.transport),
             ("exposure → centres", &l.exposure_to_centres),
         ] {
             println!(

@@ -2,10 +2,11 @@
 //!
 //! It owns what the library must not touch: the iceoryx2 ports (frames in, centre sets out,
 //! algorithm commands in, health out), the clock, the real-time setup and the
-//! configuration. Each frame event takes the newest pending frame (earlier pending ones
-//! and sequence gaps count as lost: a centre set about an older frame than the newest is
-//! worth less to control than none), has the worker measure it, stamps the set and
-//! publishes it. A deadline on the frames notices a silent camera (DESIGN.md §4–§5).
+//! configuration. Each frame event takes every pending frame, oldest first, has the
+//! worker measure it, stamps the set and publishes it: each set is a measurement at its
+//! own exposure time, which control's filter uses even when it comes late (delay
+//! compensation), and one costs ~15 µs, so the 4 frames the subscriber buffers after a
+//! stall are cleared in well under a period. Sequence gaps count as lost. A deadline on the frames notices a silent camera (DESIGN.md §4–§5).
 //!
 //! Exit codes: 0 after SIGTERM or SIGINT, 1 when waiting itself fails while running, 2 for a
 //! startup error (configuration, services, arguments).
@@ -112,7 +113,7 @@ struct State {
     mode: FrameMode,
     /// Sequence number of the last frame measured.
     last_seq: Option<u64>,
-    /// Publication stamp of the last frame received (measured or skipped), ns.
+    /// Publication stamp of the last frame measured, ns.
     last_frame_published_ns: Option<u64>,
     /// When the last frame was taken (or the loop started), ns: the spin loop's deadline.
     last_frame_taken_ns: u64,
@@ -253,16 +254,23 @@ fn event_loop(ports: &Ports, state: &mut State) -> Result<(), LoopError> {
             }
         }
         state.health.health.loops += 1;
+        // Before the frames: a command sent before a frame applies to that frame when both
+        // wake the same wait. Only on the command's event, so a frame's wake-up takes the
+        // frame first thing (a command whose sample is seen before its event comes is
+        // applied at that event, a moment later).
         if wake.cmds {
             ports.cmds.drain_events();
+            state.on_commands(ports);
         }
-        // Every wake, not only on the command's event: a command sent before a frame then
-        // applies to that frame even when both wake the same wait.
-        state.on_commands(ports);
         if wake.missed {
             state.on_deadline_missed();
         }
         if wake.frames {
+            // The frames first, their wake-ups consumed after: neither the take nor the
+            // processing waits for the drain's syscall, which overlaps the reader's wake-up
+            // instead. A frame sent between the last take and the drain has lost its
+            // wake-up, so look once more.
+            state.on_frames(ports);
             ports.frames.drain_events();
             state.on_frames(ports);
         }
@@ -360,19 +368,15 @@ impl State {
         self.health.set_state(now, process_state::WAITING);
     }
 
-    /// Takes every pending frame, measures the newest and publishes its set; returns whether
-    /// there was one.
+    /// Measures every pending frame, oldest first, and publishes a set for each; returns
+    /// whether there was one.
     fn on_frames(&mut self, ports: &Ports) -> bool {
-        let mut newest = None;
-        let mut skipped = 0u64;
-        let mut prev_published_ns = self.last_frame_published_ns;
+        let mut any = false;
         loop {
             match ports.frames.recv() {
-                Ok(Some(s)) => {
-                    if let Some(old) = newest.replace(s) {
-                        skipped += 1;
-                        prev_published_ns = Some(old.user_header().t_published_ns);
-                    }
+                Ok(Some(sample)) => {
+                    any = true;
+                    self.on_frame(ports, sample, now_ns());
                 }
                 Ok(None) => break,
                 Err(e) => {
@@ -381,23 +385,25 @@ impl State {
                 }
             }
         }
-        let Some(sample) = newest else {
-            return false;
-        };
-        let t_taken_ns = now_ns();
+        any
+    }
+
+    /// One frame: measured, stamped and published.
+    fn on_frame(&mut self, ports: &Ports, sample: ipc::FrameSample, t_taken_ns: u64) {
+        let prev_published_ns = self.last_frame_published_ns;
         let header = *sample.user_header();
+        let t_start_ns = now_ns();
         let result = self.worker.process(&header, sample.payload(), &mut self.set);
         let t_done_ns = now_ns();
         // Back to the camera's pool before anything else.
         drop(sample);
 
         let h = &mut self.health.health;
-        // The gap in sequence numbers covers the skipped pending frames and those the
-        // subscriber's buffer dropped; a camera that restarted numbering has only the
-        // skipped ones to count.
+        // The gap in sequence numbers covers the frames the camera lost and those the
+        // subscriber's buffer dropped (a camera that restarted its numbering has none).
         h.lost += match self.last_seq {
             Some(last) if header.seq > last => header.seq - last - 1,
-            _ => skipped,
+            _ => 0,
         };
         self.last_seq = Some(header.seq);
         self.last_frame_published_ns = Some(header.t_published_ns);
@@ -414,32 +420,28 @@ impl State {
             self.set.flags |= centre_flags::LATE_INPUT;
         }
         self.set.t_frame_received_ns = t_taken_ns;
-        self.set.processing_ns = (t_done_ns - t_taken_ns).min(u32::MAX as u64) as u32;
+        self.set.processing_ns = (t_done_ns - t_start_ns).min(u32::MAX as u64) as u32;
         self.set.instance = self.id;
-        self.set.t_published_ns = now_ns();
-        let sent = ports.centres.send(self.set);
-
-        let h = &mut self.health.health;
-        if sent.is_ok() {
-            h.items += 1;
-        }
-        if header.t_published_ns != 0
-            && self.set.t_published_ns.saturating_sub(header.t_published_ns) > self.late_after_ns
-        {
-            h.late += 1;
-        }
+        // The bookkeeping before the send, so that after it this process only goes back to
+        // its wait and leaves the core to the reader it woke.
         self.health.latency.record_between(header.t_published_ns, t_taken_ns);
         if result.is_ok() {
-            self.health.processing.record(t_done_ns - t_taken_ns);
+            self.health.processing.record(t_done_ns - t_start_ns);
         }
         self.silent = false;
         self.health.set_state(t_done_ns, process_state::RUNNING);
+        self.set.t_published_ns = now_ns();
+        if header.t_published_ns != 0
+            && self.set.t_published_ns.saturating_sub(header.t_published_ns) > self.late_after_ns
+        {
+            self.health.health.late += 1;
+        }
+        match ports.centres.send(self.set) {
+            Ok(()) => self.health.health.items += 1,
+            Err(e) => self.error(now_ns(), format_args!("vision/centres: {e:#}")),
+        }
         if let Err(e) = result {
             self.error(t_done_ns, e);
         }
-        if let Err(e) = sent {
-            self.error(now_ns(), format_args!("vision/centres: {e:#}"));
-        }
-        true
     }
 }

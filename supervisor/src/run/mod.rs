@@ -103,6 +103,8 @@ struct State {
     health_silent: BTreeMap<u32, bool>,
     next_status_ns: u64,
     stop: bool,
+    /// Centre sets taken by [`pump`] before they are scored (kept for its capacity).
+    inbox: Vec<(CentreSet, u64)>,
 }
 
 impl State {
@@ -155,7 +157,8 @@ pub fn run(opts: &RunOptions) -> Result<RunResult, Failure> {
 
     // Children start from the CPU mask servo had before pinning itself.
     let mask = BaseMask::current();
-    apply_rt(&config);
+    // Held until the run returns: the children's wake-ups do not wait for a halted CPU.
+    let _idle_latency = apply_rt(&config);
 
     let t0_ns = now_ns();
     let mut st = State {
@@ -173,6 +176,7 @@ pub fn run(opts: &RunOptions) -> Result<RunResult, Failure> {
         health_silent: BTreeMap::new(),
         next_status_ns: 0,
         stop: false,
+        inbox: Vec::with_capacity(64),
     };
     write_status(&mut st, true);
     let (measure_s, raw) = {
@@ -206,7 +210,7 @@ pub fn run(opts: &RunOptions) -> Result<RunResult, Failure> {
     })
 }
 
-fn apply_rt(config: &Config) {
+fn apply_rt(config: &Config) -> Option<rt::IdleLatency> {
     let req = RtRequest {
         core: config.cores.supervisor,
         fifo_priority: config.realtime.sched_fifo.then_some(config.realtime.fifo_priority),
@@ -221,7 +225,11 @@ fn apply_rt(config: &Config) {
     let c = &config.cores;
     let mut absent: Vec<String> = Vec::new();
     absent.extend(c.sim.filter(|&k| k >= n).map(|k| format!("sim {k}")));
-    absent.extend(c.camera.filter(|&k| k >= n).map(|k| format!("camera {k}")));
+    for (i, &k) in c.camera.iter().enumerate() {
+        if k >= n {
+            absent.push(format!("camera[{i}] {k}"));
+        }
+    }
     for (i, &k) in c.vision.iter().enumerate() {
         if k >= n {
             absent.push(format!("vision[{i}] {k}"));
@@ -233,6 +241,7 @@ fn apply_rt(config: &Config) {
             absent.join(", ")
         );
     }
+    rt::IdleLatency::configured(config, "servo")
 }
 
 fn open_ports(instance: &str) -> anyhow::Result<Ports> {
@@ -307,7 +316,7 @@ fn child_specs(config: &Config, instance: &str, bin_dir: &Path, bench_raw: bool)
         running,
     )?);
     if bench_raw {
-        specs.extend(crate::bench::raw_specs(instance)?);
+        specs.extend(crate::bench::raw_specs(instance, config)?);
     }
     Ok(specs)
 }
@@ -315,11 +324,25 @@ fn child_specs(config: &Config, instance: &str, bin_dir: &Path, bench_raw: bool)
 /// Drains the frame truth, then the centre sets (the wake-ups first: a set sent between
 /// the two reads wakes the next wait instead of waiting for the tick).
 fn pump(ports: &Ports, st: &mut State) {
-    ports.centres.drain_events();
-    let _ = ports.truth.drain(|t| st.collector.on_truth(t));
-    while let Ok(Some(set)) = ports.centres.recv() {
-        st.collector.on_centres(set, now_ns());
+    // The centre sets are taken and stamped before anything else: the hop ends when they
+    // are taken, not after the frame truth they are scored against has been read. The
+    // events are consumed after the take and the take repeated, so a set arriving in
+    // between is neither stamped late nor left without its wake-up.
+    let mut inbox = std::mem::take(&mut st.inbox);
+    loop {
+        while let Ok(Some(set)) = ports.centres.recv() {
+            inbox.push((set, now_ns()));
+        }
+        ports.centres.drain_events();
+        if !ports.centres.has_samples() {
+            break;
+        }
     }
+    let _ = ports.truth.drain(|t| st.collector.on_truth(t));
+    for (set, t) in inbox.drain(..) {
+        st.collector.on_centres(set, t);
+    }
+    st.inbox = inbox;
     st.collector.settle(false);
 }
 

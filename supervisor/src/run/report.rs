@@ -169,6 +169,7 @@ pub(super) fn build_summary(st: &State, measured_s: f64, leftover: Leftover) -> 
     s.latency_us.frame_to_vision = h.frame_to_vision.stats_us();
     s.latency_us.vision_processing = h.vision_processing.stats_us();
     s.latency_us.centres_to_servo = h.centres_to_servo.stats_us();
+    s.latency_us.transport = h.transport.stats_us();
 
     let servo_wall = now_ns().saturating_sub(st.t0_ns);
     let cpu = |cpu_ns: u64, wall_ns: u64| Cpu {

@@ -129,3 +129,21 @@ pub fn clocks(c: &Clocks, json: Option<&Path>) -> Result<u8> {
     }
     Ok(0)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_slot_is_measured_for_both_clocks_and_both_late_is_the_overlap() {
+        for pinned in [true, false] {
+            // A 0 µs threshold makes every slot late for both: the overlap is then all.
+            let all = measure(20, 1_000_000, 10_000, 0, pinned);
+            assert_eq!([all.lateness_us[0].count, all.lateness_us[1].count], [20, 20]);
+            assert_eq!((all.late, all.late_both), ([20, 20], 20));
+            // A threshold beyond the run: none late.
+            let none = measure(20, 1_000_000, 10_000, 10_000_000_000, pinned);
+            assert_eq!((none.late, none.late_both), ([0, 0], 0));
+        }
+    }
+}

@@ -16,6 +16,7 @@ use camera_proc::schedule::Schedule;
 use camera_proc::source::{Exposure, FrameSource, SimSource, Window};
 use clap::Parser;
 use iceoryx2::node::Node;
+use servo_runtime::clock::next_on_grid_ns;
 use servo_runtime::config::{CameraMode, Config};
 use servo_runtime::health::Reporter;
 use servo_runtime::ipc::{self, FrameOutlet, Inlet, Outlet, SvcThreads};
@@ -114,6 +115,20 @@ fn commanded(config: &Config, c: &CameraCommand) -> Result<(Window, u64)> {
     Ok((w, period))
 }
 
+/// A schedule whose first exposure ends at the first grid point after `now_ns`
+/// (`camera.phase_us` past a multiple of the period).
+fn schedule_from(config: &Config, now_ns: u64, period_ns: u64, exposure_ns: u64, late_after_ns: u64) -> Schedule {
+    let phase_ns = (config.camera.phase_us.max(0.0) * 1e3).round() as u64;
+    let first_end = next_on_grid_ns(now_ns, period_ns, phase_ns);
+    // Slot k ends at t0 + k·period, the first one taken being k = 1.
+    Schedule::new(
+        first_end.saturating_sub(period_ns),
+        period_ns,
+        exposure_ns,
+        late_after_ns,
+    )
+}
+
 /// The camera's whole state: one frame clock at a time steps it (under the mutex).
 struct Camera {
     config: Config,
@@ -149,7 +164,7 @@ enum Flow {
 impl Camera {
     /// One slot: called by `clock` once the schedule's next slot has ended.
     fn step(&mut self, clock: usize) -> Result<Flow> {
-        if self.node.wait(Duration::ZERO).is_err() {
+        if self.node.wait(Duration::ZERO).is_err() || (self.frame_limit > 0 && self.published >= self.frame_limit) {
             return Ok(Flow::Stop);
         }
         let now = now_ns();
@@ -182,7 +197,7 @@ impl Camera {
             self.lost_before += self.schedule.lost;
             self.late_before += self.schedule.late;
             self.seq_base += slot.index;
-            self.schedule = Schedule::new(now_ns(), period_ns, self.exposure_ns, self.late_after_ns);
+            self.schedule = schedule_from(&self.config, now_ns(), period_ns, self.exposure_ns, self.late_after_ns);
             self.health.health.mode = w.mode as u8;
             self.health.publish(now);
             return Ok(Flow::Continue);
@@ -278,12 +293,10 @@ fn clock(clocks: &Clocks, index: usize) -> Result<()> {
         }
         let mut camera = match clocks.camera.try_lock() {
             Ok(c) => c,
-            // The other clock is taking this slot's frame: wait for the next one.
+            // The other clock is taking this slot's frame: wait for the next one (a period
+            // from now if that one is held off past it, so that this clock never spins).
             Err(TryLockError::WouldBlock) => {
-                let next = due + clocks.period_ns.load(Ordering::Acquire);
-                if clocks.next_end_ns.load(Ordering::Acquire) <= due {
-                    sleep_until_ns(next);
-                }
+                sleep_until_ns(due.max(now_ns()) + clocks.period_ns.load(Ordering::Acquire));
                 continue;
             }
             Err(TryLockError::Poisoned(_)) => {
@@ -299,6 +312,10 @@ fn clock(clocks: &Clocks, index: usize) -> Result<()> {
             .next_end_ns
             .store(camera.schedule.next_end_ns(), Ordering::Release);
         clocks.period_ns.store(camera.schedule.period_ns(), Ordering::Release);
+        if !matches!(flow, Ok(Flow::Continue)) {
+            // Before the camera is let go: no other clock takes one more frame.
+            clocks.stop.store(true, Ordering::Release);
+        }
         drop(camera);
         match flow {
             Ok(Flow::Continue) => {}
@@ -357,7 +374,7 @@ fn run(cli: &Cli) -> Result<()> {
     }
     health.set_state(now_ns(), process_state::RUNNING);
 
-    let schedule = Schedule::new(now_ns(), period_ns, exposure_ns, late_after_ns);
+    let schedule = schedule_from(&config, now_ns(), period_ns, exposure_ns, late_after_ns);
     let clock_config = config.clone();
     let clocks = Clocks {
         next_end_ns: AtomicU64::new(schedule.next_end_ns()),
@@ -393,6 +410,8 @@ fn run(cli: &Cli) -> Result<()> {
                 let clocks = &clocks;
                 let config = &clock_config;
                 scope.spawn(move || {
+                    // Not clock 0's core, which this thread inherited: its own, or any.
+                    rt::unpin_current();
                     rt::apply_configured(config, core, &format!("camera-proc (frame clock {i})"));
                     clock(clocks, i)
                 })

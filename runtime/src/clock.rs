@@ -16,6 +16,20 @@ pub fn process_cpu_ns() -> u64 {
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
+/// The first time after `t_ns` that is `phase_ns` past a multiple of `period_ns` on the
+/// monotonic clock: processes that tick on such grids keep a fixed phase to each other
+/// without talking, also across restarts.
+pub fn next_on_grid_ns(t_ns: u64, period_ns: u64, phase_ns: u64) -> u64 {
+    let period = period_ns.max(1);
+    let phase = phase_ns % period;
+    let base = t_ns - t_ns % period + phase;
+    if base > t_ns {
+        base
+    } else {
+        base + period
+    }
+}
+
 /// Sleeps until the absolute monotonic time `t_ns` (no drift from relative sleeps; returns
 /// at once if it has passed). Interrupted sleeps are resumed.
 pub fn sleep_until_ns(t_ns: u64) {
@@ -53,6 +67,15 @@ pub fn proc_cpu_ns(pid: u32) -> Option<u64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn grid_points_are_after_the_time_and_on_the_phase() {
+        assert_eq!(next_on_grid_ns(1_000, 500, 50), 1_050);
+        assert_eq!(next_on_grid_ns(1_050, 500, 50), 1_550);
+        assert_eq!(next_on_grid_ns(1_049, 500, 50), 1_050);
+        assert_eq!(next_on_grid_ns(1_499, 500, 0), 1_500);
+        assert_eq!(next_on_grid_ns(7, 500, 550), 50);
+    }
 
     #[test]
     fn sleeps_until_the_absolute_time() {

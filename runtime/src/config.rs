@@ -110,6 +110,11 @@ pub struct CameraConfig {
     pub roi_offset: [i32; 2],
     /// A frame published later than this after its exposure ended counts as late, µs.
     pub late_after_us: f64,
+    /// Exposures end this long after a multiple of the frame period on the monotonic
+    /// clock, µs. sim-proc ticks on multiples of its tick, so with the default 50 µs the
+    /// stage's truth for an exposure's end is out before the frame is rendered, and the
+    /// simulator's own work stays out of the frame's way to the centres.
+    pub phase_us: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -257,6 +262,9 @@ impl Config {
         }
         if !(c.vga_fps > 0.0 && c.vga_fps <= 200.0) {
             bail!("camera.vga_fps: {} outside (0, 200]", c.vga_fps);
+        }
+        if !(c.phase_us >= 0.0 && c.phase_us * c.roi_fps < 1e6) {
+            bail!("camera.phase_us: {} outside [0, a frame period)", c.phase_us);
         }
         if !(c.exposure_us > 0.0 && c.exposure_us * c.roi_fps < 1e6) {
             bail!("camera.exposure_us: {} does not fit in a frame period", c.exposure_us);

@@ -15,6 +15,7 @@ use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use shm_schema::{service, service_name, FrameHeader};
 use std::fmt::Debug;
@@ -206,6 +207,16 @@ impl<T: Debug + ZeroCopySend + Copy + 'static, S: Service> Outlet<T, S> {
             .create()
             .map_err(|e| anyhow!("notifier on {suffix}: {e:?}"))?;
         Ok(Self { publisher, notifier })
+    }
+
+    /// Connects subscribers that joined since the last send and hands them the history
+    /// (iceoryx2 does this on the publisher's side only: a sender of commands calls it
+    /// now and then so that a restarted process gets the last command). Such samples come
+    /// without an event.
+    pub fn update_connections(&self) -> Result<()> {
+        self.publisher
+            .update_connections()
+            .map_err(|e| anyhow!("updating connections: {e:?}"))
     }
 
     /// Sends a copy and wakes the listeners.

@@ -157,6 +157,20 @@ fn allowed_cores() -> &'static [core_affinity::CoreId] {
     ALLOWED.get_or_init(|| core_affinity::get_core_ids().unwrap_or_default())
 }
 
+/// Lets the calling thread run on every core the process may use (a thread inherits its
+/// creator's pinning); a refusal leaves it as it was.
+pub fn unpin_current() {
+    // SAFETY: a zeroed cpu_set_t is a valid empty set; CPU_SET only writes within it, and
+    // sched_setaffinity reads it for the calling thread (pid 0).
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        for c in allowed_cores() {
+            libc::CPU_SET(c.id, &mut set);
+        }
+        libc::sched_setaffinity(0, size_of::<libc::cpu_set_t>(), &set);
+    }
+}
+
 /// Number of cores present.
 pub fn cores_present() -> usize {
     allowed_cores().len().max(1)

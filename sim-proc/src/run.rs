@@ -10,6 +10,7 @@
 use anyhow::{anyhow, Result};
 use clap::Args;
 use serde::Deserialize;
+use servo_runtime::clock::next_on_grid_ns;
 use servo_runtime::config::Config;
 use servo_runtime::health::Reporter;
 use servo_runtime::ipc::{self, Inlet, Outlet};
@@ -62,7 +63,9 @@ pub fn run(args: &RunArgs) -> Result<()> {
     health.set_state(t0, process_state::RUNNING);
     let mut seq = 0u64;
     let mut last_command_seq = 0u64;
-    let mut next = t0 + tick_ns;
+    // Ticks on the monotonic clock's multiples of the tick, the grid camera-proc's frame
+    // clock is phased against (`camera.phase_us`).
+    let mut next = next_on_grid_ns(t0, tick_ns, 0);
     loop {
         sleep_until_ns(next);
         if node.wait(Duration::ZERO).is_err() {
@@ -96,11 +99,12 @@ pub fn run(args: &RunArgs) -> Result<()> {
         health.health.loops += 1;
         health.health.items = seq;
         health.health.last_command_seq = last_command_seq;
-        // A tick overrun by more than a tick is skipped, not caught up in a burst.
+        // A tick overrun by more than a tick is skipped, not caught up in a burst; the
+        // next one is on the grid again.
         next += tick_ns;
         if done > next {
             health.health.late += 1;
-            next = done + tick_ns;
+            next = next_on_grid_ns(done, tick_ns, 0);
         }
         health.tick(done);
     }

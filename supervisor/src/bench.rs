@@ -32,7 +32,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 use iceoryx2::waitset::WaitSetRunResult;
-use servo_runtime::clock::{now_ns, sleep_until_ns};
+use servo_runtime::clock::{next_on_grid_ns, now_ns, sleep_until_ns};
 use servo_runtime::hist::{Hist, StatsUs};
 use servo_runtime::ipc::{self, Svc};
 use shm_schema::{service, FrameHeader, FrameMode};
@@ -160,7 +160,10 @@ pub fn raw_pub(instance: &str, rate_hz: f64) -> Result<()> {
         }
     }
     let period_ns = (1e9 / rate_hz).round() as u64;
-    let t0 = now_ns();
+    // On the monotonic clock's grid like the chain, three quarters of a period past it:
+    // away from the chain's frames (50 µs past) and sim-proc's ticks (on the half
+    // periods at the default 2 kHz), so that neither pair runs into the simulator.
+    let t0 = next_on_grid_ns(now_ns(), period_ns, period_ns * 3 / 4).saturating_sub(period_ns);
     // Slot k is due at t0 + (k + 1)·period; its number is the sample's seq, so the
     // subscriber sees skipped slots as gaps.
     let mut slot = 0u64;

@@ -87,7 +87,7 @@ pub fn clocks(c: &Clocks, json: Option<&Path>) -> Result<u8> {
         return Err(anyhow!("need duration > 0 and 0 ≤ work < period"));
     }
     if rt::cores_present() < 2 {
-        eprintln!("warning: servo: one core: the pinned arrangement runs both clocks unpinned");
+        eprintln!("warning: servo: one core: the pinned arrangement has both clocks on it");
     }
     // As during `servo run`: idle CPUs poll (the default `realtime.cpu_dma_latency_us`).
     let _idle = rt::IdleLatency::configured(&servo_runtime::config::Config::default_config(), "servo");

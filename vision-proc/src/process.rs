@@ -194,6 +194,9 @@ fn setup(args: &RunArgs) -> Result<(iceoryx2::node::Node<Svc>, Ports, State, Wai
         silent: false,
         next_error_ns: 0,
     };
+    // The command kept as history (the mode the supervisor last asked for) comes without
+    // an event: take it up now.
+    state.on_commands(&ports);
     // The first heartbeat says the ports exist: a peer may start publishing. Until a frame
     // comes the process waits for its input.
     state.health.set_state(now, process_state::WAITING);
@@ -214,6 +217,7 @@ struct Wake {
     frames: bool,
     missed: bool,
     cmds: bool,
+    tick: bool,
 }
 
 fn event_loop(ports: &Ports, state: &mut State) -> Result<(), LoopError> {
@@ -224,7 +228,7 @@ fn event_loop(ports: &Ports, state: &mut State) -> Result<(), LoopError> {
     let cmd_guard = ws
         .attach_notification(ports.cmds.listener())
         .map_err(|e| startup(&e, "attaching vision/cmd"))?;
-    let _tick_guard = ws
+    let tick_guard = ws
         .attach_interval(Duration::from_nanos(health::PERIOD_NS))
         .map_err(|e| startup(&e, "attaching the health interval"))?;
     let mut attached = state.mode;
@@ -240,8 +244,11 @@ fn event_loop(ports: &Ports, state: &mut State) -> Result<(), LoopError> {
                 wake.missed = true;
             } else if id.has_event_from(&cmd_guard) {
                 wake.cmds = true;
+            } else if id.has_event_from(&tick_guard) {
+                // The heartbeat below goes by time; commands are looked for too, since
+                // one handed over as history comes without an event.
+                wake.tick = true;
             }
-            // The health interval needs no flag: the heartbeat below goes by time.
             CallbackProgression::Continue
         });
         match r {
@@ -255,11 +262,13 @@ fn event_loop(ports: &Ports, state: &mut State) -> Result<(), LoopError> {
         }
         state.health.health.loops += 1;
         // Before the frames: a command sent before a frame applies to that frame when both
-        // wake the same wait. Only on the command's event, so a frame's wake-up takes the
-        // frame first thing (a command whose sample is seen before its event comes is
-        // applied at that event, a moment later).
+        // wake the same wait. Only on the command's event or the heartbeat's interval, so
+        // a frame's wake-up takes the frame first thing (a command whose sample is seen
+        // before its event comes is applied at that event, a moment later).
         if wake.cmds {
             ports.cmds.drain_events();
+        }
+        if wake.cmds || wake.tick {
             state.on_commands(ports);
         }
         if wake.missed {

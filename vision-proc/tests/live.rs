@@ -340,6 +340,12 @@ impl Peer {
     /// Opens the services, starts `vision-proc run` with `config` and waits for its first
     /// heartbeat (its ports exist from then on).
     fn start(tag: &str, config: &str, extra: &[&str]) -> Self {
+        Self::start_after(tag, config, extra, None)
+    }
+
+    /// [`Self::start`], with `command` sent on `vision/cmd` before the process exists (it
+    /// reaches it only as the service's history).
+    fn start_after(tag: &str, config: &str, extra: &[&str], command: Option<VisionCommand>) -> Self {
         let instance = unique(tag);
         let path = std::env::temp_dir().join(format!("{instance}.toml"));
         std::fs::write(&path, config).expect("write config");
@@ -348,6 +354,9 @@ impl Peer {
         let centres = Inlet::new(&node, &instance, service::CENTRES).expect("centres");
         let health = Inlet::new(&node, &instance, service::HEALTH).expect("health");
         let cmd = Outlet::new(&node, &instance, service::VISION_CMD).expect("cmd");
+        if let Some(c) = command {
+            cmd.send(c).expect("command before the start");
+        }
         let child = Command::new(BIN)
             .args(["run", "--instance", &instance, "--config"])
             .arg(&path)
@@ -609,4 +618,27 @@ fn startup_errors_exit_2_with_a_message() {
     let (code, err) = run(&["--config", path.to_str().expect("utf-8 path")]);
     assert_eq!(code, Some(2), "{err}");
     assert!(err.contains("deadline_periods"), "{err}");
+}
+
+#[test]
+fn a_started_process_takes_up_the_last_command() {
+    // The supervisor asked for cog before this vision-proc existed (as for one restarted):
+    // the command's history sample is applied without any event or frame.
+    let command = VisionCommand {
+        seq: 7,
+        instance: u32::MAX,
+        algorithm: algorithm_code(Algorithm::Cog),
+        ..Default::default()
+    };
+    let mut peer = Peer::start_after("history", "[vision]\nalgorithm = \"edgefit\"\n", &[], Some(command));
+    let h = wait_for("the history command applied", Duration::from_secs(5), || {
+        // History is handed over by the publisher (as the supervisor does now and then);
+        // the process finds it at its next heartbeat at the latest.
+        peer.cmd.update_connections().expect("update connections");
+        peer.poll_health();
+        peer.last_health.filter(|h| h.last_command_seq == 7)
+    });
+    assert_eq!(h.mode, algorithm_code(Algorithm::Cog));
+    let status = peer.terminate();
+    assert_eq!(status.code(), Some(0), "{status:?}");
 }

@@ -144,7 +144,8 @@ fn iox_name(instance: &str, suffix: &str) -> Result<ServiceName> {
     ServiceName::new(&full).map_err(|e| anyhow!("service name {full}: {e:?}"))
 }
 
-fn event_service<S: Service>(
+/// The event service paired with the publish-subscribe service `suffix`.
+pub fn event_service<S: Service>(
     node: &Node<S>,
     instance: &str,
     suffix: &str,
@@ -296,12 +297,16 @@ pub type FrameSample<S = Svc> = iceoryx2::sample::Sample<S, [u8], FrameHeader>;
 /// A loaned frame being written.
 pub type FrameLoan<S = Svc> = iceoryx2::sample_mut::SampleMut<S, [u8], FrameHeader>;
 
-fn frames_service<S: Service>(
+/// A frame service: `[u8]` with a [`FrameHeader`] and the settings of `camera/frames`,
+/// named `suffix` (`camera/frames` itself, or the benchmark's raw pair that must pay what
+/// the frame hop pays).
+pub fn frames_service<S: Service>(
     node: &Node<S>,
     instance: &str,
+    suffix: &str,
 ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<S, [u8], FrameHeader>> {
     let sp = spec(service::FRAMES);
-    node.service_builder(&iox_name(instance, service::FRAMES)?)
+    node.service_builder(&iox_name(instance, suffix)?)
         .publish_subscribe::<[u8]>()
         .user_header::<FrameHeader>()
         .enable_safe_overflow(true)
@@ -314,7 +319,7 @@ fn frames_service<S: Service>(
         .map_err(|e| {
             anyhow!(
                 "service {}: {e:?} (a peer built with another schema than v{} is refused here)",
-                service_name(instance, service::FRAMES),
+                service_name(instance, suffix),
                 shm_schema::SCHEMA_VERSION
             )
         })
@@ -322,7 +327,7 @@ fn frames_service<S: Service>(
 
 impl<S: Service> FrameOutlet<S> {
     pub fn new(node: &Node<S>, instance: &str) -> Result<Self> {
-        let publisher = frames_service(node, instance)?
+        let publisher = frames_service(node, instance, service::FRAMES)?
             .publisher_builder()
             .initial_max_slice_len(MAX_FRAME_BYTES)
             .create()
@@ -351,7 +356,7 @@ impl<S: Service> FrameOutlet<S> {
 
 impl<S: Service> FrameInlet<S> {
     pub fn new(node: &Node<S>, instance: &str) -> Result<Self> {
-        let subscriber = frames_service(node, instance)?
+        let subscriber = frames_service(node, instance, service::FRAMES)?
             .subscriber_builder()
             .create()
             .map_err(|e| anyhow!("frame subscriber: {e:?}"))?;

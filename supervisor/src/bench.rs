@@ -30,34 +30,13 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
-use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 use iceoryx2::waitset::WaitSetRunResult;
 use servo_runtime::clock::{next_on_grid_ns, now_ns, sleep_until_ns};
 use servo_runtime::hist::{Hist, StatsUs};
 use servo_runtime::ipc::{self, Svc};
-use shm_schema::{service, FrameHeader, FrameMode};
+use shm_schema::{FrameHeader, FrameMode};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
-
-/// Arguments of `servo bench clocks`.
-#[derive(Debug, Clone, clap::Args)]
-pub struct Clocks {
-    /// Seconds in all (half pinned, half unpinned).
-    #[arg(long, default_value_t = 40.0)]
-    pub duration: f64,
-    /// The clock's period, µs.
-    #[arg(long, default_value_t = 1000.0)]
-    pub period_us: f64,
-    /// Work after each wake (the camera's render), µs.
-    #[arg(long, default_value_t = 70.0)]
-    pub work_us: f64,
-    /// A wake later than this after the slot was due is late, µs.
-    #[arg(long, default_value_t = 500.0)]
-    pub late_after_us: f64,
-    /// Write the result as JSON to FILE.
-    #[arg(long, value_name = "FILE")]
-    pub json: Option<PathBuf>,
-}
 
 /// Suffix of the raw pair's services (under `servo/<instance>/`).
 pub const RAW_SUFFIX: &str = "bench/raw";
@@ -102,53 +81,21 @@ pub fn raw_specs(instance: &str, config: &servo_runtime::config::Config) -> Resu
     Ok(vec![mk("raw-sub", sub), mk("raw-pub", publisher)])
 }
 
-/// The raw pair's publish-subscribe service.
-type RawFactory = PubSubFactory<Svc, [u8], FrameHeader>;
-
-fn raw_service(node: &Node<Svc>, instance: &str) -> Result<(RawFactory, ServiceName)> {
-    let full = shm_schema::service_name(instance, RAW_SUFFIX);
-    let name = ServiceName::new(&full).map_err(|e| anyhow!("service name {full}: {e:?}"))?;
-    // The settings of camera/frames, so the pair pays what the chain's frame hop pays.
-    let sp = ipc::spec(service::FRAMES);
-    let f = node
-        .service_builder(&name)
-        .publish_subscribe::<[u8]>()
-        .user_header::<FrameHeader>()
-        .enable_safe_overflow(true)
-        .max_publishers(sp.max_publishers)
-        .max_subscribers(sp.max_subscribers)
-        .subscriber_max_buffer_size(sp.buffer)
-        .history_size(sp.history)
-        .max_nodes(32)
-        .open_or_create()
-        .map_err(|e| anyhow!("service {full}: {e:?}"))?;
-    Ok((f, name))
-}
-
-fn raw_event(node: &Node<Svc>, name: &ServiceName) -> Result<iceoryx2::service::port_factory::event::PortFactory<Svc>> {
-    node.service_builder(name)
-        .event()
-        .max_notifiers(16)
-        .max_listeners(16)
-        .max_nodes(32)
-        .open_or_create()
-        .map_err(|e| anyhow!("event service {name:?}: {e:?}"))
-}
-
 /// `servo bench raw-pub`: 132 × 45-byte samples at `rate_hz` until SIGTERM.
 pub fn raw_pub(instance: &str, rate_hz: f64) -> Result<()> {
     if !(rate_hz > 0.0 && rate_hz <= 20_000.0) {
         anyhow::bail!("--rate-hz {rate_hz}: outside (0, 20000]");
     }
     let node = ipc::node(instance, "bench-raw-pub")?;
-    let (factory, name) = raw_service(&node, instance)?;
+    // The settings of camera/frames, so the pair pays what the chain's frame hop pays.
+    let factory = ipc::frames_service(&node, instance, RAW_SUFFIX)?;
     let len = (RAW_WIDTH * RAW_HEIGHT) as usize;
     let publisher: Publisher<Svc, [u8], FrameHeader> = factory
         .publisher_builder()
         .initial_max_slice_len(len)
         .create()
         .map_err(|e| anyhow!("raw publisher: {e:?}"))?;
-    let notifier: Notifier<Svc> = raw_event(&node, &name)?
+    let notifier: Notifier<Svc> = ipc::event_service(&node, instance, RAW_SUFFIX)?
         .notifier_builder()
         .create()
         .map_err(|e| anyhow!("raw notifier: {e:?}"))?;
@@ -203,12 +150,13 @@ pub fn raw_pub(instance: &str, rate_hz: f64) -> Result<()> {
 pub fn raw_sub(instance: &str, out: &Path, late_after_us: f64) -> Result<()> {
     let late_after_ns = (late_after_us.max(0.0) * 1e3) as u64;
     let node = ipc::node(instance, "bench-raw-sub")?;
-    let (factory, name) = raw_service(&node, instance)?;
+    // The settings of camera/frames, so the pair pays what the chain's frame hop pays.
+    let factory = ipc::frames_service(&node, instance, RAW_SUFFIX)?;
     let subscriber: Subscriber<Svc, [u8], FrameHeader> = factory
         .subscriber_builder()
         .create()
         .map_err(|e| anyhow!("raw subscriber: {e:?}"))?;
-    let listener: Listener<Svc> = raw_event(&node, &name)?
+    let listener: Listener<Svc> = ipc::event_service(&node, instance, RAW_SUFFIX)?
         .listener_builder()
         .create()
         .map_err(|e| anyhow!("raw listener: {e:?}"))?;

@@ -16,12 +16,31 @@
 //! ```
 //! S = `{"count", "p50", "p99", "p999", "max"}` in µs.
 
-use crate::bench::Clocks;
 use anyhow::{anyhow, Result};
 use servo_runtime::clock::{now_ns, sleep_until_ns};
 use servo_runtime::hist::{Hist, StatsUs};
 use servo_runtime::rt::{self, RtRequest};
-use std::path::Path;
+use std::path::{Path, PathBuf};
+
+/// Arguments of `servo bench clocks`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct Clocks {
+    /// Seconds in all (half pinned, half unpinned).
+    #[arg(long, default_value_t = 40.0)]
+    pub duration: f64,
+    /// The clock's period, µs.
+    #[arg(long, default_value_t = 1000.0)]
+    pub period_us: f64,
+    /// Work after each wake (the camera's render), µs.
+    #[arg(long, default_value_t = 70.0)]
+    pub work_us: f64,
+    /// A wake later than this after the slot was due is late, µs.
+    #[arg(long, default_value_t = 500.0)]
+    pub late_after_us: f64,
+    /// Write the result as JSON to FILE.
+    #[arg(long, value_name = "FILE")]
+    pub json: Option<PathBuf>,
+}
 
 /// One arrangement's result.
 #[derive(Debug, Clone, serde::Serialize)]

@@ -83,7 +83,7 @@ enum BenchCmd {
     },
     /// How often this machine holds a 1 kHz frame clock off its core: one clock, and two
     /// clocks on two cores (camera-proc's `cores.camera`), pinned and unpinned.
-    Clocks(bench::Clocks),
+    Clocks(clocks::Clocks),
     /// (internal) The raw pair's publisher.
     #[command(hide = true)]
     RawPub {

@@ -1,6 +1,6 @@
 //! `sim-proc run`: the stage in real time.
 //!
-//! Every tick (default 250 µs) the drive is advanced to the present and its true state is
+//! Every tick (default 500 µs) the drive is advanced to the present and its true state is
 //! published on `sim/truth`; camera-proc's `sim` source places each exposure from these
 //! samples. Force commands on `motor/command` switch the drive to external mode, watched by
 //! its watchdog (DESIGN.md §4); before any command the drive follows the configured

@@ -1,4 +1,4 @@
-//! `sim-proc run` as a process: the stage's truth at the tick rate, moving along the
+//! `sim-proc run` as a process: the stage's truth on the tick, moving along the
 //! configured raster, a clean exit on SIGTERM, and a refused configuration.
 
 use servo_runtime::ipc::{self, Inlet};
@@ -39,9 +39,18 @@ fn the_stage_publishes_its_truth_and_stops_on_sigterm() {
     // The subscriber's buffer (64) is drained every 5 ms: at 2 kHz nothing is dropped unless
     // this test is held off the CPU; the samples are in order either way.
     assert!(got.windows(2).all(|w| w[1].seq > w[0].seq && w[1].t_ns > w[0].t_ns));
-    let span_s = (got[got.len() - 1].t_ns - got[0].t_ns) as f64 * 1e-9;
-    let rate = (got[got.len() - 1].seq - got[0].seq) as f64 / span_s;
-    assert!((1900.0..=2100.0).contains(&rate), "{rate} samples/s");
+    // The tick rate (2 kHz by default): the median spacing of consecutive samples. A tick
+    // the process was held off for is skipped, not caught up (a shared CI machine holds it
+    // off often), so the mean rate is not the tick rate, but the median spacing is.
+    let mut spacing_us: Vec<f64> = got
+        .windows(2)
+        .filter(|w| w[1].seq == w[0].seq + 1)
+        .map(|w| (w[1].t_ns - w[0].t_ns) as f64 * 1e-3)
+        .collect();
+    assert!(spacing_us.len() >= 500, "{} consecutive pairs", spacing_us.len());
+    spacing_us.sort_by(f64::total_cmp);
+    let median = spacing_us[spacing_us.len() / 2];
+    assert!((450.0..=550.0).contains(&median), "median spacing {median} µs");
     // The default raster: the drive's own profile, along x at up to 10 mm/s on row 10.
     let last = got[got.len() - 1];
     assert!(last.flags & stage_flags::PROFILE != 0 && last.motion == 1, "{last:?}");

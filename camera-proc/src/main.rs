@@ -351,12 +351,8 @@ fn run(cli: &Cli) -> Result<()> {
     let cmd_in = Inlet::new(&node, instance, service::CAMERA_CMD)?;
     let mut health = Reporter::new(&node, instance, process_kind::CAMERA, 0, rt.core_i32())?;
 
-    let scene = config.sim.scene.scene(config.sim.seed);
-    let mut source = SimSource::new(
-        scene,
-        config.sim.scene.angle_deg.to_radians(),
-        config.sim.seed ^ 0xca3e_0000,
-    );
+    let scene = config.sim.world_scene();
+    let mut source = SimSource::new(scene, config.sim.rotation_rad(), config.sim.seed ^ 0xca3e_0000);
     let exposure_ns = (config.camera.exposure_us * 1e3).round() as u64;
     let late_after_ns = (config.camera.late_after_us * 1e3).round() as u64;
     let window = window_of(&config, config.camera.mode);

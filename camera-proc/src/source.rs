@@ -102,9 +102,13 @@ impl SimSource {
         }
     }
 
-    /// The renderer's view of an exposure: the position at mid-exposure, and the
-    /// substrate's image motion over the exposure (the view moving +x moves the substrate's
-    /// image by −x, turned by the substrate's rotation).
+    /// The renderer's view of an exposure: the substrate point under the image centre at
+    /// mid-exposure, and the substrate's image motion over the exposure.
+    ///
+    /// The stage position p is the camera's position over the substrate in the stage's
+    /// axes, with which the camera is aligned; the substrate lies on the chuck rotated by
+    /// the angle a. So the point under the image centre is R(−a)·p, and the stage moving
+    /// +x moves the substrate's image by −x, whatever the rotation.
     pub fn view(&self, window: &Window, exposure: &Exposure) -> Result<View, SourceError> {
         let at = |t| self.truth.position_at(t).ok_or(SourceError::NoTruth);
         let (mid, a, b) = (at(exposure.t_mid_ns)?, at(exposure.t_start_ns)?, at(exposure.t_end_ns)?);
@@ -112,13 +116,13 @@ impl SimSource {
         let (sa, ca) = self.angle_rad.sin_cos();
         let d = [(b[0] - a[0]) / k, (b[1] - a[1]) / k];
         Ok(View {
-            centre_um: mid,
+            centre_um: [ca * mid[0] + sa * mid[1], -sa * mid[0] + ca * mid[1]],
             at_px: Some([
                 SENSOR_CENTRE_PX[0] - window.offset_x as f64,
                 SENSOR_CENTRE_PX[1] - window.offset_y as f64,
             ]),
             angle_rad: self.angle_rad,
-            motion_px: [-(ca * d[0] - sa * d[1]), -(sa * d[0] + ca * d[1])],
+            motion_px: [-d[0], -d[1]],
         })
     }
 }
@@ -236,6 +240,40 @@ mod tests {
         assert!(vt.count >= 9);
         // Bright cups on the dark bank at the centre.
         assert!(px[22 * 132 + 66] > 150 && px[22 * 132 + 88] < 100);
+    }
+
+    #[test]
+    fn on_a_rotated_substrate_the_stage_position_of_a_cup_is_its_rotated_position() {
+        // Cup (10, 5) at the image centre: the stage at R(a)·(5·264, 10·90).
+        let a = 0.8f64.to_radians();
+        let s_cup = [5.0 * 264.0, 10.0 * 90.0];
+        let p = [
+            a.cos() * s_cup[0] - a.sin() * s_cup[1],
+            a.sin() * s_cup[0] + a.cos() * s_cup[1],
+        ];
+        let mut s = source_at(p, [20_000.0, 0.0], a);
+        let exp = Exposure {
+            seq: 1,
+            t_start_ns: 1_000_000,
+            t_mid_ns: 1_100_000,
+            t_end_ns: 1_200_000,
+        };
+        let v = s.view(&roi(), &exp).expect("view");
+        // Moving along stage x moves the image along x only.
+        assert!(
+            v.motion_px[1].abs() < 1e-12 && v.motion_px[0] < 0.0,
+            "{:?}",
+            v.motion_px
+        );
+        // At mid-exposure (1.1 ms after the first truth at p) the stage has moved 22 µm.
+        let mut px = vec![0u8; 132 * 45];
+        let vt = s.capture(&roi(), &exp, &mut px).expect("frame").expect("truth");
+        let c = vt.cups()[0];
+        assert_eq!((c.row, c.col), (10, 5));
+        assert!(
+            (c.x_px - (66.0 - 22.0 / 6.0)).abs() < 0.4 && (c.y_px - 22.0).abs() < 0.4,
+            "{c:?}"
+        );
     }
 
     #[test]

@@ -19,6 +19,15 @@ pub struct Config {
     pub camera: CameraConfig,
     pub vision: VisionConfig,
     pub sim: SimConfig,
+    /// `control_proc::ControlConfig`: the controller and its model of the machine.
+    #[serde(default)]
+    pub control: toml::Table,
+    /// `control_proc::JobConfig`: the cups to print, the mode and the speed.
+    #[serde(default)]
+    pub job: toml::Table,
+    /// `print_proc::PrintConfig`: when to fire.
+    #[serde(default)]
+    pub print: toml::Table,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -28,6 +37,13 @@ pub struct RunConfig {
     pub duration_s: f64,
     /// How long a child has to start (its first health message), s.
     pub start_timeout_s: f64,
+    /// Run the job: control-proc and print-proc close the loop and print `[job]`, and the
+    /// run ends when the job is done (or after `duration_s`). Without, the drive follows
+    /// `sim.motion` open loop and only the camera → vision chain runs.
+    pub print: bool,
+    /// Where `servo run` leaves the run folder (report.json, the journal), relative to the
+    /// working directory.
+    pub out_dir: String,
 }
 
 /// A core or a list of cores.
@@ -138,7 +154,24 @@ pub struct SimConfig {
     pub seed: u64,
     /// The truth is published every tick, µs.
     pub tick_us: f64,
+    /// The true moving mass over the controller's model (`sim.stage.mass_kg` is the
+    /// model's, and the drive's own): 1.3 is a 30 % heavier carriage.
+    pub mass_scale: f64,
+    /// Floor vibration: amplitude of the base motion, µm (both axes), and its frequency, Hz.
+    pub vibration_um: f64,
+    pub vibration_hz: f64,
+    /// The true cup pitch (and size) over the nominal: thermal expansion, 1.0005 = +0.05 %.
+    pub pitch_scale: f64,
+    /// Rotation of the substrate on the chuck, degrees (after orientation calibration a
+    /// fraction of a degree remains).
+    pub rotation_deg: f64,
+    /// Share of defective cups (missing or broken, half each), on top of
+    /// `sim.scene.p_missing` and `p_broken`.
+    pub defect_fraction: f64,
     pub scene: SceneConfig,
+    /// `sim::printhead::PrintheadConfig`: timing jitter, flight, drop direction.
+    #[serde(default)]
+    pub printhead: sim::printhead::PrintheadConfig,
     /// `sim::stage::StageConfig` (dynamics, drive watchdog, limits).
     #[serde(default)]
     pub stage: toml::Table,
@@ -153,8 +186,6 @@ pub struct SimConfig {
 pub struct SceneConfig {
     pub rows: usize,
     pub cols: usize,
-    /// Substrate rotation in the image, degrees (after calibration, below 1°).
-    pub angle_deg: f64,
     /// PSF width, px (1σ).
     pub sigma_px: f64,
     pub bank_level: f64,
@@ -170,11 +201,39 @@ pub struct SceneConfig {
     pub p_broken: f64,
 }
 
+impl SimConfig {
+    /// The simulated world's substrate and optics: the scene with the true pitch and the
+    /// defects.
+    pub fn world_scene(&self) -> sim::Scene {
+        let mut scene = self.scene.clone();
+        scene.p_missing += 0.5 * self.defect_fraction;
+        scene.p_broken += 0.5 * self.defect_fraction;
+        scene.scene_scaled(self.seed, self.pitch_scale)
+    }
+
+    /// The substrate's rotation, rad.
+    pub fn rotation_rad(&self) -> f64 {
+        self.rotation_deg.to_radians()
+    }
+}
+
 impl SceneConfig {
-    /// The simulated scene for `seed`.
+    /// The simulated scene for `seed` at the nominal pitch.
     pub fn scene(&self, seed: u64) -> sim::Scene {
+        self.scene_scaled(seed, 1.0)
+    }
+
+    /// The scene for `seed` with every length of the substrate scaled by `scale`.
+    pub fn scene_scaled(&self, seed: u64, scale: f64) -> sim::Scene {
+        let g = sim::Geometry::default();
         let config = sim::SubstrateConfig {
-            geometry: sim::Geometry::default(),
+            geometry: sim::Geometry {
+                cup_w_um: g.cup_w_um * scale,
+                cup_h_um: g.cup_h_um * scale,
+                pitch_x_um: g.pitch_x_um * scale,
+                pitch_y_um: g.pitch_y_um * scale,
+                corner_radius_um: g.corner_radius_um * scale,
+            },
             rows: self.rows,
             cols: self.cols,
             position_jitter_um: self.position_jitter_um,
@@ -283,9 +342,31 @@ impl Config {
         if !(1..=4).contains(&self.vision.instances) {
             bail!("vision.instances: {} outside 1..=4", self.vision.instances);
         }
-        if !(self.sim.tick_us >= 20.0 && self.sim.tick_us <= 1000.0) {
-            bail!("sim.tick_us: {} outside [20, 1000]", self.sim.tick_us);
+        let m = &self.sim;
+        if !(m.tick_us >= 20.0 && m.tick_us <= 1000.0) {
+            bail!("sim.tick_us: {} outside [20, 1000]", m.tick_us);
         }
+        let within = |v: f64, lo: f64, hi: f64| v.is_finite() && v >= lo && v <= hi;
+        if !within(m.mass_scale, 0.2, 5.0) {
+            bail!("sim.mass_scale: {} outside [0.2, 5]", m.mass_scale);
+        }
+        if !within(m.vibration_um, 0.0, 100.0) || !within(m.vibration_hz, 0.0, 1000.0) {
+            bail!(
+                "sim.vibration_um / vibration_hz: {} µm at {} Hz outside [0, 100] µm, [0, 1000] Hz",
+                m.vibration_um,
+                m.vibration_hz
+            );
+        }
+        if !within(m.pitch_scale, 0.99, 1.01) {
+            bail!("sim.pitch_scale: {} outside [0.99, 1.01]", m.pitch_scale);
+        }
+        if !within(m.rotation_deg, -3.0, 3.0) {
+            bail!("sim.rotation_deg: {} outside [-3, 3]", m.rotation_deg);
+        }
+        if !within(m.defect_fraction, 0.0, 0.5) {
+            bail!("sim.defect_fraction: {} outside [0, 0.5]", m.defect_fraction);
+        }
+        m.printhead.validate().map_err(|e| anyhow!(e))?;
         Ok(())
     }
 

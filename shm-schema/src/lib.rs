@@ -36,6 +36,13 @@ pub mod service {
     pub const FRAME_TRUTH: &str = "sim/frame-truth";
     /// control-proc → drive (sim-proc): [`super::MotorCommand`].
     pub const MOTOR_COMMAND: &str = "motor/command";
+    /// control-proc → print-proc, monitor, supervisor: [`super::ControlState`].
+    pub const CONTROL_STATE: &str = "control/state";
+    /// print-proc → printhead (sim-proc): [`super::FireCommand`].
+    pub const PRINT_FIRE: &str = "print/fire";
+    /// sim-proc → report, monitor: [`super::DropReport`], each drop's aim and landing
+    /// error against the true cup centre. Simulation only.
+    pub const SIM_LANDED: &str = "sim/landed";
     /// supervisor → camera-proc: [`super::CameraCommand`].
     pub const CAMERA_CMD: &str = "camera/cmd";
     /// supervisor → vision-proc(s): [`super::VisionCommand`].
@@ -462,6 +469,173 @@ pub struct VisionCommand {
 }
 
 const _: () = assert!(size_of::<VisionCommand>() == 16);
+
+/// control-proc's mode in [`ControlState::mode`].
+pub mod control_mode {
+    /// Not moving the stage (no job, or before the loop is closed).
+    pub const IDLE: u8 = 0;
+    /// Calibration (focus, shading, orientation).
+    pub const CALIBRATE: u8 = 1;
+    /// Homing: bringing the upper-left cup to the image centre.
+    pub const HOME: u8 = 2;
+    /// Servoing on vision along the job's trajectory.
+    pub const SERVO: u8 = 3;
+    /// No centres: predicting, printing inhibited.
+    pub const BLIND: u8 = 4;
+    /// Decelerating to a stop (job done, blind too long, or a limit).
+    pub const STOPPING: u8 = 5;
+    /// Stopped on an error; the job is abandoned.
+    pub const FAULT: u8 = 6;
+    /// The job's trajectory is complete and the stage is at rest.
+    pub const DONE: u8 = 7;
+
+    pub fn name(mode: u8) -> &'static str {
+        match mode {
+            IDLE => "idle",
+            CALIBRATE => "calibrate",
+            HOME => "home",
+            SERVO => "servo",
+            BLIND => "blind",
+            STOPPING => "stopping",
+            FAULT => "fault",
+            DONE => "done",
+            _ => "unknown",
+        }
+    }
+}
+
+/// What control-proc estimates, on `control/state`, once per frame (after each centre set,
+/// or each missed one). Positions are the stage position of `control_proc::geometry` (the
+/// camera over the substrate, stage axes, µm; 0 = upper-left cup centred).
+///
+/// C layout (160 bytes, 8-byte aligned):
+/// ```c
+/// struct ControlState {
+///     uint64_t seq;              //   0  +1 per state
+///     uint64_t frame_seq;        //   8  the frame of the last measurement (0 = none)
+///     uint64_t t_ns;             //  16  time of the estimate: that frame's mid-exposure
+///     uint64_t t_published_ns;   //  24
+///     double   pos_um[2];        //  32  estimated position at t_ns
+///     double   vel_um_s[2];      //  48  estimated velocity
+///     double   acc_um_s2[2];     //  64  the reference's acceleration at t_ns
+///     double   setpoint_um[2];   //  80  reference at t_ns
+///     double   tracking_um[2];   //  96  reference − estimate at t_ns
+///     float    sigma_um[2];      // 112  1σ of the position estimate
+///     float    angle_rad;        // 120  substrate rotation used
+///     uint8_t  mode;             // 124  control_mode
+///     uint8_t  locked;           // 125  1 = the cup count is locked
+///     uint16_t blind_frames;     // 126  frames in a row without a measurement
+///     int32_t  cup_row, cup_col; // 128  the cup nearest the image centre
+///     uint32_t segment;          // 136  index of the trajectory segment at t_ns
+///     uint32_t purpose;          // 140  0 approach, 1 pass, 2 turn, 3 move, 4 dwell, 5 end
+///     int32_t  target_row;       // 144  pass: its row; move/dwell: the cup's row (−1 none)
+///     int32_t  target_col;       // 148  move/dwell: the cup's column (−1 none)
+///     uint64_t command_seq;      // 152  last motor/command sent
+/// };
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("servo.ControlState.v2")]
+#[repr(C)]
+pub struct ControlState {
+    pub seq: u64,
+    pub frame_seq: u64,
+    pub t_ns: u64,
+    pub t_published_ns: u64,
+    pub pos_um: [f64; 2],
+    pub vel_um_s: [f64; 2],
+    pub acc_um_s2: [f64; 2],
+    pub setpoint_um: [f64; 2],
+    pub tracking_um: [f64; 2],
+    pub sigma_um: [f32; 2],
+    pub angle_rad: f32,
+    pub mode: u8,
+    pub locked: u8,
+    pub blind_frames: u16,
+    pub cup_row: i32,
+    pub cup_col: i32,
+    pub segment: u32,
+    pub purpose: u32,
+    pub target_row: i32,
+    pub target_col: i32,
+    pub command_seq: u64,
+}
+
+const _: () = assert!(size_of::<ControlState>() == 160);
+const _: () = assert!(std::mem::offset_of!(ControlState, sigma_um) == 112);
+const _: () = assert!(std::mem::offset_of!(ControlState, cup_row) == 128);
+const _: () = assert!(std::mem::offset_of!(ControlState, command_seq) == 152);
+
+/// `ControlState::purpose` codes.
+pub mod purpose {
+    pub const APPROACH: u32 = 0;
+    pub const PASS: u32 = 1;
+    pub const TURN: u32 = 2;
+    pub const MOVE: u32 = 3;
+    pub const DWELL: u32 = 4;
+    pub const END: u32 = 5;
+}
+
+/// A fire command on `print/fire`: fire the nozzle over cup (row, col) at `t_fire_ns`.
+/// Re-sent with the same `fire_id` to correct the time before it; `flags` CANCEL withdraws
+/// it. The printhead fires each id at most once.
+///
+/// C layout (48 bytes): `uint64_t fire_id, t_fire_ns, t_sent_ns; int32_t row, col;
+/// uint32_t flags, revision; double reserved;`
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("servo.FireCommand.v2")]
+#[repr(C)]
+pub struct FireCommand {
+    pub fire_id: u64,
+    pub t_fire_ns: u64,
+    pub t_sent_ns: u64,
+    pub row: i32,
+    pub col: i32,
+    pub flags: u32,
+    /// +1 per correction of this fire id.
+    pub revision: u32,
+    pub reserved: f64,
+}
+
+const _: () = assert!(size_of::<FireCommand>() == 48);
+
+/// `FireCommand::flags` bits.
+pub mod fire_flags {
+    /// Withdraw the fire (not fired if its time has not come).
+    pub const CANCEL: u32 = 1;
+}
+
+/// What one drop did, on `sim/landed` (simulation only). Errors are substrate µm: where the
+/// nozzle pointed at the fire (the drop's flight included) minus the true cup centre
+/// (deformation included), and where the drop landed (that plus the drop's own
+/// direction error) minus the same centre.
+///
+/// C layout (72 bytes): `uint64_t fire_id, t_scheduled_ns, t_fired_ns; int32_t row, col;
+/// double aim_error_um[2], landed_error_um[2]; uint32_t flags, reserved;`
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("servo.DropReport.v2")]
+#[repr(C)]
+pub struct DropReport {
+    pub fire_id: u64,
+    pub t_scheduled_ns: u64,
+    pub t_fired_ns: u64,
+    pub row: i32,
+    pub col: i32,
+    pub aim_error_um: [f64; 2],
+    pub landed_error_um: [f64; 2],
+    pub flags: u32,
+    pub reserved: u32,
+}
+
+const _: () = assert!(size_of::<DropReport>() == 72);
+
+/// `DropReport::flags` bits.
+pub mod drop_flags {
+    /// The command came after its time: fired when it arrived.
+    pub const LATE: u32 = 1;
+    /// A second fire of a cup already fired (the printhead fires it: the journal's job is
+    /// to prevent it, this reports that it did not).
+    pub const DOUBLE: u32 = 2;
+}
 
 /// Process kinds in [`Health::process`].
 pub mod process_kind {

@@ -8,6 +8,7 @@
 //! exists.
 
 use anyhow::{anyhow, Result};
+use camera_proc::truth::TruthHistory;
 use clap::Args;
 use serde::Deserialize;
 use servo_runtime::clock::next_on_grid_ns;
@@ -16,7 +17,11 @@ use servo_runtime::health::Reporter;
 use servo_runtime::ipc::{self, Inlet, Outlet};
 use servo_runtime::rt;
 use servo_runtime::{now_ns, sleep_until_ns};
-use shm_schema::{process_kind, process_state, service, MotorCommand, StageTruth, DEFAULT_INSTANCE};
+use shm_schema::{
+    fire_flags, process_kind, process_state, service, DropReport, FireCommand, MotorCommand, StageTruth,
+    DEFAULT_INSTANCE,
+};
+use sim::printhead::{PrintWorld, Printhead};
 use sim::stage::{Drive, Motion, StageConfig};
 use std::path::PathBuf;
 use std::time::Duration;
@@ -29,12 +34,25 @@ pub struct RunArgs {
     /// Configuration (TOML), merged over the embedded default.
     #[arg(long)]
     config: Option<PathBuf>,
+    /// Hold the job's start (`control.start_um`) until motor commands come, instead of
+    /// following `sim.motion` (`servo run` passes it for a print run).
+    #[arg(long)]
+    job_start: bool,
 }
 
-/// The stage and motion sections of the configuration, typed.
+/// The true machine's stage and the motion sections of the configuration, typed:
+/// `sim.stage` with the true mass (`sim.mass_scale` times the data sheet's) and the floor
+/// vibration (`sim.vibration_um`, `sim.vibration_hz`).
 pub fn stage_of(config: &Config) -> Result<(StageConfig, Motion)> {
-    let stage = StageConfig::deserialize(toml::Value::Table(config.sim.stage.clone()))
+    let mut stage = StageConfig::deserialize(toml::Value::Table(config.sim.stage.clone()))
         .map_err(|e| anyhow!("sim.stage: {e}"))?;
+    for m in stage.mass_kg.iter_mut() {
+        *m *= config.sim.mass_scale;
+    }
+    if !config.sim.stage.contains_key("vibration") {
+        stage.vibration.amplitude_um = [config.sim.vibration_um; 2];
+        stage.vibration.frequency_hz = config.sim.vibration_hz;
+    }
     stage.validate().map_err(|e| anyhow!("sim.stage: {e}"))?;
     let motion = if config.sim.motion.is_empty() {
         Motion::default()
@@ -45,15 +63,49 @@ pub fn stage_of(config: &Config) -> Result<(StageConfig, Motion)> {
     Ok((stage, motion))
 }
 
+/// The nozzle's offset from the image centre: the controller's calibrated value
+/// (`control.nozzle_from_view_um`), taken as exact.
+fn nozzle_of(config: &Config) -> Result<[f64; 2]> {
+    match config.control.get("nozzle_from_view_um") {
+        None => Ok([0.0; 2]),
+        Some(v) => <[f64; 2]>::deserialize(v.clone()).map_err(|e| anyhow!("control.nozzle_from_view_um: {e}")),
+    }
+}
+
+/// `control.start_um`: where the job starts (0 = the upper-left cup centred).
+fn start_of(config: &Config) -> Result<[f64; 2]> {
+    match config.control.get("start_um") {
+        None => Ok([0.0; 2]),
+        Some(v) => <[f64; 2]>::deserialize(v.clone()).map_err(|e| anyhow!("control.start_um: {e}")),
+    }
+}
+
 pub fn run(args: &RunArgs) -> Result<()> {
     let config = Config::load(args.config.as_deref())?;
-    let (stage, motion) = stage_of(&config)?;
+    let (stage, mut motion) = stage_of(&config)?;
+    if args.job_start {
+        // The job's start: the drive holds it on its own until control-proc commands
+        // (homing through the loop is still to come, so the stage starts there).
+        motion = Motion::Hold {
+            at_um: start_of(&config)?,
+        };
+    }
     let rt = rt::apply_configured(&config, config.cores.sim, "sim-proc");
     let instance = &args.instance;
     let node = ipc::node(instance, "sim-proc")?;
     let truth_out = Outlet::<StageTruth>::new(&node, instance, service::SIM_TRUTH)?;
     let commands = Inlet::<MotorCommand>::new(&node, instance, service::MOTOR_COMMAND)?;
+    let fires = Inlet::<FireCommand>::new(&node, instance, service::PRINT_FIRE)?;
+    let landed_out = Outlet::<DropReport>::new(&node, instance, service::SIM_LANDED)?;
     let mut health = Reporter::new(&node, instance, process_kind::SIM, 0, rt.core_i32())?;
+    let mut world = PrintWorld::new(
+        Printhead::new(config.sim.printhead, config.sim.seed),
+        &config.sim.world_scene().substrate,
+        config.sim.rotation_rad(),
+        nozzle_of(&config)?,
+    );
+    let mut history = TruthHistory::new();
+    let mut landings = Vec::new();
 
     let tick_ns = (config.sim.tick_us * 1e3).round() as u64;
     let t0 = now_ns();
@@ -82,6 +134,45 @@ pub fn run(args: &RunArgs) -> Result<()> {
         })?;
         drive.advance(now);
         let t = drive.truth();
+        // The printhead: commands in, then the drops that have landed by now, judged at
+        // the stage's true position when they landed.
+        fires.drain_events();
+        fires.drain(|f| {
+            world.head.command(
+                sim::printhead::Order {
+                    fire_id: f.fire_id,
+                    row: f.row,
+                    col: f.col,
+                    t_fire_ns: f.t_fire_ns,
+                    revision: f.revision,
+                    cancel: f.flags & fire_flags::CANCEL != 0,
+                },
+                // Received when sent (the hop is microseconds; this loop looks every tick).
+                f.t_sent_ns.min(now),
+            )
+        })?;
+        history.push(StageTruth {
+            t_ns: t.t_ns,
+            pos_um: t.position_um,
+            vel_um_s: t.velocity_um_s,
+            ..StageTruth::default()
+        });
+        landings.clear();
+        world.land(now, |tl| history.position_at(tl), &mut landings);
+        for l in &landings {
+            landed_out.send(DropReport {
+                fire_id: l.drop.fire.fire_id,
+                t_scheduled_ns: l.drop.fire.t_scheduled_ns,
+                t_fired_ns: l.drop.t_fired_ns,
+                row: l.drop.fire.row,
+                col: l.drop.fire.col,
+                aim_error_um: l.aim_error_um,
+                landed_error_um: l.landed_error_um,
+                flags: (u32::from(l.drop.fire.late) * shm_schema::drop_flags::LATE)
+                    | (u32::from(l.drop.double) * shm_schema::drop_flags::DOUBLE),
+                reserved: 0,
+            })?;
+        }
         seq += 1;
         truth_out.send(StageTruth {
             seq,

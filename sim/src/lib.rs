@@ -11,6 +11,7 @@
 pub mod erf_lut;
 pub mod io;
 pub mod live;
+pub mod printhead;
 pub mod render;
 pub mod rng;
 pub mod scene;

@@ -196,6 +196,14 @@ pub struct StageConfig {
     /// The drive's integration and servo period, µs: 50 µs (20 kHz, a typical drive
     /// position-loop rate), twenty substeps per 1 ms frame. 1–1000 µs.
     pub substep_us: f64,
+    /// Cogging of the linear motor: a force of this amplitude, N, periodic in the position
+    /// with `magnet_pitch_um` (an ironless motor cogs little: 0.1–0.3 N).
+    pub cogging_n: [f64; 2],
+    /// Force ripple: the motor's force constant varies by this fraction of the commanded
+    /// force over the magnet pitch (1–3 % for commutated linear motors).
+    pub ripple_fraction: f64,
+    /// The magnet pitch (north to north), µm.
+    pub magnet_pitch_um: f64,
     pub servo: ServoConfig,
 }
 
@@ -213,6 +221,9 @@ impl Default for StageConfig {
             watchdog_ms: 5.0,
             brake_decel_um_s2: 5.0e6,
             substep_us: 50.0,
+            cogging_n: [0.2, 0.2],
+            ripple_fraction: 0.02,
+            magnet_pitch_um: 30_000.0,
             servo: ServoConfig::default(),
         }
     }
@@ -291,6 +302,21 @@ impl StageConfig {
             (1.0..=1000.0).contains(&self.substep_us),
             "substep_us",
             "must be within 1–1000 µs",
+        )?;
+        check(
+            self.cogging_n.iter().all(|c| c.is_finite() && *c >= 0.0),
+            "cogging_n",
+            "must be ≥ 0",
+        )?;
+        check(
+            self.ripple_fraction.is_finite() && (0.0..0.5).contains(&self.ripple_fraction),
+            "ripple_fraction",
+            "must be within [0, 0.5)",
+        )?;
+        check(
+            self.magnet_pitch_um.is_finite() && self.magnet_pitch_um > 0.0,
+            "magnet_pitch_um",
+            "must be > 0",
         )?;
         let s = &self.servo;
         check(
@@ -1240,7 +1266,16 @@ impl Drive {
         };
         let t_s = (t - self.t0_ns) as f64 * 1e-9;
         let a_base = self.vibration.base_acceleration_um_s2(t_s, h_s);
-        let disturbance_n = std::array::from_fn(|i| -self.config.mass_kg[i] * a_base[i] / UM_PER_M);
+        // The motor's cogging and force ripple over the magnet pitch (each axis its own
+        // phase: the magnets are not aligned with the substrate).
+        let c = &self.config;
+        let pos = self.stage.position_um();
+        let disturbance_n = std::array::from_fn(|i| {
+            let phase = TAU * pos[i] / c.magnet_pitch_um + 1.3 * i as f64;
+            -c.mass_kg[i] * a_base[i] / UM_PER_M
+                + c.cogging_n[i] * (2.0 * phase).sin()
+                + c.ripple_fraction * force_n[i] * phase.sin()
+        });
         let tick = Tick {
             force_n,
             disturbance_n,
@@ -1505,7 +1540,12 @@ mod tests {
 
     #[test]
     fn the_watchdog_brakes_to_a_stop_without_reversal_and_releases_on_a_command() {
-        let cfg = StageConfig::default();
+        // Without the motor's cogging: held still, the carriage must not creep.
+        let cfg = StageConfig {
+            cogging_n: [0.0; 2],
+            ripple_fraction: 0.0,
+            ..StageConfig::default()
+        };
         let mut d = Drive::new(cfg, 1, T0, [0.0; 2]).expect("config");
         for ms in 0..20 {
             d.command(T0 + ms * MS, [20.0, -30.0]);
@@ -1855,6 +1895,8 @@ mod tests {
             coulomb_n: [0.0; 2],
             static_n: [0.0; 2],
             watchdog_ms: 1e9,
+            cogging_n: [0.0; 2],
+            ripple_fraction: 0.0,
             vibration: VibrationConfig {
                 amplitude_um: [1.0, 0.5],
                 frequency_hz: 20.0,

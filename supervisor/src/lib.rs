@@ -14,6 +14,7 @@ pub mod bench;
 pub mod children;
 pub mod clocks;
 pub mod collect;
+pub mod lockstep;
 pub mod run;
 pub mod rundir;
 pub mod status;

@@ -60,6 +60,15 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// The whole machine in one process on a simulated clock (deterministic, faster than
+    /// real time): the job of the configuration, then its placement figures.
+    Lockstep {
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Longest simulated time, s.
+        #[arg(long, default_value_t = 120.0)]
+        max_s: f64,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -153,6 +162,74 @@ fn main() -> ExitCode {
                 eprintln!("servo: {f}");
             }
             ExitCode::from(r.summary.exit_code)
+        }
+        Cmd::Lockstep { config, max_s } => {
+            let run = || -> anyhow::Result<()> {
+                let c = Config::load(config.as_deref())?;
+                let t = std::time::Instant::now();
+                let o = supervisor::lockstep::run(&c, Default::default(), None, max_s)?;
+                let (rms, p99, max) = supervisor::lockstep::placement(&o.landings, false);
+                let (lrms, lp99, lmax) = supervisor::lockstep::placement(&o.landings, true);
+                let n = o.tracking.len().max(1) as f64;
+                let tr = (o
+                    .tracking
+                    .iter()
+                    .map(|t| t.1[0] * t.1[0] + t.1[1] * t.1[1])
+                    .sum::<f64>()
+                    / n)
+                    .sqrt();
+                let es = (o
+                    .tracking
+                    .iter()
+                    .map(|t| t.2[0] * t.2[0] + t.2[1] * t.2[1])
+                    .sum::<f64>()
+                    / n)
+                    .sqrt();
+                println!(
+                    "{} frames ({:.2} s simulated, {:.1} s wall), mode {} {:?}",
+                    o.frames,
+                    o.duration_s,
+                    t.elapsed().as_secs_f64(),
+                    shm_schema::control_mode::name(o.final_mode),
+                    o.stop_reason
+                );
+                println!(
+                    "cups {} printed {} skipped {:?} drops {}",
+                    o.cups_total,
+                    o.printed,
+                    o.skipped,
+                    o.landings.len()
+                );
+                println!("aim error µm: rms {rms:.3} p99 {p99:.3} max {max:.3}; landed: rms {lrms:.3} p99 {lp99:.3} max {lmax:.3}");
+                println!("tracking (ref − estimate) rms {tr:.3} µm; estimate − truth rms {es:.3} µm");
+                if std::env::var_os("SERVO_LOCKSTEP_DUMP").is_some() {
+                    for e in &o.journal {
+                        if let print_proc::Entry::Skipped { .. } = e {
+                            println!("{e:?}");
+                        }
+                    }
+                    for l in &o.landings {
+                        println!(
+                            "drop ({}, {}) aim [{:+.3}, {:+.3}] late {}",
+                            l.drop.fire.row, l.drop.fire.col, l.aim_error_um[0], l.aim_error_um[1], l.drop.fire.late
+                        );
+                    }
+                    for t in o.tracking.iter().step_by(10) {
+                        println!(
+                            "track {} ref-est [{:+.3}, {:+.3}] est-true [{:+.3}, {:+.3}]",
+                            t.0, t.1[0], t.1[1], t.2[0], t.2[1]
+                        );
+                    }
+                }
+                Ok(())
+            };
+            match run() {
+                Ok(()) => ExitCode::SUCCESS,
+                Err(e) => {
+                    eprintln!("servo: {e:#}");
+                    ExitCode::from(2)
+                }
+            }
         }
         Cmd::Status { json } => match status::command(&cli.instance, json) {
             Ok(code) => ExitCode::from(code),

@@ -21,8 +21,15 @@
 //!                 "processing_us": S, "latency_us": S}],
 //!  "deadline_misses": 0,
 //!  "events": [{"t_s": 1.2, "process": "vision-proc", "pid": 5, "what": "exited: signal 9 (SIGKILL)"}],
-//!  "leftover": {"nodes": [], "services": []}}
+//!  "leftover": {"nodes": [], "services": []},
+//!  "job": {"mode": "on-the-fly", "speed_mm_s": 20.0, "control_mode": "done", "drops": 199,
+//!          "folder": "servo-runs/line0-1765950000"},
+//!  "cups": {"total": 200, "printed": 199, "skipped": {"outside tolerance": 1}, "double_fired": 0},
+//!  "placement_um": E, "landed_um": E, "tracking_um": E}
 //! ```
+//! (`job`, `cups`, `placement_um`, `landed_um`, `tracking_um` are null when the run does not
+//! print; `latency_us` then also holds `exposure_to_command`), with
+//! E = `{"count": n, "rms": µm, "p99": µm, "max": µm}`.
 //! with S = `{"count": n, "p50": µs, "p99": µs, "p999": µs, "max": µs}` and
 //! C = `{"percent": %, "cpu_s": s, "wall_s": s}`. `vision_error_px.rms`/`max`/`mean` are
 //! null when no cup was matched. Sources: `frames.published`/`late`/`lost_at_camera` and
@@ -87,6 +94,8 @@ pub struct LatencyUs {
     /// `published_to_centres` less each set's own `vision_processing`: the two hops and
     /// vision-proc's handling around its algorithm.
     pub transport: StatsUs,
+    /// The frame's mid-exposure to control's command (and state) for it.
+    pub exposure_to_command: StatsUs,
 }
 
 #[derive(Debug, Clone, Default, Serialize)]
@@ -131,6 +140,55 @@ pub struct Leftover {
     pub services: Vec<String>,
 }
 
+/// The job's cups: every cup of the region printed or skipped with a reason.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Cups {
+    pub total: u64,
+    pub printed: u64,
+    pub skipped: BTreeMap<String, u64>,
+    /// Cups fired more than once (the printhead's count): must be 0.
+    pub double_fired: u64,
+}
+
+/// Lengths of 2-D errors, µm.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct ErrorUm {
+    pub count: u64,
+    pub rms: Option<f64>,
+    pub p99: Option<f64>,
+    pub max: Option<f64>,
+}
+
+impl ErrorUm {
+    pub fn of(mut v: Vec<f64>) -> Self {
+        v.retain(|x| x.is_finite());
+        if v.is_empty() {
+            return Self::default();
+        }
+        v.sort_by(f64::total_cmp);
+        let n = v.len();
+        Self {
+            count: n as u64,
+            rms: Some((v.iter().map(|x| x * x).sum::<f64>() / n as f64).sqrt()),
+            p99: Some(v[((n as f64 * 0.99).ceil() as usize).clamp(1, n) - 1]),
+            max: Some(v[n - 1]),
+        }
+    }
+}
+
+/// How the job went.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Job {
+    pub mode: String,
+    pub speed_mm_s: f64,
+    /// control-proc's last mode ("done", "fault", ...).
+    pub control_mode: String,
+    /// Drops reported by the printhead.
+    pub drops: u64,
+    /// The run folder with report.json and the journal.
+    pub folder: String,
+}
+
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct Summary {
     pub instance: String,
@@ -145,6 +203,15 @@ pub struct Summary {
     pub deadline_misses: u64,
     pub events: Vec<Event>,
     pub leftover: Leftover,
+    /// The print job (when the run prints: `run.print`).
+    pub job: Option<Job>,
+    pub cups: Option<Cups>,
+    /// Where the nozzle pointed at each drop's landing against the cup's true centre.
+    pub placement_um: Option<ErrorUm>,
+    /// Where the drop landed (with its own direction error).
+    pub landed_um: Option<ErrorUm>,
+    /// Control's reference − estimate, per frame while servoing on a pass or at a cup.
+    pub tracking_um: Option<ErrorUm>,
 }
 
 /// Health percentiles (ns) in the summary's form (µs).
@@ -228,6 +295,31 @@ impl Summary {
                 p.deadline_misses,
                 p.errors,
                 if p.last_error.is_empty() { String::new() } else { format!(" last error: {}", p.last_error) }
+            );
+        }
+        if let (Some(j), Some(c)) = (&self.job, &self.cups) {
+            println!(
+                "job      {} at {} mm/s, control {}: {} of {} cups printed, skipped {:?}, {} fired twice; folder {}",
+                j.mode, j.speed_mm_s, j.control_mode, c.printed, c.total, c.skipped, c.double_fired, j.folder
+            );
+            let show = |name: &str, e: &Option<ErrorUm>| {
+                if let Some(e) = e {
+                    println!(
+                        "  {name:<22} rms {} p99 {} max {} µm over {}",
+                        opt(e.rms, 3),
+                        opt(e.p99, 3),
+                        opt(e.max, 3),
+                        e.count
+                    );
+                }
+            };
+            show("placement (aim)", &self.placement_um);
+            show("landed", &self.landed_um);
+            show("tracking", &self.tracking_um);
+            let l = &self.latency_us.exposure_to_command;
+            println!(
+                "  exposure → command     {:>8} {:>8.1} {:>8.1} {:>8.1} {:>8.1} µs (count p50 p99 p999 max)",
+                l.count, l.p50, l.p99, l.p999, l.max
             );
         }
         if !self.events.is_empty() {

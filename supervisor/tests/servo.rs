@@ -9,6 +9,9 @@ use util::*;
 /// Long enough for a loaded 2-core machine; only a watchdog, never a timing assert.
 const WATCHDOG: Duration = Duration::from_secs(120);
 
+/// The camera → vision chain alone (the drive on its open-loop raster, no job).
+const CHAIN_ONLY: &str = "[run]\nprint = false\n";
+
 fn f64_at(v: &serde_json::Value, path: &[&str]) -> f64 {
     let mut x = v;
     for k in path {
@@ -72,12 +75,15 @@ fn a_three_second_run_measures_the_chain_and_leaves_nothing() {
     let _machine = chain_lock();
     let name = instance("run3");
     let summary = TempFile::empty("run3.json");
+    let chain = TempFile::new("run3.toml", CHAIN_ONLY);
     let mut servo = Guard::servo(
         &name,
         &[
             "run",
             "--instance",
             &name,
+            "--config",
+            chain.str(),
             "--duration",
             "3",
             "--summary-json",
@@ -142,7 +148,11 @@ fn status_lists_a_running_instance_and_a_second_run_is_refused() {
     require_children();
     let _machine = chain_lock();
     let name = instance("status");
-    let mut servo = Guard::servo(&name, &["run", "--instance", &name, "--duration", "0"]);
+    let chain = TempFile::new("status.toml", CHAIN_ONLY);
+    let mut servo = Guard::servo(
+        &name,
+        &["run", "--instance", &name, "--config", chain.str(), "--duration", "0"],
+    );
     let status = wait_for(
         "sim-proc, camera-proc and vision-proc running in servo status",
         WATCHDOG,
@@ -193,12 +203,15 @@ fn a_vision_proc_killed_and_started_again_resumes_the_centres() {
     let _machine = chain_lock();
     let name = instance("restart");
     let summary = TempFile::empty("restart.json");
+    let chain = TempFile::new("restart.toml", CHAIN_ONLY);
     let mut servo = Guard::servo(
         &name,
         &[
             "run",
             "--instance",
             &name,
+            "--config",
+            chain.str(),
             "--duration",
             "6",
             "--summary-json",
@@ -297,4 +310,72 @@ fn bench_pipeline_compares_our_hop_with_raw_iceoryx2() {
     f64_at(&b, &["frames_lost"]);
     assert!(pids_of_instance(&name).is_empty());
     assert!(servo_runtime::ipc::services_of(&name).is_empty());
+}
+
+#[test]
+fn a_print_run_does_the_job_and_accounts_for_every_cup() {
+    require_children();
+    let _machine = chain_lock();
+    let name = instance("print");
+    let summary = TempFile::empty("print.json");
+    let out_dir = std::env::temp_dir().join(format!("servo-print-runs-{}", std::process::id()));
+    let cfg = TempFile::new(
+        "print.toml",
+        &format!("[run]\nout_dir = \"{}\"\n[job]\nrows = [0, 3]\n", out_dir.display()),
+    );
+    let mut servo = Guard::servo(
+        &name,
+        &[
+            "run",
+            "--instance",
+            &name,
+            "--config",
+            cfg.str(),
+            "--summary-json",
+            summary.str(),
+        ],
+    );
+    let out = servo.wait_output(WATCHDOG);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(0), "servo run failed:\n{stderr}");
+    assert!(stderr.contains("the job is done"), "{stderr}");
+    let text = std::fs::read_to_string(summary.path()).expect("the summary JSON");
+    let s: serde_json::Value = serde_json::from_str(&text).expect("summary parses");
+    assert_eq!(s["job"]["control_mode"], "done", "{text}");
+    // 4 rows × 20 cups, each printed or skipped with a reason, none twice.
+    let total = f64_at(&s, &["cups", "total"]);
+    let printed = f64_at(&s, &["cups", "printed"]);
+    assert_eq!(total, 80.0, "{text}");
+    let skipped: f64 = s["cups"]["skipped"]
+        .as_object()
+        .expect("skipped by reason")
+        .values()
+        .map(|v| v.as_f64().expect("a count"))
+        .sum();
+    assert_eq!(printed + skipped, total, "{text}");
+    assert!(printed > 0.5 * total, "{text}");
+    assert_eq!(f64_at(&s, &["cups", "double_fired"]), 0.0, "{text}");
+    // Every drop the printhead fired is within 10 µm of its cup (a result, not a timing:
+    // one outside is a misprint).
+    assert_eq!(f64_at(&s, &["job", "drops"]), printed, "{text}");
+    assert!(f64_at(&s, &["placement_um", "max"]) < 10.0, "{text}");
+    f64_at(&s, &["placement_um", "rms"]);
+    f64_at(&s, &["placement_um", "p99"]);
+    f64_at(&s, &["tracking_um", "rms"]);
+    f64_at(&s, &["tracking_um", "max"]);
+    assert!(
+        f64_at(&s, &["latency_us", "exposure_to_command", "count"]) > 100.0,
+        "{text}"
+    );
+    // The run folder: the report and the journal.
+    let folder = std::path::PathBuf::from(s["job"]["folder"].as_str().expect("folder"));
+    assert!(folder.join("report.json").exists() && folder.join("journal.jsonl").exists());
+    let _ = std::fs::remove_dir_all(&out_dir);
+    assert!(pids_of_instance(&name).is_empty());
+    servo_runtime::ipc::cleanup_dead_nodes();
+    assert!(
+        servo_runtime::ipc::services_of(&name).is_empty(),
+        "{:?}",
+        servo_runtime::ipc::services_of(&name)
+    );
 }

@@ -25,13 +25,17 @@ use servo_runtime::clock::now_ns;
 use servo_runtime::config::Config;
 use servo_runtime::ipc::{self, Inlet, Svc};
 use servo_runtime::rt::{self, RtRequest};
-use shm_schema::{process_kind, process_state, service, CentreSet, Health, ViewTruth};
+use shm_schema::{
+    control_mode, process_kind, process_state, service, CentreSet, ControlState, DropReport, Health, ViewTruth,
+};
 use std::collections::BTreeMap;
 use std::os::unix::process::ExitStatusExt;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
+mod printing;
 mod report;
+use printing::PrintCollect;
 use report::{build_summary, leftovers, write_status};
 
 /// Housekeeping period of the collect loop (health, children, status, silences).
@@ -84,6 +88,8 @@ struct Ports {
     health: Inlet<Health>,
     centres: Inlet<CentreSet>,
     truth: Inlet<ViewTruth>,
+    landed: Inlet<DropReport>,
+    states: Inlet<ControlState>,
 }
 
 /// Everything the loop keeps.
@@ -105,6 +111,8 @@ struct State {
     stop: bool,
     /// Centre sets taken by [`pump`] before they are scored (kept for its capacity).
     inbox: Vec<(CentreSet, u64)>,
+    /// The print job's drops, states and cups (when the run prints).
+    print: Option<PrintCollect>,
 }
 
 impl State {
@@ -145,8 +153,17 @@ pub fn run(opts: &RunOptions) -> Result<RunResult, Failure> {
         }
         config.run.duration_s = d;
     }
+    let print = if config.run.print && !opts.bench_raw {
+        let job = control_proc::job::config_of(&config.job).map_err(|e| fail(2)(anyhow!(e)))?;
+        // Checked here, so a bad [control] is refused before anything starts.
+        control_proc::controller::config_of(&config.control).map_err(|e| fail(2)(anyhow!(e)))?;
+        let journal = rundir::run_dir(&opts.instance).join("journal.jsonl");
+        Some(PrintCollect::new(job, journal))
+    } else {
+        None
+    };
     let bin_dir = children::bin_dir().map_err(fail(1))?;
-    let specs = child_specs(&config, &opts.instance, &bin_dir, opts.bench_raw).map_err(fail(1))?;
+    let specs = child_specs(&config, &opts.instance, &bin_dir, opts.bench_raw, print.is_some()).map_err(fail(1))?;
 
     let lock = RunLock::acquire(&opts.instance).map_err(|e| fail(1)(e.into()))?;
     let dir = lock.dir().to_path_buf();
@@ -177,6 +194,7 @@ pub fn run(opts: &RunOptions) -> Result<RunResult, Failure> {
         next_status_ns: 0,
         stop: false,
         inbox: Vec::with_capacity(64),
+        print,
     };
     write_status(&mut st, true);
     let (measure_s, raw) = {
@@ -201,13 +219,50 @@ pub fn run(opts: &RunOptions) -> Result<RunResult, Failure> {
             leftover.nodes, leftover.services
         );
     }
+    let mut summary = build_summary(&st, measure_s, leftover);
+    if let Some(p) = &st.print {
+        let folder = run_folder(&config, &opts.instance);
+        summary.cups = Some(p.cups());
+        summary.placement_um = Some(p.placement(false));
+        summary.landed_um = Some(p.placement(true));
+        summary.tracking_um = Some(crate::summary::ErrorUm::of(p.tracking.clone()));
+        summary.latency_us.exposure_to_command = p.exposure_to_command.stats_us();
+        summary.job = Some(p.job_summary(&folder));
+        if let Err(e) = write_folder(&folder, &summary, &p.journal) {
+            eprintln!("servo: writing the run folder {}: {e:#}", folder.display());
+        }
+    }
     lock.remove();
-    let summary = build_summary(&st, measure_s, leftover);
     Ok(RunResult {
         summary,
         raw,
         failure: st.failure.clone(),
     })
+}
+
+/// `<run.out_dir>/<instance>-<unix seconds>`, a new one per run.
+fn run_folder(config: &Config, instance: &str) -> PathBuf {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    let base = Path::new(&config.run.out_dir).join(format!("{instance}-{secs}"));
+    let mut p = base.clone();
+    let mut n = 1;
+    while p.exists() {
+        p = PathBuf::from(format!("{}-{n}", base.display()));
+        n += 1;
+    }
+    p
+}
+
+/// The run folder: report.json (the summary) and the journal.
+fn write_folder(folder: &Path, summary: &Summary, journal: &Path) -> anyhow::Result<()> {
+    std::fs::create_dir_all(folder)?;
+    std::fs::write(folder.join("report.json"), serde_json::to_string_pretty(summary)?)?;
+    if journal.exists() {
+        std::fs::copy(journal, folder.join("journal.jsonl"))?;
+    }
+    Ok(())
 }
 
 fn apply_rt(config: &Config) -> Option<rt::IdleLatency> {
@@ -249,16 +304,26 @@ fn open_ports(instance: &str) -> anyhow::Result<Ports> {
     let health = Inlet::new(&node, instance, service::HEALTH)?;
     let centres = Inlet::new(&node, instance, service::CENTRES)?;
     let truth = Inlet::new(&node, instance, service::FRAME_TRUTH)?;
+    let landed = Inlet::new(&node, instance, service::SIM_LANDED)?;
+    let states = Inlet::new(&node, instance, service::CONTROL_STATE)?;
     Ok(Ports {
         node,
         health,
         centres,
         truth,
+        landed,
+        states,
     })
 }
 
 /// The children in start order (stop order is the reverse).
-fn child_specs(config: &Config, instance: &str, bin_dir: &Path, bench_raw: bool) -> anyhow::Result<Vec<ChildSpec>> {
+fn child_specs(
+    config: &Config,
+    instance: &str,
+    bin_dir: &Path,
+    bench_raw: bool,
+    print: bool,
+) -> anyhow::Result<Vec<ChildSpec>> {
     let cfg = rundir::config_path(&rundir::run_dir(instance)).display().to_string();
     let common = ["--instance".to_string(), instance.to_string(), "--config".into(), cfg];
     let running = vec![process_state::RUNNING];
@@ -282,7 +347,7 @@ fn child_specs(config: &Config, instance: &str, bin_dir: &Path, bench_raw: bool)
         "sim-proc".into(),
         "sim-proc",
         &["run"],
-        vec![],
+        if print { vec!["--job-start".into()] } else { vec![] },
         Some(process_kind::SIM),
         0,
         running.clone(),
@@ -303,6 +368,29 @@ fn child_specs(config: &Config, instance: &str, bin_dir: &Path, bench_raw: bool)
             vec!["--id".into(), id.to_string()],
             Some(process_kind::VISION),
             id,
+            ready,
+        )?);
+    }
+    if print {
+        // Both wait for their inputs (WAITING counts as started); the camera comes last.
+        let ready = vec![process_state::RUNNING, process_state::WAITING];
+        specs.push(spec(
+            "control-proc".into(),
+            "control-proc",
+            &[],
+            vec![],
+            Some(process_kind::CONTROL),
+            0,
+            ready.clone(),
+        )?);
+        let journal = rundir::run_dir(instance).join("journal.jsonl");
+        specs.push(spec(
+            "print-proc".into(),
+            "print-proc",
+            &[],
+            vec!["--journal".into(), journal.display().to_string()],
+            Some(process_kind::PRINT),
+            0,
             ready,
         )?);
     }
@@ -339,6 +427,10 @@ fn pump(ports: &Ports, st: &mut State) {
         }
     }
     let _ = ports.truth.drain(|t| st.collector.on_truth(t));
+    if let Some(p) = st.print.as_mut() {
+        let _ = ports.landed.drain(|d| p.on_drop(d));
+        let _ = ports.states.drain(|s| p.on_state(s));
+    }
     for (set, t) in inbox.drain(..) {
         st.collector.on_centres(set, t);
     }
@@ -596,6 +688,16 @@ fn phases(
             if end_ns.is_some_and(|e| now >= e) {
                 break;
             }
+            if st.print.is_some() && job_finished(st) {
+                // The last drops land within a tick of the sim after their fire.
+                let end = now_ns() + DRAIN.as_nanos() as u64;
+                while now_ns() < end {
+                    let _ = wait(Duration::from_millis(10))?;
+                    pump(ports, st);
+                }
+                eprintln!("servo: the job is done");
+                break;
+            }
         }
     }
     let measured_s = now_ns().saturating_sub(t_measure) as f64 / 1e9;
@@ -620,6 +722,21 @@ fn phases(
     }
     write_status(st, true);
     Ok(measured_s)
+}
+
+/// control-proc done (or stopped on a fault) and print-proc with every cup decided, by
+/// their last health.
+fn job_finished(st: &State) -> bool {
+    let health_of = |kind: u8| {
+        st.children
+            .iter()
+            .find(|c| c.spec.kind == Some(kind))
+            .and_then(|c| c.health.as_ref().map(|(h, _)| *h))
+    };
+    let control =
+        health_of(process_kind::CONTROL).is_some_and(|h| matches!(h.mode, control_mode::DONE | control_mode::FAULT));
+    let print = health_of(process_kind::PRINT).is_some_and(|h| h.mode == 1);
+    control && print
 }
 
 /// SIGTERM, up to [`STOP_TIMEOUT`] for the exit (draining meanwhile), then SIGKILL.

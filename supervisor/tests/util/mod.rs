@@ -11,6 +11,8 @@ use std::time::{Duration, Instant};
 
 /// The child binaries of a run.
 pub const CHILDREN: [&str; 3] = ["sim-proc", "camera-proc", "vision-proc"];
+/// The print run's processes beside the chain.
+pub const PRINT_CHILDREN: [&str; 2] = ["control-proc", "print-proc"];
 
 /// The chain runs at 1 kHz on a 2-core machine: the tests that start it take turns.
 static CHAIN: Mutex<()> = Mutex::new(());
@@ -35,7 +37,12 @@ pub fn bin_dir() -> PathBuf {
 /// Fails the test, saying what to build, when a child binary is missing.
 pub fn require_children() {
     let dir = bin_dir();
-    let missing: Vec<&str> = CHILDREN.iter().copied().filter(|b| !dir.join(b).is_file()).collect();
+    let missing: Vec<&str> = CHILDREN
+        .iter()
+        .chain(PRINT_CHILDREN.iter())
+        .copied()
+        .filter(|b| !dir.join(b).is_file())
+        .collect();
     assert!(
         missing.is_empty(),
         "child binaries {missing:?} missing in {}: build them with `cargo test --workspace --release` \

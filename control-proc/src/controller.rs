@@ -1,0 +1,536 @@
+//! The loop closed on vision: each centre set corrects the estimate, and a force command
+//! follows for the time it will act; modes and safety (DESIGN.md §7).
+//!
+//! Per frame: the encoder reads the stage position at the frame's mid-exposure (the cups
+//! counted with the prediction), the filter corrects its posterior there, the estimate is
+//! predicted through the forces applied since to the moment the new command takes effect
+//! (`command_delay_us` after now), and the command is
+//!
+//!   u = m̂·(a_ref + ω²·(p_ref − p̂) + 2ζω·(v_ref − v̂)) − d̂,
+//!
+//! state feedback with the model's mass as feedforward and the estimated disturbance
+//! cancelled (integral action), clipped to the force limit. A frame without a reading is
+//! blind: the command still follows, from the prediction, and printing is inhibited; blind
+//! longer than `blind_limit_ms`, or lock lost, or the estimate beyond the substrate's
+//! limits, and the stage decelerates to a stop and the job ends.
+
+use crate::encoder::{self, EncoderConfig, NoReading, Reading};
+use crate::geometry::Geometry;
+use crate::job::JobConfig;
+use crate::kalman::{Estimator, FilterConfig, State};
+use crate::trajectory::{PlanError, Purpose, Reference, Trajectory};
+use serde::{Deserialize, Serialize};
+use shm_schema::{control_mode, purpose, CentreSet, ControlState, MotorCommand};
+use std::collections::HashMap;
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControlConfig {
+    /// The model's moving mass per axis, kg (the drive's data sheet: the true stage may
+    /// differ; `sim.mass_scale` makes it).
+    pub model_mass_kg: [f64; 2],
+    /// Force limit per axis, N.
+    pub force_limit_n: [f64; 2],
+    /// Closed-loop bandwidth of the position feedback, Hz.
+    pub bandwidth_hz: f64,
+    /// Damping ratio of the feedback.
+    pub damping: f64,
+    /// From computing a command to the drive applying it, µs (publish, the drive's next
+    /// servo substep).
+    pub command_delay_us: f64,
+    /// Blind longer than this: decelerate to a stop, ms.
+    pub blind_limit_ms: f64,
+    /// Deceleration of a stop, m/s².
+    pub stop_decel_m_s2: f64,
+    /// The estimate more than this beyond the reference: fault and stop, µm.
+    pub max_tracking_um: f64,
+    /// Time at the start position before the trajectory starts (the filter settles), ms.
+    pub start_hold_ms: f64,
+    /// The stage position the job starts from (µm; homing's result: 0 = upper-left cup
+    /// centred).
+    pub start_um: [f64; 2],
+    /// The nozzle's position relative to the image centre, µm (stage axes).
+    pub nozzle_from_view_um: [f64; 2],
+    /// The model's friction per axis (the guides' data): Coulomb, N, and viscous, N·s/m.
+    /// Fed forward along the reference and known to the filter, whose disturbance then
+    /// holds only what the model misses.
+    pub model_coulomb_n: [f64; 2],
+    pub model_viscous_n_s_per_m: [f64; 2],
+    /// The Coulomb term's sign is smoothed over this speed, µm/s.
+    pub friction_smoothing_um_s: f64,
+    /// Steer across the row through the cups' measured positions (the substrate's
+    /// deformation), not the nominal row.
+    pub follow_cups: bool,
+    /// Frames over which the substrate's measured rotation is averaged.
+    pub angle_frames: f64,
+    pub filter: FilterConfig,
+    pub encoder: EncoderConfig,
+}
+
+impl Default for ControlConfig {
+    fn default() -> Self {
+        Self {
+            model_mass_kg: [2.0, 3.5],
+            force_limit_n: [50.0, 50.0],
+            bandwidth_hz: 100.0,
+            damping: 0.8,
+            command_delay_us: 50.0,
+            blind_limit_ms: 20.0,
+            stop_decel_m_s2: 5.0,
+            max_tracking_um: 60.0,
+            start_hold_ms: 30.0,
+            start_um: [0.0; 2],
+            nozzle_from_view_um: [0.0; 2],
+            model_coulomb_n: [1.5, 2.0],
+            model_viscous_n_s_per_m: [10.0, 15.0],
+            friction_smoothing_um_s: 500.0,
+            follow_cups: true,
+            angle_frames: 200.0,
+            filter: FilterConfig::default(),
+            encoder: EncoderConfig::default(),
+        }
+    }
+}
+
+impl ControlConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        let pos = |v: f64| v.is_finite() && v > 0.0;
+        if !(self.model_mass_kg.iter().all(|&m| pos(m)) && self.force_limit_n.iter().all(|&f| pos(f))) {
+            return Err("control.model_mass_kg / force_limit_n: must be > 0".into());
+        }
+        if !(pos(self.bandwidth_hz) && self.bandwidth_hz <= 300.0) {
+            return Err(format!("control.bandwidth_hz: {} outside (0, 300]", self.bandwidth_hz));
+        }
+        if !(pos(self.damping) && pos(self.blind_limit_ms) && pos(self.stop_decel_m_s2) && pos(self.max_tracking_um)) {
+            return Err("control.damping / blind_limit_ms / stop_decel_m_s2 / max_tracking_um: must be > 0".into());
+        }
+        if !(self.command_delay_us.is_finite() && (0.0..1000.0).contains(&self.command_delay_us)) {
+            return Err("control.command_delay_us: outside [0, 1000)".into());
+        }
+        if !(pos(self.filter.measurement_um) && pos(self.filter.force_noise_n) && pos(self.filter.disturbance_noise_n))
+        {
+            return Err("control.filter: noise figures must be > 0".into());
+        }
+        Ok(())
+    }
+}
+
+/// Why the job ended early.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stop {
+    Blind,
+    LockLost,
+    Tracking,
+}
+
+impl Stop {
+    pub fn reason(self) -> &'static str {
+        match self {
+            Stop::Blind => "blind too long",
+            Stop::LockLost => "lock lost",
+            Stop::Tracking => "tracking error beyond the limit",
+        }
+    }
+}
+
+/// A controlled stop from a state: constant deceleration along the velocity.
+#[derive(Debug, Clone, Copy)]
+struct StopRamp {
+    t0_ns: u64,
+    p0: [f64; 2],
+    v0: [f64; 2],
+    dur_s: f64,
+}
+
+impl StopRamp {
+    fn reference(&self, t_ns: u64) -> Reference {
+        let t = (t_ns.saturating_sub(self.t0_ns) as f64 * 1e-9).min(self.dur_s);
+        let f = if self.dur_s > 0.0 { t / self.dur_s } else { 1.0 };
+        let mut r = Reference::default();
+        for i in 0..2 {
+            r.pos_um[i] = self.p0[i] + self.v0[i] * (t - 0.5 * t * f);
+            r.vel_um_s[i] = self.v0[i] * (1.0 - f);
+            r.acc_um_s2[i] = if f < 1.0 {
+                -self.v0[i] / self.dur_s.max(1e-9)
+            } else {
+                0.0
+            };
+        }
+        r
+    }
+}
+
+/// The pure controller: time and inputs are arguments.
+#[derive(Debug)]
+pub struct Controller {
+    cfg: ControlConfig,
+    geometry: Geometry,
+    traj: Trajectory,
+    est: Estimator,
+    period_ns: u64,
+    mode: u8,
+    /// Trajectory time zero.
+    t_traj_ns: u64,
+    last_measured_ns: u64,
+    blind_frames: u32,
+    refused_frames: u32,
+    locked: bool,
+    stop_ramp: Option<StopRamp>,
+    stopped_for: Option<Stop>,
+    seq: u64,
+    command_seq: u64,
+    frame_seq: u64,
+    last_force: [f64; 2],
+    last_reading: Option<Reading>,
+    scratch: Vec<encoder::CupReading>,
+    /// Measured grid angles seen so far (for the start), and whether the angle is known.
+    angle_samples: u32,
+    /// Each cup's measured place against the estimate (p̂ − the position its view says),
+    /// summed over the frames that measured it, stage axes.
+    cup_offsets: HashMap<(i32, i32), ([f64; 2], u32)>,
+}
+
+/// What one step produces.
+#[derive(Debug, Clone, Copy)]
+pub struct Output {
+    pub command: MotorCommand,
+    pub state: ControlState,
+}
+
+impl Controller {
+    pub fn new(cfg: ControlConfig, geometry: Geometry, job: &JobConfig, period_ns: u64) -> Result<Self, PlanError> {
+        let g = Geometry {
+            nozzle_um: cfg.nozzle_from_view_um,
+            ..geometry
+        };
+        let start_substrate = g.substrate_of(cfg.start_um);
+        let traj = Trajectory::plan(job, &g, start_substrate)?;
+        Ok(Self {
+            est: Estimator::new(cfg.model_mass_kg, period_ns as f64 * 1e-9, &cfg.filter),
+            cfg,
+            geometry: g,
+            traj,
+            period_ns,
+            mode: control_mode::IDLE,
+            t_traj_ns: 0,
+            last_measured_ns: 0,
+            blind_frames: 0,
+            refused_frames: 0,
+            locked: false,
+            stop_ramp: None,
+            stopped_for: None,
+            seq: 0,
+            command_seq: 0,
+            frame_seq: 0,
+            last_force: [0.0; 2],
+            last_reading: None,
+            scratch: Vec::with_capacity(16),
+            angle_samples: 0,
+            cup_offsets: HashMap::new(),
+        })
+    }
+
+    pub fn trajectory(&self) -> &Trajectory {
+        &self.traj
+    }
+
+    pub fn geometry(&self) -> &Geometry {
+        &self.geometry
+    }
+
+    pub fn mode(&self) -> u8 {
+        self.mode
+    }
+
+    pub fn stopped_for(&self) -> Option<Stop> {
+        self.stopped_for
+    }
+
+    pub fn estimator(&self) -> &Estimator {
+        &self.est
+    }
+
+    /// Locks at the start position (at rest) at `t_ns`; the trajectory starts
+    /// `start_hold_ms` later.
+    pub fn start(&mut self, t_ns: u64) {
+        self.est.reset(t_ns, self.cfg.start_um, [0.0; 2]);
+        self.t_traj_ns = t_ns + (self.cfg.start_hold_ms * 1e6) as u64;
+        self.last_measured_ns = t_ns;
+        self.locked = true;
+        self.mode = control_mode::SERVO;
+    }
+
+    /// The reference at `t_ns` (stage axes) with the trajectory's segment index and purpose.
+    fn reference(&self, t_ns: u64) -> (Reference, usize, Purpose) {
+        if let Some(r) = &self.stop_ramp {
+            return (r.reference(t_ns), self.traj.segments.len(), Purpose::End);
+        }
+        let t_s = if t_ns >= self.t_traj_ns {
+            (t_ns - self.t_traj_ns) as f64 * 1e-9
+        } else {
+            0.0
+        };
+        let (seg, rs) = self.traj.substrate_reference(t_s);
+        let g = &self.geometry;
+        let mut r = Reference {
+            pos_um: g.stage_of(rs.pos_um),
+            vel_um_s: g.stage_of(rs.vel_um_s),
+            acc_um_s2: g.stage_of(rs.acc_um_s2),
+        };
+        if t_ns < self.t_traj_ns {
+            r.vel_um_s = [0.0; 2];
+            r.acc_um_s2 = [0.0; 2];
+        }
+        if self.cfg.follow_cups {
+            let offset = self.cup_offset(seg.purpose, rs.pos_um);
+            r.pos_um[0] += offset[0];
+            r.pos_um[1] += offset[1];
+        }
+        let purpose = seg.purpose;
+        (r, self.traj.segment_index_at(t_s), purpose)
+    }
+
+    /// The substrate's rotation from the frames' measured grid angles: the mean of the
+    /// first ones (while the stage holds at the start), then a slow running mean
+    /// (time constant `angle_frames` frames), so the encoder and the trajectory follow the
+    /// product's orientation without its frame-to-frame noise.
+    fn track_angle(&mut self, set: &CentreSet) {
+        if set.flags & shm_schema::centre_flags::ANGLE_MEASURED == 0 || !set.angle_rad.is_finite() {
+            return;
+        }
+        let a = f64::from(set.angle_rad);
+        self.angle_samples += 1;
+        let n = f64::from(self.angle_samples).min(self.cfg.angle_frames.max(1.0));
+        self.geometry.angle_rad += (a - self.geometry.angle_rad) / n;
+    }
+
+    fn offset_of(&self, cell: (i32, i32)) -> Option<[f64; 2]> {
+        self.cup_offsets
+            .get(&cell)
+            .filter(|(_, n)| *n > 0)
+            .map(|(s, n)| [s[0] / f64::from(*n), s[1] / f64::from(*n)])
+    }
+
+    /// The reference's offset from the nominal path: on a pass, across the row through the
+    /// measured cups on either side (linear along the row); at and towards a cup (point to
+    /// point), that cup's measured place.
+    fn cup_offset(&self, purpose: Purpose, s_ref: [f64; 2]) -> [f64; 2] {
+        let g = &self.geometry;
+        match purpose {
+            Purpose::Pass { row } => {
+                let x = s_ref[0] / g.pitch_um[0];
+                let c0 = x.floor();
+                let w = x - c0;
+                let a = self.offset_of((row, c0 as i32));
+                let b = self.offset_of((row, c0 as i32 + 1));
+                let e = match (a, b) {
+                    (Some(a), Some(b)) => [a[0] + w * (b[0] - a[0]), a[1] + w * (b[1] - a[1])],
+                    (Some(a), None) => a,
+                    (None, Some(b)) => b,
+                    (None, None) => return [0.0; 2],
+                };
+                // Only the part across the row: along it the fire's timing takes the cup's
+                // place.
+                let across = g.to_substrate_axes(e)[1];
+                g.stage_of([0.0, across])
+            }
+            Purpose::Move { row, col } | Purpose::Dwell { row, col } => self.offset_of((row, col)).unwrap_or([0.0; 2]),
+            _ => [0.0; 2],
+        }
+    }
+
+    /// A centre set arrived at `now_ns`.
+    pub fn on_centres(&mut self, set: &CentreSet, now_ns: u64) -> Output {
+        self.track_angle(set);
+        let mut measured = false;
+        if self.est.started() && set.t_exposure_ns > self.est.time_ns() {
+            let predicted = self.est.predict(set.t_exposure_ns);
+            match encoder::read(
+                &self.geometry,
+                &self.cfg.encoder,
+                set,
+                predicted.pos_um,
+                &mut self.scratch,
+            ) {
+                Ok(reading) => {
+                    self.est.correct(set.t_exposure_ns, reading.pos_um);
+                    let post = self.est.posterior().pos_um;
+                    for &(cell, p, _) in &self.scratch {
+                        let e = [post[0] - p[0], post[1] - p[1]];
+                        if e[0].abs() <= self.cfg.encoder.outlier_um && e[1].abs() <= self.cfg.encoder.outlier_um {
+                            let entry = self.cup_offsets.entry(cell).or_insert(([0.0; 2], 0));
+                            entry.0[0] += e[0];
+                            entry.0[1] += e[1];
+                            entry.1 += 1;
+                        }
+                    }
+                    self.last_reading = Some(reading);
+                    self.last_measured_ns = set.t_exposure_ns;
+                    self.frame_seq = set.seq;
+                    self.blind_frames = 0;
+                    self.refused_frames = 0;
+                    measured = true;
+                }
+                Err(NoReading::Ambiguous) => self.refused_frames += 1,
+                Err(NoReading::NoCups) => {}
+            }
+        }
+        if !measured {
+            self.blind_frames += 1;
+        }
+        self.step(now_ns)
+    }
+
+    /// A frame period passed at `now_ns` without a centre set.
+    pub fn on_missed(&mut self, now_ns: u64) -> Output {
+        self.blind_frames += 1;
+        self.step(now_ns)
+    }
+
+    fn begin_stop(&mut self, now_ns: u64, why: Option<Stop>) {
+        if self.stop_ramp.is_some() {
+            return;
+        }
+        let s = self.est.predict(now_ns);
+        let speed = s.vel_um_s[0].hypot(s.vel_um_s[1]);
+        self.stop_ramp = Some(StopRamp {
+            t0_ns: now_ns,
+            p0: s.pos_um,
+            v0: s.vel_um_s,
+            dur_s: speed / (self.cfg.stop_decel_m_s2 * 1e6),
+        });
+        self.stopped_for = why;
+        self.mode = control_mode::STOPPING;
+    }
+
+    fn step(&mut self, now_ns: u64) -> Output {
+        let started = self.est.started();
+        // Keep the posterior recent while blind (bounded input history).
+        if started && now_ns > self.est.time_ns() + 50 * self.period_ns {
+            self.est.coast(now_ns - 10 * self.period_ns);
+        }
+        // Modes and safety.
+        if started && !matches!(self.mode, control_mode::FAULT | control_mode::DONE) {
+            let blind_ns = now_ns.saturating_sub(self.last_measured_ns);
+            if self.refused_frames >= self.cfg.encoder.unlock_frames {
+                self.locked = false;
+                self.begin_stop(now_ns, Some(Stop::LockLost));
+            } else if blind_ns as f64 > self.cfg.blind_limit_ms * 1e6 {
+                self.begin_stop(now_ns, Some(Stop::Blind));
+            }
+            if self.stop_ramp.is_none() {
+                self.mode = if self.blind_frames > 0 {
+                    control_mode::BLIND
+                } else {
+                    control_mode::SERVO
+                };
+            }
+        }
+        let t_act = now_ns + (self.cfg.command_delay_us * 1e3) as u64;
+        let (r, segment, purp) = self.reference(t_act);
+        let x = if started {
+            self.est.predict(t_act)
+        } else {
+            State::default()
+        };
+        // The tracking error at the posterior's time (the last measured exposure).
+        let post = self.est.posterior();
+        let (r_post, _, _) = self.reference(post.t_ns);
+        let tracking = [r_post.pos_um[0] - post.pos_um[0], r_post.pos_um[1] - post.pos_um[1]];
+        if started
+            && self.stop_ramp.is_none()
+            && tracking[0].hypot(tracking[1]) > self.cfg.max_tracking_um
+            && self.blind_frames == 0
+        {
+            self.begin_stop(now_ns, Some(Stop::Tracking));
+        }
+        // End of the trajectory: hold, then done.
+        let end_s = self.traj.duration_s();
+        if started && self.stop_ramp.is_none() && t_act > self.t_traj_ns + (end_s * 1e9) as u64 + 20_000_000 {
+            self.mode = control_mode::DONE;
+        }
+        if let Some(ramp) = &self.stop_ramp {
+            if t_act as f64 > ramp.t0_ns as f64 + ramp.dur_s * 1e9 + 20e6 {
+                self.mode = if self.stopped_for.is_some() {
+                    control_mode::FAULT
+                } else {
+                    control_mode::DONE
+                };
+            }
+        }
+        let mut force = [0.0; 2];
+        if started {
+            let w = 2.0 * std::f64::consts::PI * self.cfg.bandwidth_hz;
+            let mut net = [0.0; 2];
+            for i in 0..2 {
+                let m = self.cfg.model_mass_kg[i] * 1e-6; // N per µm/s²
+                let a = r.acc_um_s2[i]
+                    + w * w * (r.pos_um[i] - x.pos_um[i])
+                    + 2.0 * self.cfg.damping * w * (r.vel_um_s[i] - x.vel_um_s[i]);
+                // The modelled friction along the reference.
+                let v = r.vel_um_s[i];
+                let friction = -(self.cfg.model_coulomb_n[i] * (v / self.cfg.friction_smoothing_um_s).tanh()
+                    + self.cfg.model_viscous_n_s_per_m[i] * v * 1e-6);
+                let u = m * a - friction - x.disturbance_n[i];
+                let lim = self.cfg.force_limit_n[i];
+                force[i] = if u.is_finite() { u.clamp(-lim, lim) } else { 0.0 };
+                net[i] = force[i] + friction;
+            }
+            // The filter's input: the force less the modelled friction.
+            self.est.apply(t_act, net);
+        }
+        self.last_force = force;
+        self.command_seq += 1;
+        self.seq += 1;
+        let (target_row, target_col, code) = match purp {
+            Purpose::Approach => (-1, -1, purpose::APPROACH),
+            Purpose::Pass { row } => (row, -1, purpose::PASS),
+            Purpose::Turn => (-1, -1, purpose::TURN),
+            Purpose::Move { row, col } => (row, col, purpose::MOVE),
+            Purpose::Dwell { row, col } => (row, col, purpose::DWELL),
+            Purpose::End => (-1, -1, purpose::END),
+        };
+        let sigma = self.est.position_sigma_um();
+        let cup = self.last_reading.map_or((-1, -1), |r| r.centre_cup);
+        let state = ControlState {
+            seq: self.seq,
+            frame_seq: self.frame_seq,
+            t_ns: post.t_ns,
+            t_published_ns: now_ns,
+            pos_um: post.pos_um,
+            vel_um_s: post.vel_um_s,
+            acc_um_s2: r_post.acc_um_s2,
+            setpoint_um: r_post.pos_um,
+            tracking_um: tracking,
+            sigma_um: [sigma[0] as f32, sigma[1] as f32],
+            angle_rad: self.geometry.angle_rad as f32,
+            mode: self.mode,
+            locked: u8::from(self.locked),
+            blind_frames: self.blind_frames.min(u16::MAX as u32) as u16,
+            cup_row: cup.0,
+            cup_col: cup.1,
+            segment: segment as u32,
+            purpose: code,
+            target_row,
+            target_col,
+            command_seq: self.command_seq,
+        };
+        Output {
+            command: MotorCommand {
+                seq: self.command_seq,
+                t_ns: now_ns,
+                force_n: force,
+                flags: 0,
+                reserved: 0,
+            },
+            state,
+        }
+    }
+}
+
+/// `[control]` of the configuration, typed and checked.
+pub fn config_of(table: &toml::Table) -> Result<ControlConfig, String> {
+    let c = ControlConfig::deserialize(toml::Value::Table(table.clone())).map_err(|e| format!("control: {e}"))?;
+    c.validate()?;
+    Ok(c)
+}

@@ -1,0 +1,15 @@
+//! control-proc's pure library: the product as encoder ([`encoder`]), the steady-state
+//! Kalman filter with delay compensation ([`kalman`]), trajectories through the job's cups
+//! ([`trajectory`], [`job`]), and the loop with its modes and safety ([`controller`]).
+//! No I/O, no clocks: time and inputs are arguments.
+
+pub mod controller;
+pub mod encoder;
+pub mod geometry;
+pub mod job;
+pub mod kalman;
+pub mod trajectory;
+
+pub use controller::{ControlConfig, Controller, Output, Stop};
+pub use geometry::Geometry;
+pub use job::{JobConfig, JobMode};

@@ -1,0 +1,846 @@
+//! When to fire each cup: the pure scheduler of print-proc.
+//!
+//! Each control state (one per frame) gives the estimated stage position, velocity and
+//! acceleration at the last measured exposure. For the next cups of the job:
+//!
+//! - **the cup itself**: every frame in which vision measured it says where it is against
+//!   the estimate (the stage position that centres it, p̂ + d, minus its nominal place);
+//!   the running mean of that offset is added to the nominal target, so the substrate's
+//!   deformation is followed cup by cup. A cup vision refused for a defect in at least half
+//!   the frames that showed it is skipped as defective; one measured in fewer than
+//!   `min_views` frames is not fired (no filled or unseen cup is ever printed).
+//! - **the time**: on the fly, the time τ at which the predicted nozzle position crosses
+//!   the cup along the motion (p̂ + v̂τ + ½âτ²), less the drop's flight time; at rest
+//!   (point to point), one `lead` ahead once the estimate has settled within tolerance.
+//! - **the checks**: control in servo mode and locked, the predicted miss at the crossing
+//!   (across the motion) within `tolerance_um`, the fire at least `lead_ms` ahead when
+//!   first scheduled. A scheduled fire is corrected with every new state until
+//!   `correct_until_us` before its time, and cancelled if a check fails before then.
+//!
+//! Cups the stage has passed without a fire, and every cup left when the job ends, are
+//! skipped with the reason of their last failed check. Every decision goes to the journal
+//! before it is sent.
+
+use crate::journal::{CupRecord, Entry};
+use control_proc::{Geometry, JobConfig, JobMode};
+use serde::{Deserialize, Serialize};
+use shm_schema::{control_mode, fire_flags, purpose, CentreSet, ControlState, CupState, FireCommand};
+use std::collections::{HashMap, VecDeque};
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PrintConfig {
+    /// The drop's flight time from the nozzle to the substrate, µs (the printhead's data:
+    /// nozzle gap over drop speed).
+    pub flight_us: f64,
+    /// A fire is first scheduled at least this far ahead, ms (one frame).
+    pub lead_ms: f64,
+    /// Cups whose crossing is predicted within this are scheduled, ms.
+    pub horizon_ms: f64,
+    /// Largest predicted miss at the fire, µm.
+    pub tolerance_um: f64,
+    /// Frames in which vision must have measured a cup before it is fired.
+    pub min_views: u32,
+    /// No correction later than this before the fire time, µs (the command must reach the
+    /// printhead).
+    pub correct_until_us: f64,
+    /// Slower than this the stage is at rest (point to point), µm/s.
+    pub rest_speed_um_s: f64,
+    /// A cup's measured place is the running mean of its last this many views.
+    pub offset_frames: f64,
+}
+
+impl Default for PrintConfig {
+    fn default() -> Self {
+        Self {
+            flight_us: 100.0,
+            lead_ms: 1.0,
+            horizon_ms: 30.0,
+            tolerance_um: 2.0,
+            min_views: 3,
+            correct_until_us: 300.0,
+            rest_speed_um_s: 100.0,
+            offset_frames: 8.0,
+        }
+    }
+}
+
+impl PrintConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        let ok = |v: f64| v.is_finite() && v >= 0.0;
+        if !(ok(self.flight_us)
+            && ok(self.lead_ms)
+            && ok(self.horizon_ms)
+            && ok(self.tolerance_um)
+            && ok(self.correct_until_us)
+            && ok(self.rest_speed_um_s))
+        {
+            return Err("print: times, tolerance and speed must be finite and ≥ 0".into());
+        }
+        if self.horizon_ms <= self.lead_ms {
+            return Err("print.horizon_ms: must exceed lead_ms".into());
+        }
+        Ok(())
+    }
+}
+
+/// `[print]` of the configuration, typed and checked.
+pub fn config_of(table: &toml::Table) -> Result<PrintConfig, String> {
+    let c = PrintConfig::deserialize(toml::Value::Table(table.clone())).map_err(|e| format!("print: {e}"))?;
+    c.validate()?;
+    Ok(c)
+}
+
+/// Why a cup is not printed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Reason {
+    Defective,
+    NotMeasured,
+    Blind,
+    Unlocked,
+    OutsideTolerance,
+    TooLate,
+    JobStopped,
+    /// Fired before a restart without the fire on record: never fired again.
+    UncertainAfterRestart,
+}
+
+impl Reason {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Reason::Defective => "defective",
+            Reason::NotMeasured => "not measured",
+            Reason::Blind => "blind",
+            Reason::Unlocked => "unlocked",
+            Reason::OutsideTolerance => "outside tolerance",
+            Reason::TooLate => "too late",
+            Reason::JobStopped => "job stopped",
+            Reason::UncertainAfterRestart => "uncertain after restart",
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Status {
+    Pending,
+    Scheduled { t_fire_ns: u64, revision: u32 },
+    Fired { t_fire_ns: u64 },
+    Skipped,
+}
+
+#[derive(Debug, Clone)]
+struct Cup {
+    row: i32,
+    col: i32,
+    /// Index of its pass (on the fly) or its own index (point to point).
+    pass: usize,
+    status: Status,
+    views: u32,
+    defect_views: u32,
+    /// Running mean of the cup's measured place against the nominal, µm.
+    offset_sum: [f64; 2],
+    last_reason: Reason,
+    /// A check has failed for it at least once (then `last_reason` says which).
+    tried: bool,
+    skipped_for: Option<String>,
+}
+
+/// What the process does next, in order: journal entries before the fires they announce.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Action {
+    Journal(Entry),
+    Fire(FireCommand),
+}
+
+/// The cups' outcome.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Tally {
+    pub total: usize,
+    pub printed: usize,
+    pub scheduled: usize,
+    pub pending: usize,
+    pub skipped: HashMap<String, usize>,
+}
+
+/// The fire id of cup (row, col): one per cup, so the printhead's own at-most-once per id
+/// is at most once per cup.
+pub fn fire_id(row: i32, col: i32) -> u64 {
+    ((row as u32 as u64) << 32) | col as u32 as u64
+}
+
+fn is_defect_code(code: u8) -> bool {
+    // vision_proc::message::rejection_code: size, shape, edge outliers, edge residual,
+    // intensity, edge contrast, size anomaly. Cut by the border, duplicates and edges not
+    // found are not the cup's fault.
+    matches!(code, 2 | 3 | 6 | 7 | 8 | 10 | 11)
+}
+
+#[derive(Debug)]
+pub struct Scheduler {
+    cfg: PrintConfig,
+    geometry: Geometry,
+    mode: JobMode,
+    cups: Vec<Cup>,
+    index: HashMap<(i32, i32), usize>,
+    pass_of_row: HashMap<i32, usize>,
+    sets: VecDeque<CentreSet>,
+    /// First cup (in job order) not yet resolved.
+    first_open: usize,
+    current_pass: usize,
+    finished: bool,
+    /// The ROI's size, px (the frames the centres come from).
+    frame_px: [u32; 2],
+}
+
+impl Scheduler {
+    /// The job's cups, resuming from what the journal holds.
+    pub fn new(
+        cfg: PrintConfig,
+        geometry: Geometry,
+        job: &JobConfig,
+        records: &HashMap<(i32, i32), CupRecord>,
+        out: &mut Vec<Action>,
+    ) -> Self {
+        let mut cups = Vec::new();
+        let mut pass_of_row = HashMap::new();
+        for (p, (row, cols)) in job.passes().into_iter().enumerate() {
+            pass_of_row.insert(row, p);
+            for col in cols {
+                let pass = match job.mode {
+                    JobMode::OnTheFly => p,
+                    JobMode::PointToPoint => cups.len(),
+                };
+                let mut cup = Cup {
+                    row,
+                    col,
+                    pass,
+                    status: Status::Pending,
+                    views: 0,
+                    defect_views: 0,
+                    offset_sum: [0.0; 2],
+                    last_reason: Reason::NotMeasured,
+                    tried: false,
+                    skipped_for: None,
+                };
+                match records.get(&(row, col)) {
+                    Some(CupRecord::Fired { t_fire_ns, .. }) => cup.status = Status::Fired { t_fire_ns: *t_fire_ns },
+                    Some(CupRecord::Skipped { reason }) => {
+                        cup.status = Status::Skipped;
+                        cup.skipped_for = Some(reason.clone());
+                    }
+                    Some(CupRecord::Uncertain { .. }) => {
+                        cup.status = Status::Skipped;
+                        cup.skipped_for = Some(Reason::UncertainAfterRestart.as_str().into());
+                        out.push(Action::Journal(Entry::Skipped {
+                            row,
+                            col,
+                            reason: Reason::UncertainAfterRestart.as_str().into(),
+                        }));
+                    }
+                    None => {}
+                }
+                cups.push(cup);
+            }
+        }
+        let index = cups.iter().enumerate().map(|(i, c)| ((c.row, c.col), i)).collect();
+        let mut s = Self {
+            cfg,
+            geometry,
+            mode: job.mode,
+            cups,
+            index,
+            pass_of_row,
+            sets: VecDeque::with_capacity(16),
+            first_open: 0,
+            current_pass: 0,
+            finished: false,
+            frame_px: [132, 45],
+        };
+        s.advance_first_open();
+        s
+    }
+
+    fn advance_first_open(&mut self) {
+        while self.first_open < self.cups.len()
+            && matches!(
+                self.cups[self.first_open].status,
+                Status::Fired { .. } | Status::Skipped
+            )
+        {
+            self.first_open += 1;
+        }
+    }
+
+    /// The size of the frames the centres come from, px (default 132 × 45).
+    pub fn set_frame_size(&mut self, width: u32, height: u32) {
+        self.frame_px = [width, height];
+    }
+
+    /// A centre set: kept until the control state of its frame arrives.
+    pub fn on_centres(&mut self, set: &CentreSet) {
+        if self.sets.len() == 16 {
+            self.sets.pop_front();
+        }
+        self.sets.push_back(*set);
+    }
+
+    /// What the frame `set` says about the job's cups, against the estimate `st` of the
+    /// same exposure.
+    fn observe(&mut self, set: &CentreSet, st: &ControlState) {
+        let g = &self.geometry;
+        for cup in set.cups() {
+            let state = CupState::from_u8(cup.state);
+            if state == Some(CupState::Filled) {
+                continue;
+            }
+            let sensor = [
+                f64::from(cup.x_px) + f64::from(set.offset_x),
+                f64::from(cup.y_px) + f64::from(set.offset_y),
+            ];
+            let d = g.offset_um(sensor);
+            let centred = [st.pos_um[0] + d[0], st.pos_um[1] + d[1]];
+            let ((row, col), rem) = g.nearest_cup(g.substrate_of(centred));
+            // Only cups clearly on a grid point (a blob between two is not a cup's view).
+            if rem[0].abs() > 0.25 * g.pitch_um[0] || rem[1].abs() > 0.25 * g.pitch_um[1] {
+                continue;
+            }
+            let Some(&i) = self.index.get(&(row, col)) else {
+                continue;
+            };
+            // A refusal only says the cup is defective when the whole cup was in the frame
+            // (one cut by the frame's edge is refused for that).
+            let half = [
+                0.5 * g.cup_size_um[0] / g.um_per_px + 1.5,
+                0.5 * g.cup_size_um[1] / g.um_per_px + 1.5,
+            ];
+            let inside = f64::from(cup.x_px) >= half[0]
+                && f64::from(cup.y_px) >= half[1]
+                && f64::from(cup.x_px) <= f64::from(self.frame_px[0]) - 1.0 - half[0]
+                && f64::from(cup.y_px) <= f64::from(self.frame_px[1]) - 1.0 - half[1];
+            let c = &mut self.cups[i];
+            match state {
+                Some(CupState::Measured) => {
+                    let nominal = g.stage_of(g.cup_um(row, col));
+                    c.views += 1;
+                    // A running mean over the last `offset_frames` views: the estimate's own
+                    // error moves as cups enter and leave the frame, and the views nearest
+                    // the fire share the fire's.
+                    let w = 1.0 / f64::from(c.views).min(self.cfg.offset_frames.max(1.0));
+                    c.offset_sum[0] += w * (centred[0] - nominal[0] - c.offset_sum[0]);
+                    c.offset_sum[1] += w * (centred[1] - nominal[1] - c.offset_sum[1]);
+                }
+                Some(CupState::Rejected) if inside && is_defect_code(cup.reason) => c.defect_views += 1,
+                _ => {}
+            }
+        }
+    }
+
+    /// A control state at `now_ns`: observe its frame, commit fires whose time has come,
+    /// schedule, correct or cancel the next cups, skip the passed ones.
+    pub fn on_state(&mut self, st: &ControlState, now_ns: u64, out: &mut Vec<Action>) {
+        if self.finished {
+            return;
+        }
+        // The substrate's rotation as control measures it.
+        if st.angle_rad.is_finite() {
+            self.geometry.angle_rad = f64::from(st.angle_rad);
+        }
+        if let Some(pos) = self.sets.iter().position(|s| s.seq == st.frame_seq) {
+            let set = self.sets[pos];
+            if set.t_exposure_ns == st.t_ns {
+                self.observe(&set, st);
+            }
+            self.sets.drain(..=pos);
+        }
+        self.commit(now_ns, out);
+        // Where control is in the job.
+        match st.purpose {
+            purpose::PASS => {
+                if let Some(&p) = self.pass_of_row.get(&st.target_row) {
+                    self.current_pass = self.current_pass.max(p);
+                }
+            }
+            purpose::MOVE | purpose::DWELL => {
+                if let Some(&i) = self.index.get(&(st.target_row, st.target_col)) {
+                    self.current_pass = self.current_pass.max(self.cups[i].pass);
+                }
+            }
+            _ => {}
+        }
+        if matches!(st.mode, control_mode::DONE | control_mode::FAULT) {
+            self.finish(now_ns, Reason::JobStopped, out);
+            return;
+        }
+        let horizon_ns = (self.cfg.horizon_ms * 1e6) as u64;
+        let mut i = self.first_open;
+        let mut looked = 0;
+        while i < self.cups.len() && looked < 6 {
+            if matches!(self.cups[i].status, Status::Pending | Status::Scheduled { .. }) {
+                looked += 1;
+                self.plan_cup(i, st, now_ns, horizon_ns, out);
+            }
+            i += 1;
+        }
+        self.advance_first_open();
+    }
+
+    /// Fires whose time has come are fired.
+    fn commit(&mut self, now_ns: u64, out: &mut Vec<Action>) {
+        for c in self.cups[self.first_open..].iter_mut() {
+            if let Status::Scheduled { t_fire_ns, .. } = c.status {
+                if t_fire_ns <= now_ns {
+                    c.status = Status::Fired { t_fire_ns };
+                    out.push(Action::Journal(Entry::Fired {
+                        fire_id: fire_id(c.row, c.col),
+                        row: c.row,
+                        col: c.col,
+                        t_fire_ns,
+                    }));
+                }
+            }
+        }
+        self.advance_first_open();
+    }
+
+    fn skip(&mut self, i: usize, reason: Reason, out: &mut Vec<Action>) {
+        let c = &mut self.cups[i];
+        c.status = Status::Skipped;
+        c.skipped_for = Some(reason.as_str().into());
+        out.push(Action::Journal(Entry::Skipped {
+            row: c.row,
+            col: c.col,
+            reason: reason.as_str().into(),
+        }));
+    }
+
+    fn cancel(&mut self, i: usize, now_ns: u64, reason: Reason, out: &mut Vec<Action>) {
+        let c = &mut self.cups[i];
+        let Status::Scheduled { t_fire_ns, revision } = c.status else {
+            return;
+        };
+        c.status = Status::Pending;
+        c.last_reason = reason;
+        let id = fire_id(c.row, c.col);
+        out.push(Action::Journal(Entry::Cancelled {
+            fire_id: id,
+            row: c.row,
+            col: c.col,
+        }));
+        out.push(Action::Fire(FireCommand {
+            fire_id: id,
+            t_fire_ns,
+            t_sent_ns: now_ns,
+            row: c.row,
+            col: c.col,
+            flags: fire_flags::CANCEL,
+            revision: revision + 1,
+            reserved: 0.0,
+        }));
+    }
+
+    fn plan_cup(&mut self, i: usize, st: &ControlState, now_ns: u64, horizon_ns: u64, out: &mut Vec<Action>) {
+        let cfg = self.cfg;
+        let g = self.geometry;
+        let (row, col, pass) = (self.cups[i].row, self.cups[i].col, self.cups[i].pass);
+        let correct_until = (cfg.correct_until_us * 1e3) as u64;
+        // A scheduled fire this close to its time stands.
+        if let Status::Scheduled { t_fire_ns, .. } = self.cups[i].status {
+            if t_fire_ns <= now_ns + correct_until {
+                return;
+            }
+        }
+        // Passed cups: an earlier pass (or point-to-point cup) than control's.
+        if pass < self.current_pass && !matches!(self.cups[i].status, Status::Scheduled { .. }) {
+            let reason = self.cups[i].last_reason;
+            self.skip(i, reason, out);
+            return;
+        }
+        // Behind the stage on its own pass (whatever the mode): passed, unless its fire is
+        // already on its way.
+        {
+            let c = &self.cups[i];
+            let speed = st.vel_um_s[0].hypot(st.vel_um_s[1]);
+            let on_its_pass = st.purpose == purpose::PASS && self.pass_of_row.get(&st.target_row) == Some(&pass);
+            if on_its_pass && speed >= cfg.rest_speed_um_s && !matches!(c.status, Status::Scheduled { .. }) {
+                let nominal = g.nozzle_stage_of(g.cup_um(row, col));
+                let target = [nominal[0] + c.offset_sum[0], nominal[1] + c.offset_sum[1]];
+                let along =
+                    ((target[0] - st.pos_um[0]) * st.vel_um_s[0] + (target[1] - st.pos_um[1]) * st.vel_um_s[1]) / speed;
+                if along < 0.0 {
+                    let reason = c.last_reason;
+                    self.skip(i, reason, out);
+                    return;
+                }
+            }
+        }
+        let fail = |s: &mut Self, reason: Reason, out: &mut Vec<Action>| {
+            s.cups[i].last_reason = reason;
+            s.cups[i].tried = true;
+            s.cancel(i, now_ns, reason, out);
+        };
+        let c = &self.cups[i];
+        if c.defect_views >= 2 && c.defect_views >= c.views {
+            let was_scheduled = matches!(c.status, Status::Scheduled { .. });
+            fail(self, Reason::Defective, out);
+            if !was_scheduled {
+                self.skip(i, Reason::Defective, out);
+            }
+            return;
+        }
+        if st.mode != control_mode::SERVO {
+            return fail(self, Reason::Blind, out);
+        }
+        if st.locked == 0 {
+            return fail(self, Reason::Unlocked, out);
+        }
+        if c.views < cfg.min_views {
+            return fail(self, Reason::NotMeasured, out);
+        }
+        // The target: the nozzle over the cup as measured.
+        let nominal = g.nozzle_stage_of(g.cup_um(row, col));
+        let target = [nominal[0] + c.offset_sum[0], nominal[1] + c.offset_sum[1]];
+        let p = st.pos_um;
+        let v = st.vel_um_s;
+        let a = st.acc_um_s2;
+        let speed = v[0].hypot(v[1]);
+        let flight_ns = (cfg.flight_us * 1e3) as u64;
+        let lead_ns = (cfg.lead_ms * 1e6) as u64;
+        let t_fire = if speed < cfg.rest_speed_um_s {
+            // At rest: only point to point, and only while dwelling at this cup.
+            if !(self.mode == JobMode::PointToPoint
+                && st.purpose == purpose::DWELL
+                && st.target_row == row
+                && st.target_col == col)
+            {
+                return fail(self, Reason::OutsideTolerance, out);
+            }
+            let miss = (target[0] - p[0]).hypot(target[1] - p[1]);
+            if miss > cfg.tolerance_um {
+                return fail(self, Reason::OutsideTolerance, out);
+            }
+            match self.cups[i].status {
+                Status::Scheduled { t_fire_ns, .. } => t_fire_ns,
+                _ => now_ns + lead_ns,
+            }
+        } else {
+            // Crossing time along the motion, by Newton on the predicted path.
+            let u = [v[0] / speed, v[1] / speed];
+            let along = |tau: f64| {
+                let q = [
+                    p[0] + v[0] * tau + 0.5 * a[0] * tau * tau,
+                    p[1] + v[1] * tau + 0.5 * a[1] * tau * tau,
+                ];
+                ((target[0] - q[0]) * u[0] + (target[1] - q[1]) * u[1], q)
+            };
+            let s_lin = (target[0] - p[0]) * u[0] + (target[1] - p[1]) * u[1];
+            if s_lin < 0.0 {
+                // Behind the stage: passed, unless its fire is already on its way.
+                let row_pass = self.pass_of_row.get(&st.target_row).copied();
+                if st.purpose == purpose::PASS
+                    && row_pass == Some(pass)
+                    && !matches!(self.cups[i].status, Status::Scheduled { .. })
+                {
+                    let reason = self.cups[i].last_reason;
+                    self.skip(i, reason, out);
+                }
+                return;
+            }
+            let tau_lin = s_lin / speed;
+            let mut tau = tau_lin;
+            for _ in 0..3 {
+                let (s, _) = along(tau);
+                let vel = [v[0] + a[0] * tau, v[1] + a[1] * tau];
+                let rate = vel[0] * u[0] + vel[1] * u[1];
+                if rate.abs() < 1e-6 {
+                    break;
+                }
+                tau += s / rate;
+            }
+            // The acceleration only refines the linear crossing (the root near it).
+            if !(tau.is_finite() && (tau - tau_lin).abs() <= 0.5 * tau_lin + 1e-3) {
+                tau = tau_lin;
+            }
+            let (_, q) = along(tau);
+            let miss = (target[0] - q[0]).hypot(target[1] - q[1]);
+            let t_cross = st.t_ns as f64 + tau * 1e9;
+            if !(t_cross > now_ns as f64 && t_cross < (now_ns + horizon_ns) as f64) {
+                // Not within the horizon yet (or its time has just passed: the state is
+                // older than now).
+                return;
+            }
+            if miss > cfg.tolerance_um || st.purpose != purpose::PASS {
+                return fail(self, Reason::OutsideTolerance, out);
+            }
+            (t_cross as u64).saturating_sub(flight_ns)
+        };
+        let id = fire_id(row, col);
+        match self.cups[i].status {
+            Status::Scheduled { t_fire_ns, revision } => {
+                if t_fire <= now_ns + correct_until {
+                    // The correction would come too late to reach the printhead: let it
+                    // stand rather than fire off a fresh time.
+                    return;
+                }
+                if t_fire != t_fire_ns {
+                    self.cups[i].status = Status::Scheduled {
+                        t_fire_ns: t_fire,
+                        revision: revision + 1,
+                    };
+                    out.push(Action::Journal(Entry::Scheduled {
+                        fire_id: id,
+                        row,
+                        col,
+                        t_fire_ns: t_fire,
+                    }));
+                    out.push(Action::Fire(FireCommand {
+                        fire_id: id,
+                        t_fire_ns: t_fire,
+                        t_sent_ns: now_ns,
+                        row,
+                        col,
+                        flags: 0,
+                        revision: revision + 1,
+                        reserved: 0.0,
+                    }));
+                }
+            }
+            Status::Pending => {
+                if t_fire < now_ns + lead_ns {
+                    self.cups[i].last_reason = Reason::TooLate;
+                    self.cups[i].tried = true;
+                    return;
+                }
+                self.cups[i].status = Status::Scheduled {
+                    t_fire_ns: t_fire,
+                    revision: 0,
+                };
+                out.push(Action::Journal(Entry::Scheduled {
+                    fire_id: id,
+                    row,
+                    col,
+                    t_fire_ns: t_fire,
+                }));
+                out.push(Action::Fire(FireCommand {
+                    fire_id: id,
+                    t_fire_ns: t_fire,
+                    t_sent_ns: now_ns,
+                    row,
+                    col,
+                    flags: 0,
+                    revision: 0,
+                    reserved: 0.0,
+                }));
+            }
+            _ => {}
+        }
+    }
+
+    /// The job is over at `now_ns`: fires whose time has come are fired, scheduled ones
+    /// still ahead are cancelled, and every open cup is skipped.
+    pub fn finish(&mut self, now_ns: u64, reason: Reason, out: &mut Vec<Action>) {
+        if self.finished {
+            return;
+        }
+        self.commit(now_ns, out);
+        for i in self.first_open..self.cups.len() {
+            match self.cups[i].status {
+                Status::Scheduled { .. } => {
+                    self.cancel(i, now_ns, reason, out);
+                    self.skip(i, reason, out);
+                }
+                Status::Pending => {
+                    // A cup of a pass control reached, tried and refused, keeps why it
+                    // was not fired; the rest were not reached.
+                    let r = if self.cups[i].tried && self.cups[i].pass <= self.current_pass {
+                        self.cups[i].last_reason
+                    } else {
+                        reason
+                    };
+                    self.skip(i, r, out);
+                }
+                _ => {}
+            }
+        }
+        self.finished = true;
+        self.first_open = self.cups.len();
+    }
+
+    /// Every cup fired or skipped.
+    pub fn done(&self) -> bool {
+        self.first_open >= self.cups.len()
+    }
+
+    pub fn tally(&self) -> Tally {
+        let mut t = Tally {
+            total: self.cups.len(),
+            ..Tally::default()
+        };
+        for c in &self.cups {
+            match c.status {
+                Status::Fired { .. } => t.printed += 1,
+                Status::Scheduled { .. } => t.scheduled += 1,
+                Status::Pending => t.pending += 1,
+                Status::Skipped => {
+                    let r = c.skipped_for.clone().unwrap_or_else(|| "unknown".into());
+                    *t.skipped.entry(r).or_insert(0) += 1;
+                }
+            }
+        }
+        t
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use shm_schema::CupCentre;
+
+    /// A pass along row 0 at 20 mm/s, one frame per ms: the frame's centres (the cups
+    /// within the ROI at their nominal places) and control's state for it.
+    fn pass(s: &mut Scheduler, records_fired: &[(i32, i32)]) -> Vec<FireCommand> {
+        let g = Geometry::default();
+        let mut fires = Vec::new();
+        let v = 20_000.0;
+        let mut out = Vec::new();
+        for k in 0..120u64 {
+            let t = 1_000_000_000 + k * 1_000_000;
+            let x = -100.0 + v * (k as f64 * 1e-3);
+            let mut set = CentreSet {
+                seq: k + 1,
+                t_exposure_ns: t,
+                offset_x: 263,
+                offset_y: 224,
+                ..CentreSet::default()
+            };
+            for col in 0..6 {
+                for row in 0..2 {
+                    let c = g.cup_um(row, col);
+                    let d = [c[0] - x, c[1]];
+                    let px = [d[0] / 6.0 + 329.0 - 263.0, d[1] / 6.0 + 246.0 - 224.0];
+                    if px[0] > 19.0 && px[0] < 112.0 {
+                        set.push(CupCentre {
+                            x_px: px[0] as f32,
+                            y_px: px[1] as f32,
+                            state: CupState::Measured as u8,
+                            ..CupCentre::default()
+                        });
+                    }
+                }
+            }
+            let st = ControlState {
+                frame_seq: k + 1,
+                t_ns: t,
+                pos_um: [x, 0.0],
+                vel_um_s: [v, 0.0],
+                mode: control_mode::SERVO,
+                locked: 1,
+                purpose: purpose::PASS,
+                target_row: 0,
+                ..ControlState::default()
+            };
+            s.on_centres(&set);
+            out.clear();
+            s.on_state(&st, t + 150_000, &mut out);
+            for a in &out {
+                if let Action::Fire(f) = a {
+                    assert!(!records_fired.contains(&(f.row, f.col)), "fired a cup the journal has");
+                    fires.push(*f);
+                }
+            }
+        }
+        fires
+    }
+
+    #[test]
+    fn fires_are_timed_to_the_crossing_and_a_resumed_job_never_refires() {
+        let job = JobConfig {
+            rows: [0, 0],
+            cols: [0, 3],
+            ..JobConfig::default()
+        };
+        let mut records = HashMap::new();
+        records.insert(
+            (0, 0),
+            CupRecord::Fired {
+                fire_id: 1,
+                t_fire_ns: 5,
+            },
+        );
+        records.insert((0, 1), CupRecord::Uncertain { fire_id: 2 });
+        let mut out = Vec::new();
+        let mut s = Scheduler::new(PrintConfig::default(), Geometry::default(), &job, &records, &mut out);
+        assert!(out
+            .iter()
+            .any(|a| matches!(a, Action::Journal(Entry::Skipped { row: 0, col: 1, .. }))));
+        let fires = pass(&mut s, &[(0, 0), (0, 1)]);
+        // Cups 2 and 3: the last revision of each fire is at the crossing less the flight.
+        for col in [2, 3] {
+            let last = fires
+                .iter()
+                .rev()
+                .find(|f| f.col == col && f.flags & fire_flags::CANCEL == 0);
+            let f = last.unwrap_or_else(|| panic!("no fire for cup {col}: {fires:?}"));
+            let cross_ns = 1e9 + (col as f64 * 264.0 + 100.0) / 20_000.0 * 1e9;
+            let want = cross_ns - 100_000.0;
+            assert!(
+                (f.t_fire_ns as f64 - want).abs() < 1_000.0,
+                "cup {col}: {} vs {want}",
+                f.t_fire_ns
+            );
+            assert!(f.t_fire_ns >= f.t_sent_ns + 300_000, "corrected too late");
+        }
+        let t = s.tally();
+        assert_eq!(t.printed, 3, "{t:?}");
+        assert_eq!(t.skipped.get("uncertain after restart"), Some(&1));
+        assert!(s.done());
+    }
+
+    #[test]
+    fn a_blind_controller_gets_no_fire_and_a_passed_cup_is_skipped_with_the_reason() {
+        let job = JobConfig {
+            rows: [0, 0],
+            cols: [0, 3],
+            ..JobConfig::default()
+        };
+        let mut out = Vec::new();
+        let mut s = Scheduler::new(
+            PrintConfig::default(),
+            Geometry::default(),
+            &job,
+            &HashMap::new(),
+            &mut out,
+        );
+        s.finish(1, Reason::JobStopped, &mut out);
+        assert_eq!(s.tally().skipped.get("job stopped"), Some(&4));
+        // Blind all along a pass: nothing fired, each cup skipped as blind.
+        let mut s = Scheduler::new(
+            PrintConfig::default(),
+            Geometry::default(),
+            &job,
+            &HashMap::new(),
+            &mut out,
+        );
+        let g = Geometry::default();
+        let _ = g;
+        for k in 0..120u64 {
+            let t = 1_000_000_000 + k * 1_000_000;
+            let x = -100.0 + 20.0 * k as f64;
+            let st = ControlState {
+                t_ns: t,
+                pos_um: [x, 0.0],
+                vel_um_s: [20_000.0, 0.0],
+                mode: control_mode::BLIND,
+                locked: 1,
+                purpose: purpose::PASS,
+                target_row: 0,
+                ..ControlState::default()
+            };
+            out.clear();
+            s.on_state(&st, t + 150_000, &mut out);
+            assert!(!out
+                .iter()
+                .any(|a| matches!(a, Action::Fire(f) if f.flags & fire_flags::CANCEL == 0)));
+        }
+        assert_eq!(s.tally().skipped.get("blind"), Some(&4), "{:?}", s.tally());
+    }
+}

@@ -1,0 +1,314 @@
+//! The whole machine in one process on a simulated clock: the stage and printhead of
+//! sim-proc, camera-proc's `sim` source, vision-proc's worker, control-proc's controller and
+//! print-proc's scheduler, called in the order the live processes run them, with fixed
+//! latencies between them. Deterministic for a configuration and seed, and much faster
+//! than real time: the reference the live run is compared with, the determinism test,
+//! and `servo run --lockstep`.
+//!
+//! One frame: the drive is advanced tick by tick (its truth published on the tick grid as
+//! sim-proc does) to the end of the exposure; the frame is rendered from those samples;
+//! vision measures it; the centres reach control `centres_after_us` after the exposure
+//! ended, and its command takes effect `command_delay_us` later (as the live drive applies
+//! a command on arrival); print-proc schedules from control's state; the printhead fires
+//! at the scheduled times and judges each drop at the stage's true position.
+
+use anyhow::{anyhow, Context, Result};
+use camera_proc::source::{Exposure, FrameSource, SimSource, Window};
+use camera_proc::truth::TruthHistory;
+use control_proc::controller::config_of as control_config_of;
+use control_proc::job::config_of as job_config_of;
+use control_proc::{Controller, Geometry};
+use print_proc::schedule::config_of as print_config_of;
+use print_proc::{Action, Entry, Scheduler};
+use servo_runtime::config::Config;
+use shm_schema::{control_mode, fire_flags, CentreSet, ControlState, FrameHeader, FrameMode, StageTruth};
+use sim::printhead::{Landing, PrintWorld, Printhead};
+use sim::stage::{Drive, Motion, StageConfig};
+use std::collections::HashMap;
+use vision_proc::live::{Worker, WorkerConfig};
+
+/// Latencies of the live chain, fixed here.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Latencies {
+    /// From the end of the exposure to the centres at control, µs (render, publish,
+    /// vision, publish: about what `servo bench pipeline` measures).
+    pub centres_after_us: f64,
+}
+
+impl Default for Latencies {
+    fn default() -> Self {
+        Self {
+            centres_after_us: 120.0,
+        }
+    }
+}
+
+/// A frame the run should lose (no centres), to test blind handling.
+pub type DropFrame = fn(u64) -> bool;
+
+/// What a lockstep run did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Outcome {
+    pub frames: u64,
+    pub duration_s: f64,
+    pub landings: Vec<Landing>,
+    pub journal: Vec<Entry>,
+    /// Per frame while servoing: (t_ns, control's tracking error µm, estimate − truth µm).
+    pub tracking: Vec<(u64, [f64; 2], [f64; 2])>,
+    pub final_mode: u8,
+    pub stop_reason: Option<&'static str>,
+    pub cups_total: usize,
+    pub skipped: HashMap<String, usize>,
+    pub printed: usize,
+}
+
+/// The true machine's stage (as sim-proc builds it).
+fn true_stage(config: &Config) -> Result<StageConfig> {
+    use serde::Deserialize;
+    let mut stage = StageConfig::deserialize(toml::Value::Table(config.sim.stage.clone()))
+        .map_err(|e| anyhow!("sim.stage: {e}"))?;
+    for m in stage.mass_kg.iter_mut() {
+        *m *= config.sim.mass_scale;
+    }
+    if !config.sim.stage.contains_key("vibration") {
+        stage.vibration.amplitude_um = [config.sim.vibration_um; 2];
+        stage.vibration.frequency_hz = config.sim.vibration_hz;
+    }
+    stage.validate().map_err(|e| anyhow!("sim.stage: {e}"))?;
+    Ok(stage)
+}
+
+/// Runs the job of `config` to its end (or `max_s` of simulated time).
+pub fn run(config: &Config, lat: Latencies, lose: Option<DropFrame>, max_s: f64) -> Result<Outcome> {
+    let ccfg = control_config_of(&config.control).map_err(|e| anyhow!(e))?;
+    let job = job_config_of(&config.job).map_err(|e| anyhow!(e))?;
+    let pcfg = print_config_of(&config.print).map_err(|e| anyhow!(e))?;
+    let period_ns = config.frame_period_ns(servo_runtime::config::CameraMode::Roi);
+    let exposure_ns = (config.camera.exposure_us * 1e3).round() as u64;
+    let phase_ns = (config.camera.phase_us * 1e3).round() as u64;
+    let tick_ns = (config.sim.tick_us * 1e3).round() as u64;
+    let t0: u64 = 1_000_000_000;
+
+    // The world.
+    let stage = true_stage(config)?;
+    let mut drive = Drive::new(stage, config.sim.seed, t0, ccfg.start_um).map_err(|e| anyhow!("sim.stage: {e}"))?;
+    drive
+        .follow(t0, Motion::Hold { at_um: ccfg.start_um })
+        .map_err(|e| anyhow!("{e}"))?;
+    let scene = config.sim.world_scene();
+    let mut world = PrintWorld::new(
+        Printhead::new(config.sim.printhead, config.sim.seed),
+        &scene.substrate,
+        config.sim.rotation_rad(),
+        ccfg.nozzle_from_view_um,
+    );
+    let mut source = SimSource::new(scene, config.sim.rotation_rad(), config.sim.seed ^ 0xca3e_0000);
+    let mut exact = TruthHistory::new();
+
+    // The machine.
+    let algorithm = servo_runtime::config::vision_algorithm(&config.vision.algorithm)
+        .and_then(vision_proc::live::algorithm_from_code)
+        .context("vision.algorithm")?;
+    let mut worker = Worker::new(WorkerConfig::with_algorithm(algorithm));
+    let geometry = Geometry::default();
+    let mut control = Controller::new(ccfg, geometry, &job, period_ns).map_err(|e| anyhow!("job: {e}"))?;
+    let mut actions = Vec::new();
+    let mut print = Scheduler::new(pcfg, geometry, &job, &HashMap::new(), &mut actions);
+    print.set_frame_size(config.camera.roi_size[0], config.camera.roi_size[1]);
+    let mut journal: Vec<Entry> = Vec::new();
+
+    let window = Window {
+        mode: FrameMode::Roi,
+        width: config.camera.roi_size[0],
+        height: config.camera.roi_size[1],
+        offset_x: config.camera.roi_offset[0],
+        offset_y: config.camera.roi_offset[1],
+    };
+    let mut pixels = vec![0u8; window.width as usize * window.height as usize];
+    let mut set = CentreSet::default();
+    let mut landings = Vec::new();
+    let mut tracking = Vec::new();
+    let mut next_tick = t0;
+    let mut started = false;
+    let mut frames = 0u64;
+    let mut last_state = ControlState::default();
+    let end_ns = t0 + (max_s * 1e9) as u64;
+
+    let publish_truth = |drive: &Drive, source: &mut SimSource, exact: &mut TruthHistory| {
+        let t = drive.truth();
+        let s = StageTruth {
+            t_ns: t.t_ns,
+            pos_um: t.position_um,
+            vel_um_s: t.velocity_um_s,
+            ..StageTruth::default()
+        };
+        source.truth.push(s);
+        exact.push(s);
+    };
+    // Advances the world to `t`: ticks publish the truth, fires are judged as they land.
+    let advance = |drive: &mut Drive,
+                   source: &mut SimSource,
+                   exact: &mut TruthHistory,
+                   world: &mut PrintWorld,
+                   landings: &mut Vec<Landing>,
+                   next_tick: &mut u64,
+                   t: u64| {
+        while *next_tick <= t {
+            drive.advance(*next_tick);
+            publish_truth(drive, source, exact);
+            world.land(*next_tick, |tl| exact.position_at(tl), landings);
+            *next_tick += tick_ns;
+        }
+        drive.advance(t);
+    };
+
+    let mut k = 1u64;
+    loop {
+        let t_end = t0 + k * period_ns + phase_ns;
+        if t_end > end_ns {
+            break;
+        }
+        advance(
+            &mut drive,
+            &mut source,
+            &mut exact,
+            &mut world,
+            &mut landings,
+            &mut next_tick,
+            t_end,
+        );
+        let exposure = Exposure {
+            seq: k,
+            t_start_ns: t_end - exposure_ns,
+            t_mid_ns: t_end - exposure_ns / 2,
+            t_end_ns: t_end,
+        };
+        let t_centres = t_end + (lat.centres_after_us * 1e3) as u64;
+        let lost = lose.is_some_and(|f| f(k));
+        let mut got = false;
+        if !lost {
+            if let Ok(Some(_)) = source.capture(&window, &exposure, &mut pixels) {
+                let header = FrameHeader {
+                    seq: k,
+                    t_exposure_ns: exposure.t_mid_ns,
+                    t_published_ns: t_end + 60_000,
+                    width: window.width,
+                    height: window.height,
+                    offset_x: window.offset_x,
+                    offset_y: window.offset_y,
+                    mode: FrameMode::Roi as u32,
+                    exposure_ns: exposure_ns as u32,
+                };
+                got = worker.process(&header, &pixels, &mut set).is_ok();
+            }
+        }
+        // The world runs on to the moment control computes.
+        advance(
+            &mut drive,
+            &mut source,
+            &mut exact,
+            &mut world,
+            &mut landings,
+            &mut next_tick,
+            t_centres,
+        );
+        if !started {
+            control.start(t_centres);
+            started = true;
+        }
+        let out = if got {
+            print.on_centres(&set);
+            control.on_centres(&set, t_centres)
+        } else {
+            control.on_missed(t_centres)
+        };
+        let t_cmd = t_centres + (control_delay_us(config) * 1e3) as u64;
+        drive.command(t_cmd, out.command.force_n);
+        frames += 1;
+        last_state = out.state;
+        // Diagnostics: the estimate against the truth at the same exposure.
+        if out.state.mode == control_mode::SERVO && out.state.t_ns == exposure.t_mid_ns {
+            if let Some(p) = exact.position_at(out.state.t_ns) {
+                tracking.push((
+                    out.state.t_ns,
+                    out.state.tracking_um,
+                    [out.state.pos_um[0] - p[0], out.state.pos_um[1] - p[1]],
+                ));
+            }
+        }
+        // print-proc runs after control's state.
+        let t_print = t_centres + 10_000;
+        actions.clear();
+        print.on_state(&out.state, t_print, &mut actions);
+        for a in actions.drain(..) {
+            match a {
+                Action::Journal(e) => journal.push(e),
+                Action::Fire(f) => world.head.command(
+                    sim::printhead::Order {
+                        fire_id: f.fire_id,
+                        row: f.row,
+                        col: f.col,
+                        t_fire_ns: f.t_fire_ns,
+                        revision: f.revision,
+                        cancel: f.flags & fire_flags::CANCEL != 0,
+                    },
+                    t_print,
+                ),
+            }
+        }
+        if matches!(out.state.mode, control_mode::DONE | control_mode::FAULT)
+            && print.done()
+            && world.head.pending() == 0
+        {
+            break;
+        }
+        k += 1;
+    }
+    // Let the last drops land.
+    let t_last = t0 + k * period_ns + 5 * period_ns;
+    advance(
+        &mut drive,
+        &mut source,
+        &mut exact,
+        &mut world,
+        &mut landings,
+        &mut next_tick,
+        t_last,
+    );
+    let tally = print.tally();
+    Ok(Outcome {
+        frames,
+        duration_s: (k * period_ns) as f64 * 1e-9,
+        landings,
+        journal,
+        tracking,
+        final_mode: last_state.mode,
+        stop_reason: control.stopped_for().map(|s| s.reason()),
+        cups_total: tally.total,
+        skipped: tally.skipped,
+        printed: tally.printed,
+    })
+}
+
+fn control_delay_us(config: &Config) -> f64 {
+    control_config_of(&config.control).map_or(50.0, |c| c.command_delay_us)
+}
+
+/// Placement statistics of a run: RMS, p99 and max of the aim error's length, µm.
+pub fn placement(landings: &[Landing], landed: bool) -> (f64, f64, f64) {
+    let mut e: Vec<f64> = landings
+        .iter()
+        .map(|l| {
+            let v = if landed { l.landed_error_um } else { l.aim_error_um };
+            v[0].hypot(v[1])
+        })
+        .filter(|v| v.is_finite())
+        .collect();
+    if e.is_empty() {
+        return (f64::NAN, f64::NAN, f64::NAN);
+    }
+    e.sort_by(f64::total_cmp);
+    let rms = (e.iter().map(|v| v * v).sum::<f64>() / e.len() as f64).sqrt();
+    let p99 = e[((e.len() as f64 * 0.99).ceil() as usize).clamp(1, e.len()) - 1];
+    (rms, p99, e[e.len() - 1])
+}

@@ -1,0 +1,109 @@
+//! What servo collects of a print run: the printhead's drops (`sim/landed`), control's
+//! states (`control/state`: tracking error, exposure → command), and at the end the
+//! journal's account of every cup.
+
+use crate::summary::{Cups, ErrorUm, Job};
+use control_proc::JobConfig;
+use print_proc::{CupRecord, Journal};
+use servo_runtime::hist::Hist;
+use shm_schema::{control_mode, drop_flags, purpose, ControlState, DropReport};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+#[derive(Debug)]
+pub struct PrintCollect {
+    pub job: JobConfig,
+    pub journal: PathBuf,
+    pub drops: Vec<DropReport>,
+    pub tracking: Vec<f64>,
+    pub exposure_to_command: Hist,
+    last_frame: u64,
+    pub control_mode: u8,
+}
+
+impl PrintCollect {
+    pub fn new(job: JobConfig, journal: PathBuf) -> Self {
+        Self {
+            job,
+            journal,
+            drops: Vec::new(),
+            tracking: Vec::new(),
+            exposure_to_command: Hist::new(),
+            last_frame: 0,
+            control_mode: control_mode::IDLE,
+        }
+    }
+
+    pub fn on_drop(&mut self, d: DropReport) {
+        self.drops.push(d);
+    }
+
+    pub fn on_state(&mut self, s: ControlState) {
+        self.control_mode = s.mode;
+        if s.frame_seq > self.last_frame {
+            self.last_frame = s.frame_seq;
+            self.exposure_to_command.record_between(s.t_ns, s.t_published_ns);
+            // Tracking while it matters: servoing along a pass or at a cup.
+            if s.mode == control_mode::SERVO && matches!(s.purpose, purpose::PASS | purpose::DWELL) {
+                self.tracking.push(s.tracking_um[0].hypot(s.tracking_um[1]));
+            }
+        }
+    }
+
+    /// The cups as the journal tells them (read once the processes have stopped).
+    pub fn cups(&self) -> Cups {
+        let records = Journal::read(&self.journal).unwrap_or_default();
+        let mut c = Cups::default();
+        let mut skipped: BTreeMap<String, u64> = BTreeMap::new();
+        for (row, col) in self.job.cups() {
+            c.total += 1;
+            match records.get(&(row, col)) {
+                Some(CupRecord::Fired { .. }) => c.printed += 1,
+                // Scheduled and not cancelled, its firing not on record: the printhead
+                // fired it (print-proc stopped before its time passed).
+                Some(CupRecord::Uncertain { .. }) => c.printed += 1,
+                Some(CupRecord::Skipped { reason }) => *skipped.entry(reason.clone()).or_insert(0) += 1,
+                None => *skipped.entry("not reached".into()).or_insert(0) += 1,
+            }
+        }
+        let excluded = self.job.skipped().len() as u64;
+        if excluded > 0 {
+            c.total += excluded;
+            skipped.insert("excluded by the job".into(), excluded);
+        }
+        c.skipped = skipped;
+        let mut per_cup: BTreeMap<(i32, i32), u32> = BTreeMap::new();
+        for d in &self.drops {
+            *per_cup.entry((d.row, d.col)).or_insert(0) += 1;
+        }
+        // Cups with more than one drop (the printhead also flags the second).
+        c.double_fired = per_cup.values().filter(|&&n| n > 1).count() as u64;
+        debug_assert!(c.double_fired > 0 || self.drops.iter().all(|d| d.flags & drop_flags::DOUBLE == 0));
+        c
+    }
+
+    pub fn placement(&self, landed: bool) -> ErrorUm {
+        ErrorUm::of(
+            self.drops
+                .iter()
+                .map(|d| {
+                    let e = if landed { d.landed_error_um } else { d.aim_error_um };
+                    e[0].hypot(e[1])
+                })
+                .collect(),
+        )
+    }
+
+    pub fn job_summary(&self, folder: &Path) -> Job {
+        Job {
+            mode: match self.job.mode {
+                control_proc::JobMode::OnTheFly => "on-the-fly".into(),
+                control_proc::JobMode::PointToPoint => "point-to-point".into(),
+            },
+            speed_mm_s: self.job.speed_mm_s,
+            control_mode: control_mode::name(self.control_mode).into(),
+            drops: self.drops.len() as u64,
+            folder: folder.display().to_string(),
+        }
+    }
+}

@@ -1,0 +1,78 @@
+//! The whole machine on a simulated clock (`servo::lockstep`): deterministic, the job
+//! accounted cup by cup, and blind handling.
+
+use servo_runtime::config::Config;
+use supervisor::lockstep::{self, Latencies};
+
+fn config(extra: &str) -> Config {
+    Config::merged(extra, "test.toml").expect("config")
+}
+
+#[test]
+fn the_same_seed_gives_the_same_print_twice() {
+    let c = config("[job]\nrows = [0, 3]\ncols = [0, 9]\n");
+    let a = lockstep::run(&c, Latencies::default(), None, 30.0).expect("run");
+    let b = lockstep::run(&c, Latencies::default(), None, 30.0).expect("run");
+    assert_eq!(a, b);
+    assert!(a.landings.len() > 30, "{} drops", a.landings.len());
+    // Another seed is another substrate and other noise.
+    let d = lockstep::run(
+        &config("[job]\nrows = [0, 3]\ncols = [0, 9]\n[sim]\nseed = 7\n"),
+        Latencies::default(),
+        None,
+        30.0,
+    )
+    .expect("run");
+    assert_ne!(a.landings, d.landings);
+}
+
+#[test]
+fn the_default_job_is_printed_or_accounted_for_and_no_cup_twice() {
+    let o = lockstep::run(&config(""), Latencies::default(), None, 60.0).expect("run");
+    assert_eq!(o.final_mode, shm_schema::control_mode::DONE, "{:?}", o.stop_reason);
+    assert_eq!(o.cups_total, 200);
+    let skipped: usize = o.skipped.values().sum();
+    assert_eq!(o.printed + skipped, 200, "{:?}", o.skipped);
+    assert!(o.printed >= 190, "{} printed, skipped {:?}", o.printed, o.skipped);
+    let mut cups: Vec<_> = o.landings.iter().map(|l| (l.drop.fire.row, l.drop.fire.col)).collect();
+    cups.sort();
+    let n = cups.len();
+    cups.dedup();
+    assert_eq!(cups.len(), n, "a cup fired twice");
+    assert!(o.landings.iter().all(|l| !l.drop.double && !l.drop.fire.late));
+    // Every drop inside the 10 µm that makes a good display.
+    let (rms, _, max) = lockstep::placement(&o.landings, false);
+    assert!(max < 10.0 && rms < 2.0, "aim error rms {rms} max {max} µm");
+}
+
+#[test]
+fn blind_beyond_the_limit_stops_the_job_and_fires_nothing_blind() {
+    // Frames 400–449 lost: 50 ms blind, beyond the 20 ms limit.
+    fn lose(k: u64) -> bool {
+        (400..450).contains(&k)
+    }
+    let o = lockstep::run(&config(""), Latencies::default(), Some(lose), 60.0).expect("run");
+    assert_eq!(o.final_mode, shm_schema::control_mode::FAULT);
+    assert_eq!(o.stop_reason, Some("blind too long"));
+    let t0 = 1_000_000_000u64;
+    // No drop scheduled for after the blind spell began (plus the fires already on their
+    // way: at most one lead of 1 ms ahead).
+    let blind_from = t0 + 400 * 1_000_000;
+    assert!(
+        o.landings
+            .iter()
+            .all(|l| l.drop.fire.t_scheduled_ns < blind_from + 2_000_000),
+        "a fire after the blind spell began"
+    );
+    let skipped: usize = o.skipped.values().sum();
+    assert_eq!(o.printed + skipped, 200, "{:?}", o.skipped);
+    assert!(o.skipped.contains_key("job stopped"), "{:?}", o.skipped);
+
+    // A short gap (5 frames) is bridged: the job completes.
+    fn lose_few(k: u64) -> bool {
+        (400..405).contains(&k)
+    }
+    let o = lockstep::run(&config(""), Latencies::default(), Some(lose_few), 60.0).expect("run");
+    assert_eq!(o.final_mode, shm_schema::control_mode::DONE, "{:?}", o.stop_reason);
+    assert!(o.printed >= 185, "{} printed {:?}", o.printed, o.skipped);
+}

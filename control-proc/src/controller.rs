@@ -61,6 +61,12 @@ pub struct ControlConfig {
     /// Steer across the row through the cups' measured positions (the substrate's
     /// deformation), not the nominal row.
     pub follow_cups: bool,
+    /// Point to point: a dwell's clock starts once the estimate has stayed within
+    /// `settle_um` of the cup for `settle_frames` measured frames (at most `settle_max_ms`
+    /// later: then the dwell runs and print-proc finds it outside tolerance).
+    pub settle_um: f64,
+    pub settle_frames: u32,
+    pub settle_max_ms: f64,
     /// Frames over which the substrate's measured rotation is averaged.
     pub angle_frames: f64,
     pub filter: FilterConfig,
@@ -85,6 +91,9 @@ impl Default for ControlConfig {
             model_viscous_n_s_per_m: [10.0, 15.0],
             friction_smoothing_um_s: 500.0,
             follow_cups: true,
+            settle_um: 1.0,
+            settle_frames: 3,
+            settle_max_ms: 100.0,
             angle_frames: 200.0,
             filter: FilterConfig::default(),
             encoder: EncoderConfig::default(),
@@ -188,6 +197,12 @@ pub struct Controller {
     /// Each cup's measured place against the estimate (p̂ − the position its view says),
     /// summed over the frames that measured it, stage axes.
     cup_offsets: HashMap<(i32, i32), ([f64; 2], u32)>,
+    /// Point to point: the dwell segment settled on, the measured frames in a row within
+    /// `settle_um`, the time held so far, and the last step's time.
+    settled_segment: Option<usize>,
+    settle_count: u32,
+    held_ns: u64,
+    last_step_ns: u64,
 }
 
 /// What one step produces.
@@ -204,7 +219,10 @@ impl Controller {
             ..geometry
         };
         let start_substrate = g.substrate_of(cfg.start_um);
-        let traj = Trajectory::plan(job, &g, start_substrate)?;
+        // The planned accelerations leave 40 % of each drive's force for the model's
+        // errors (a heavier carriage, friction) and the feedback.
+        let accel = std::array::from_fn(|i| 0.6 * cfg.force_limit_n[i] / cfg.model_mass_kg[i]);
+        let traj = Trajectory::plan_limited(job, &g, start_substrate, accel)?;
         Ok(Self {
             est: Estimator::new(cfg.model_mass_kg, period_ns as f64 * 1e-9, &cfg.filter),
             cfg,
@@ -227,6 +245,10 @@ impl Controller {
             scratch: Vec::with_capacity(16),
             angle_samples: 0,
             cup_offsets: HashMap::new(),
+            settled_segment: None,
+            settle_count: 0,
+            held_ns: 0,
+            last_step_ns: 0,
         })
     }
 
@@ -426,6 +448,32 @@ impl Controller {
                 };
             }
         }
+        // A dwell waits, its clock held, until the stage has settled at the cup.
+        if started && self.stop_ramp.is_none() && self.last_step_ns > 0 {
+            let (_, seg, purp) = self.reference(now_ns);
+            if matches!(purp, Purpose::Dwell { .. }) && self.settled_segment != Some(seg) {
+                let post = self.est.posterior();
+                let (r, _, _) = self.reference(post.t_ns);
+                let e = (r.pos_um[0] - post.pos_um[0]).hypot(r.pos_um[1] - post.pos_um[1]);
+                if self.blind_frames == 0 {
+                    self.settle_count = if e <= self.cfg.settle_um {
+                        self.settle_count + 1
+                    } else {
+                        0
+                    };
+                }
+                let dt = now_ns.saturating_sub(self.last_step_ns);
+                if self.settle_count >= self.cfg.settle_frames || self.held_ns as f64 >= self.cfg.settle_max_ms * 1e6 {
+                    self.settled_segment = Some(seg);
+                    self.settle_count = 0;
+                    self.held_ns = 0;
+                } else {
+                    self.t_traj_ns += dt;
+                    self.held_ns += dt;
+                }
+            }
+        }
+        self.last_step_ns = now_ns;
         let t_act = now_ns + (self.cfg.command_delay_us * 1e3) as u64;
         let (r, segment, purp) = self.reference(t_act);
         let x = if started {

@@ -10,7 +10,9 @@
 //!   (speed × settle time, shortened where the turnaround would leave the substrate) to a
 //!   quarter pitch after the last, the rows in boustrophedon order; between rows a
 //!   turnaround reverses x at the acceleration limit while y steps to the next row within
-//!   the first half of it, so y has settled when the next pass reaches its first cup.
+//!   the first half of it, so y has settled when the next pass reaches its first cup (where
+//!   the substrate's edge leaves no room, the run-up is shortened, then the step takes more
+//!   of the turn).
 //! - **Point to point**: a rest-to-rest quintic to each cup, then a dwell.
 
 use crate::geometry::Geometry;
@@ -115,9 +117,11 @@ pub struct Trajectory {
     geometry: Geometry,
 }
 
-/// Shortest duration ≥ `min` for which the quintic of every axis stays within `a_max`.
-fn quintic_duration(from: [(f64, f64); 2], to: [(f64, f64); 2], a_max: f64, min: f64) -> f64 {
-    let ok = |d: f64| (0..2).all(|i| Piece::quintic(from[i].0, from[i].1, to[i].0, to[i].1, d).peak_accel() <= a_max);
+/// Shortest duration ≥ `min` for which the quintic of every axis stays within its
+/// acceleration limit `a_max[axis]`.
+fn quintic_duration(from: [(f64, f64); 2], to: [(f64, f64); 2], a_max: [f64; 2], min: f64) -> f64 {
+    let ok =
+        |d: f64| (0..2).all(|i| Piece::quintic(from[i].0, from[i].1, to[i].0, to[i].1, d).peak_accel() <= a_max[i]);
     let mut hi = min.max(1e-3);
     while !ok(hi) {
         hi *= 1.5;
@@ -146,27 +150,52 @@ impl Trajectory {
     /// off the substrate (the first and last columns), the run-up is shortened step by step
     /// down to a quarter pitch.
     pub fn plan(job: &JobConfig, geometry: &Geometry, start_um: [f64; 2]) -> Result<Self, PlanError> {
+        Self::plan_limited(job, geometry, start_um, [job.accel_m_s2; 2])
+    }
+
+    /// [`plan`](Self::plan) with an acceleration limit per axis (substrate x, y), m/s²,
+    /// each at most `job.accel_m_s2`: the drive's force over the moving mass allows less
+    /// on the heavier axis.
+    pub fn plan_limited(
+        job: &JobConfig,
+        geometry: &Geometry,
+        start_um: [f64; 2],
+        accel_m_s2: [f64; 2],
+    ) -> Result<Self, PlanError> {
+        let a_max = accel_m_s2.map(|a| a.min(job.accel_m_s2) * 1e6);
         let v = job.speed_mm_s * 1e3;
         let quarter = 0.25 * geometry.pitch_um[0];
         let mut run_up = (v * job.settle_ms * 1e-3).max(quarter);
+        // Then, if a turnaround still leaves the substrate, the row step takes more of
+        // the turn (a shorter turn overshoots less; y then settles over the run-up).
+        let mut y_share = 0.5;
         loop {
-            match Self::plan_with(job, geometry, start_um, run_up) {
+            match Self::plan_with(job, geometry, start_um, run_up, a_max, y_share) {
                 Err(PlanError::OffSubstrate { .. }) if run_up > quarter && job.mode == JobMode::OnTheFly => {
                     run_up = (run_up * 0.8).max(quarter);
+                }
+                Err(PlanError::OffSubstrate { .. }) if y_share < 1.0 && job.mode == JobMode::OnTheFly => {
+                    y_share = (y_share + 0.25).min(1.0);
                 }
                 other => return other,
             }
         }
     }
 
-    fn plan_with(job: &JobConfig, geometry: &Geometry, start_um: [f64; 2], run_up: f64) -> Result<Self, PlanError> {
+    fn plan_with(
+        job: &JobConfig,
+        geometry: &Geometry,
+        start_um: [f64; 2],
+        run_up: f64,
+        a_max: [f64; 2],
+        y_share: f64,
+    ) -> Result<Self, PlanError> {
         let passes = job.passes();
         if passes.is_empty() {
             return Err(PlanError::Empty);
         }
         let g = geometry;
         let v = job.speed_mm_s * 1e3;
-        let a_max = job.accel_m_s2 * 1e6;
         let mut segs: Vec<Segment> = Vec::new();
         let mut t = 0.0;
         let push = |segs: &mut Vec<Segment>, t: &mut f64, dur: f64, purpose: Purpose, axes: [Piece; 2]| {
@@ -201,9 +230,9 @@ impl Trajectory {
                         // knows the machine), a settle, then the run-up's acceleration.
                         // A quintic from rest to speed v over d peaks at 1.875·v/d and
                         // covers v·d/2.
-                        let d_acc = (1.875 * v / a_max).max(1e-3);
+                        let d_acc = (1.875 * v / a_max[0]).max(1e-3);
                         let x0 = xa - dir * v * d_acc * 0.5;
-                        let d = quintic_duration(at, [(x0, 0.0), (y, 0.0)], 0.5 * a_max, 2e-3);
+                        let d = quintic_duration(at, [(x0, 0.0), (y, 0.0)], a_max.map(|a| 0.5 * a), 2e-3);
                         let axes = [
                             Piece::quintic(at[0].0, 0.0, x0, 0.0, d),
                             Piece::quintic(at[1].0, 0.0, y, 0.0, d),
@@ -228,11 +257,11 @@ impl Trajectory {
                         // x reverses at the limit; y steps within the first half of the
                         // turn, so it settles over the rest and the run-up.
                         let dx = quintic_duration([at[0], (0.0, 0.0)], [(xa, dir * v), (0.0, 0.0)], a_max, 2e-3);
-                        let dy = quintic_duration([(at[1].0, 0.0), (0.0, 0.0)], [(y, 0.0), (0.0, 0.0)], a_max, 1e-3);
-                        let d = dx.max(2.0 * dy);
+                        let dy = quintic_duration([(0.0, 0.0), (at[1].0, 0.0)], [(0.0, 0.0), (y, 0.0)], a_max, 1e-3);
+                        let d = dx.max(dy / y_share);
                         let axes = [
                             Piece::quintic(at[0].0, at[0].1, xa, dir * v, d),
-                            Piece::quintic(at[1].0, 0.0, y, 0.0, d * 0.5),
+                            Piece::quintic(at[1].0, 0.0, y, 0.0, d * y_share),
                         ];
                         push(&mut segs, &mut t, d, Purpose::Turn, axes);
                     }
@@ -247,7 +276,7 @@ impl Trajectory {
                     at = [(xb, dir * v), (y, 0.0)];
                 }
                 // Stop after the last pass.
-                let stop = at[0].0 + at[0].1 * 0.5 * (at[0].1.abs() / a_max) * 1.9;
+                let stop = at[0].0 + at[0].1 * 0.5 * (at[0].1.abs() / a_max[0]) * 1.9;
                 let d = quintic_duration(at, [(stop, 0.0), (at[1].0, 0.0)], a_max, 2e-3);
                 push(
                     &mut segs,

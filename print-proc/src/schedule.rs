@@ -44,7 +44,8 @@ pub struct PrintConfig {
     /// No correction later than this before the fire time, µs (the command must reach the
     /// printhead).
     pub correct_until_us: f64,
-    /// Slower than this the stage is at rest (point to point), µm/s.
+    /// Slower than this the stage is at rest (point to point), µm/s: well above the
+    /// velocity estimate's noise at rest (≈ 0.2 mm/s), well below any pass.
     pub rest_speed_um_s: f64,
     /// A cup's measured place is the running mean of its last this many views.
     pub offset_frames: f64,
@@ -59,7 +60,7 @@ impl Default for PrintConfig {
             tolerance_um: 2.0,
             min_views: 3,
             correct_until_us: 300.0,
-            rest_speed_um_s: 100.0,
+            rest_speed_um_s: 1000.0,
             offset_frames: 8.0,
         }
     }
@@ -568,7 +569,9 @@ impl Scheduler {
                 // older than now).
                 return;
             }
-            if miss > cfg.tolerance_um || st.purpose != purpose::PASS {
+            // On a pass, or at the end of the turn into one (the predicted path, with the
+            // reference's acceleration, must then cross the cup within tolerance too).
+            if miss > cfg.tolerance_um || !matches!(st.purpose, purpose::PASS | purpose::TURN | purpose::APPROACH) {
                 return fail(self, Reason::OutsideTolerance, out);
             }
             (t_cross as u64).saturating_sub(flight_ns)

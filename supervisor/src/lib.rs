@@ -15,6 +15,7 @@ pub mod children;
 pub mod clocks;
 pub mod collect;
 pub mod lockstep;
+pub mod plots;
 pub mod run;
 pub mod rundir;
 pub mod status;

@@ -230,6 +230,10 @@ pub fn run(opts: &RunOptions) -> Result<RunResult, Failure> {
         summary.job = Some(p.job_summary(&folder));
         if let Err(e) = write_folder(&folder, &summary, &p.journal) {
             eprintln!("servo: writing the run folder {}: {e:#}", folder.display());
+        } else {
+            for f in printing::write_plots(&folder, p) {
+                eprintln!("servo: plot {f}");
+            }
         }
     }
     lock.remove();
@@ -671,6 +675,16 @@ fn phases(
             st.instance,
             end_ns.map_or(" until Ctrl-C".into(), |_| format!(" for {} s", config.run.duration_s))
         );
+        // A progress bar of the job's cups (drawn only on a terminal).
+        let bar = st.print.as_ref().map(|p| {
+            let b = indicatif::ProgressBar::new(p.job.cups().len() as u64);
+            b.set_style(
+                indicatif::ProgressStyle::with_template("{elapsed:>4} [{bar:40}] {pos}/{len} cups printed  {msg}")
+                    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+                    .progress_chars("=> "),
+            );
+            b
+        });
         loop {
             let w = wait(TICK)?;
             pump(ports, st);
@@ -679,6 +693,20 @@ fn phases(
             if tick || now >= next_tick {
                 housekeeping(ports, st);
                 next_tick = now + TICK.as_nanos() as u64;
+                if let (Some(b), Some(p)) = (&bar, &st.print) {
+                    let printed = st
+                        .children
+                        .iter()
+                        .find(|c| c.spec.kind == Some(process_kind::PRINT))
+                        .and_then(|c| c.health.as_ref().map(|(h, _)| h.items))
+                        .unwrap_or(0);
+                    b.set_position(printed);
+                    b.set_message(format!(
+                        "control {}, {} drops",
+                        control_mode::name(p.control_mode),
+                        p.drops.len()
+                    ));
+                }
             }
             if matches!(w, Wake::Stop) {
                 st.stop = true;
@@ -694,6 +722,9 @@ fn phases(
                 while now_ns() < end {
                     let _ = wait(Duration::from_millis(10))?;
                     pump(ports, st);
+                }
+                if let Some(b) = &bar {
+                    b.finish_and_clear();
                 }
                 eprintln!("servo: the job is done");
                 break;

@@ -17,6 +17,11 @@ pub struct PrintCollect {
     pub drops: Vec<DropReport>,
     pub tracking: Vec<f64>,
     pub exposure_to_command: Hist,
+    /// The same, per frame, µs (for the histogram plot).
+    pub exposure_to_command_us: Vec<f32>,
+    /// (s since the first state, x, y) of control's tracking error while servoing, µm.
+    pub tracking_series: Vec<(f64, f32, f32)>,
+    t_first_ns: u64,
     last_frame: u64,
     pub control_mode: u8,
 }
@@ -29,6 +34,9 @@ impl PrintCollect {
             drops: Vec::new(),
             tracking: Vec::new(),
             exposure_to_command: Hist::new(),
+            exposure_to_command_us: Vec::new(),
+            tracking_series: Vec::new(),
+            t_first_ns: 0,
             last_frame: 0,
             control_mode: control_mode::IDLE,
         }
@@ -43,6 +51,18 @@ impl PrintCollect {
         if s.frame_seq > self.last_frame {
             self.last_frame = s.frame_seq;
             self.exposure_to_command.record_between(s.t_ns, s.t_published_ns);
+            self.exposure_to_command_us
+                .push(s.t_published_ns.saturating_sub(s.t_ns) as f32 * 1e-3);
+            if self.t_first_ns == 0 {
+                self.t_first_ns = s.t_ns;
+            }
+            if matches!(s.mode, control_mode::SERVO | control_mode::BLIND) {
+                self.tracking_series.push((
+                    s.t_ns.saturating_sub(self.t_first_ns) as f64 * 1e-9,
+                    s.tracking_um[0] as f32,
+                    s.tracking_um[1] as f32,
+                ));
+            }
             // Tracking while it matters: servoing along a pass or at a cup.
             if s.mode == control_mode::SERVO && matches!(s.purpose, purpose::PASS | purpose::DWELL) {
                 self.tracking.push(s.tracking_um[0].hypot(s.tracking_um[1]));
@@ -106,4 +126,36 @@ impl PrintCollect {
             folder: folder.display().to_string(),
         }
     }
+}
+
+/// The run folder's plots; a plot that fails is reported and the others still drawn.
+pub fn write_plots(folder: &Path, p: &PrintCollect) -> Vec<String> {
+    let mut failed = Vec::new();
+    let mut run = |name: &str, r: anyhow::Result<()>| {
+        if let Err(e) = r {
+            failed.push(format!("{name}: {e:#}"));
+        }
+    };
+    run(
+        "placement-map.png",
+        crate::plots::placement_map(&folder.join("placement-map.png"), &p.drops),
+    );
+    run(
+        "placement.png",
+        crate::plots::placement_scatter(&folder.join("placement.png"), &p.drops),
+    );
+    run(
+        "tracking.png",
+        crate::plots::tracking(&folder.join("tracking.png"), &p.tracking_series),
+    );
+    run(
+        "latency.png",
+        crate::plots::latency(
+            &folder.join("latency.png"),
+            "mid-exposure → motor command",
+            &p.exposure_to_command_us,
+            20.0,
+        ),
+    );
+    failed
 }

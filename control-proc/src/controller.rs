@@ -218,6 +218,8 @@ impl Controller {
             nozzle_um: cfg.nozzle_from_view_um,
             ..geometry
         };
+        // The start, at the angle known now (0 until frames measure it; the default start
+        // is 0, where the angle does not matter).
         let start_substrate = g.substrate_of(cfg.start_um);
         // The planned accelerations leave 40 % of each drive's force for the model's
         // errors (a heavier carriage, friction) and the feedback.
@@ -340,7 +342,9 @@ impl Controller {
         let g = &self.geometry;
         match purpose {
             Purpose::Pass { row } => {
-                let x = s_ref[0] / g.pitch_um[0];
+                // The substrate point under the nozzle.
+                let n = g.to_substrate_axes(g.nozzle_um);
+                let x = (s_ref[0] + n[0]) / g.pitch_um[0];
                 let c0 = x.floor();
                 let w = x - c0;
                 let a = self.offset_of((row, c0 as i32));
@@ -468,7 +472,9 @@ impl Controller {
                     self.settle_count = 0;
                     self.held_ns = 0;
                 } else {
-                    self.t_traj_ns += dt;
+                    // The trajectory's clock pinned at the dwell's start.
+                    let t0_ns = (self.traj.segments[seg].t0_s * 1e9).round() as u64;
+                    self.t_traj_ns = now_ns.saturating_sub(t0_ns);
                     self.held_ns += dt;
                 }
             }

@@ -161,6 +161,8 @@ pub struct Estimator {
     axes: [AxisFilter; 2],
     /// Time of the posterior.
     t_ns: u64,
+    /// Time of the last measurement (the posterior may have coasted past it).
+    t_meas_ns: u64,
     /// Forces and the times they took effect, oldest first; the first is in effect at
     /// `t_ns`.
     inputs: VecDeque<(u64, [f64; 2])>,
@@ -177,6 +179,7 @@ impl Estimator {
                 AxisFilter::new(mass_kg[1], period_s, config),
             ],
             t_ns: 0,
+            t_meas_ns: 0,
             inputs: VecDeque::from([(0, [0.0; 2])]),
             started: false,
             innovation_um: [0.0; 2],
@@ -196,6 +199,7 @@ impl Estimator {
         self.inputs.clear();
         self.inputs.push_back((t_ns, force));
         self.t_ns = t_ns;
+        self.t_meas_ns = t_ns;
         self.started = true;
     }
 
@@ -206,9 +210,16 @@ impl Estimator {
             self.inputs.pop_back();
         }
         self.inputs.push_back((t, force_n));
-        // Bounded: a stalled measurement stream must not grow the history without end.
+        // Bounded: without measurements the posterior coasts forward instead of the
+        // history growing without end.
         while self.inputs.len() > 256 {
-            self.inputs.pop_front();
+            let t1 = self.inputs[1].0;
+            if t1 > self.t_ns {
+                self.coast(t1);
+            } else {
+                // Superseded at the posterior's time already.
+                self.inputs.remove(1);
+            }
         }
     }
 
@@ -275,7 +286,8 @@ impl Estimator {
         if !self.started || t_ns <= self.t_ns {
             return false;
         }
-        let dt = (t_ns - self.t_ns) as f64 * 1e-9;
+        // The gain for the interval since the last measurement (not since a coast).
+        let dt = (t_ns - self.t_meas_ns.min(self.t_ns)) as f64 * 1e-9;
         let prior = self.propagate(t_ns);
         for a in 0..2 {
             let innovation = pos_um[a] - prior[a][0];
@@ -292,6 +304,7 @@ impl Estimator {
             *first = (t_ns, force);
         }
         self.t_ns = t_ns;
+        self.t_meas_ns = t_ns;
         true
     }
 

@@ -195,6 +195,12 @@ impl Trajectory {
             return Err(PlanError::Empty);
         }
         let g = geometry;
+        // The view positions that put the nozzle over cup (row, col).
+        let nozzle = g.to_substrate_axes(g.nozzle_um);
+        let aim = |row: i32, col: i32| {
+            let c = g.cup_um(row, col);
+            [c[0] - nozzle[0], c[1] - nozzle[1]]
+        };
         let v = job.speed_mm_s * 1e3;
         let mut segs: Vec<Segment> = Vec::new();
         let mut t = 0.0;
@@ -221,9 +227,9 @@ impl Trajectory {
                     } else {
                         -1.0
                     };
-                    let y = g.cup_um(*row, 0)[1];
-                    let xa = g.cup_um(*row, cols[0])[0] - dir * run_up;
-                    let xb = g.cup_um(*row, cols[cols.len() - 1])[0] + dir * run_out;
+                    let y = aim(*row, 0)[1];
+                    let xa = aim(*row, cols[0])[0] - dir * run_up;
+                    let xb = aim(*row, cols[cols.len() - 1])[0] + dir * run_out;
                     if i == 0 {
                         // From rest to rest behind the pass's start (at half the
                         // acceleration: the first move, before the disturbance estimate
@@ -292,7 +298,7 @@ impl Trajectory {
             JobMode::PointToPoint => {
                 for (row, cols) in &passes {
                     for &col in cols {
-                        let c = g.cup_um(*row, col);
+                        let c = aim(*row, col);
                         let to = [(c[0], 0.0), (c[1], 0.0)];
                         let mut d = quintic_duration(at, to, a_max, 2e-3);
                         // The speed limit: a rest-to-rest quintic peaks at 1.875 × the mean.

@@ -57,7 +57,12 @@ fn run(cli: &Cli) -> Result<()> {
     let (mut journal, records) =
         Journal::open(&cli.journal).with_context(|| format!("opening the journal {}", cli.journal.display()))?;
     let mut actions = Vec::new();
-    let mut scheduler = Scheduler::new(pcfg, Geometry::default(), &job, &records, &mut actions);
+    let ccfg = control_proc::controller::config_of(&config.control).map_err(|e| anyhow!(e))?;
+    let geometry = Geometry {
+        nozzle_um: ccfg.nozzle_from_view_um,
+        ..Geometry::default()
+    };
+    let mut scheduler = Scheduler::new(pcfg, geometry, &job, &records, &mut actions);
     scheduler.set_frame_size(config.camera.roi_size[0], config.camera.roi_size[1]);
     let rt = rt::apply_configured(&config, None, "print-proc");
     let instance = &cli.instance;
@@ -126,6 +131,10 @@ fn run(cli: &Cli) -> Result<()> {
         health.health.mode = u8::from(scheduler.done());
         health.tick(now_ns());
     }
+    // Stopped (SIGTERM) with cups open: fires already at the printhead stand, the rest of
+    // the job is skipped, all on record.
+    scheduler.finish(now_ns(), print_proc::Reason::JobStopped, &mut actions);
+    apply(&mut actions, &mut health)?;
     health.set_state(now_ns(), process_state::STOPPING);
     health.publish(now_ns());
     Ok(())

@@ -15,7 +15,11 @@
 //! - **the checks**: control in servo mode and locked, the predicted miss at the crossing
 //!   (across the motion) within `tolerance_um`, the fire at least `lead_ms` ahead when
 //!   first scheduled. A scheduled fire is corrected with every new state until
-//!   `correct_until_us` before its time, and cancelled if a check fails before then.
+//!   `correct_until_us` before its time, and cancelled if a check fails before then (one
+//!   frame without centres keeps it, on the prediction). Within `correct_until_us` of its
+//!   time a fire is at the printhead and stands whatever comes: that is the one way a
+//!   drop leaves while control has just gone blind, at most 300 µs after the last good
+//!   estimate.
 //!
 //! Cups the stage has passed without a fire, and every cup left when the job ends, are
 //! skipped with the reason of their last failed check. Every decision goes to the journal
@@ -49,6 +53,9 @@ pub struct PrintConfig {
     pub rest_speed_um_s: f64,
     /// A cup's measured place is the running mean of its last this many views.
     pub offset_frames: f64,
+    /// A scheduled fire stands through this many frames in a row without centres (on the
+    /// prediction); beyond, it is cancelled.
+    pub blind_frames_kept: u16,
 }
 
 impl Default for PrintConfig {
@@ -62,6 +69,7 @@ impl Default for PrintConfig {
             correct_until_us: 300.0,
             rest_speed_um_s: 1000.0,
             offset_frames: 8.0,
+            blind_frames_kept: 1,
         }
     }
 }
@@ -422,11 +430,9 @@ impl Scheduler {
         c.status = Status::Pending;
         c.last_reason = reason;
         let id = fire_id(c.row, c.col);
-        out.push(Action::Journal(Entry::Cancelled {
-            fire_id: id,
-            row: c.row,
-            col: c.col,
-        }));
+        // The cancel goes out before it is on record: a crash between the two leaves the
+        // fire on record as scheduled (never fired again), never a cup on record as free
+        // whose fire is still at the printhead.
         out.push(Action::Fire(FireCommand {
             fire_id: id,
             t_fire_ns,
@@ -435,6 +441,35 @@ impl Scheduler {
             col: c.col,
             flags: fire_flags::CANCEL,
             revision: revision + 1,
+            reserved: 0.0,
+        }));
+        out.push(Action::Journal(Entry::Cancelled {
+            fire_id: id,
+            row: c.row,
+            col: c.col,
+        }));
+    }
+
+    /// Schedules (or corrects, a later `revision`) cup `i`'s fire at `t_fire_ns`: on
+    /// record before it is sent.
+    fn schedule(&mut self, i: usize, t_fire_ns: u64, revision: u32, now_ns: u64, out: &mut Vec<Action>) {
+        let c = &mut self.cups[i];
+        c.status = Status::Scheduled { t_fire_ns, revision };
+        let fire_id = fire_id(c.row, c.col);
+        out.push(Action::Journal(Entry::Scheduled {
+            fire_id,
+            row: c.row,
+            col: c.col,
+            t_fire_ns,
+        }));
+        out.push(Action::Fire(FireCommand {
+            fire_id,
+            t_fire_ns,
+            t_sent_ns: now_ns,
+            row: c.row,
+            col: c.col,
+            flags: 0,
+            revision,
             reserved: 0.0,
         }));
     }
@@ -488,8 +523,21 @@ impl Scheduler {
             }
             return;
         }
+        if st.mode == control_mode::BLIND
+            && st.blind_frames <= cfg.blind_frames_kept
+            && matches!(c.status, Status::Scheduled { .. })
+        {
+            // One frame without centres: the fire stands on the prediction (cancelled it
+            // could not be scheduled again a frame ahead).
+            return;
+        }
         if st.mode != control_mode::SERVO {
-            return fail(self, Reason::Blind, out);
+            let reason = match st.mode {
+                control_mode::BLIND => Reason::Blind,
+                control_mode::IDLE => Reason::NotMeasured,
+                _ => Reason::JobStopped,
+            };
+            return fail(self, reason, out);
         }
         if st.locked == 0 {
             return fail(self, Reason::Unlocked, out);
@@ -576,7 +624,6 @@ impl Scheduler {
             }
             (t_cross as u64).saturating_sub(flight_ns)
         };
-        let id = fire_id(row, col);
         match self.cups[i].status {
             Status::Scheduled { t_fire_ns, revision } => {
                 if t_fire <= now_ns + correct_until {
@@ -585,26 +632,7 @@ impl Scheduler {
                     return;
                 }
                 if t_fire != t_fire_ns {
-                    self.cups[i].status = Status::Scheduled {
-                        t_fire_ns: t_fire,
-                        revision: revision + 1,
-                    };
-                    out.push(Action::Journal(Entry::Scheduled {
-                        fire_id: id,
-                        row,
-                        col,
-                        t_fire_ns: t_fire,
-                    }));
-                    out.push(Action::Fire(FireCommand {
-                        fire_id: id,
-                        t_fire_ns: t_fire,
-                        t_sent_ns: now_ns,
-                        row,
-                        col,
-                        flags: 0,
-                        revision: revision + 1,
-                        reserved: 0.0,
-                    }));
+                    self.schedule(i, t_fire, revision + 1, now_ns, out);
                 }
             }
             Status::Pending => {
@@ -613,26 +641,7 @@ impl Scheduler {
                     self.cups[i].tried = true;
                     return;
                 }
-                self.cups[i].status = Status::Scheduled {
-                    t_fire_ns: t_fire,
-                    revision: 0,
-                };
-                out.push(Action::Journal(Entry::Scheduled {
-                    fire_id: id,
-                    row,
-                    col,
-                    t_fire_ns: t_fire,
-                }));
-                out.push(Action::Fire(FireCommand {
-                    fire_id: id,
-                    t_fire_ns: t_fire,
-                    t_sent_ns: now_ns,
-                    row,
-                    col,
-                    flags: 0,
-                    revision: 0,
-                    reserved: 0.0,
-                }));
+                self.schedule(i, t_fire, 0, now_ns, out);
             }
             _ => {}
         }
@@ -647,6 +656,20 @@ impl Scheduler {
         self.commit(now_ns, out);
         for i in self.first_open..self.cups.len() {
             match self.cups[i].status {
+                // A fire this close to its time is at the printhead and goes off: a
+                // cancel would come too late, so it is on record as fired.
+                Status::Scheduled { t_fire_ns, .. }
+                    if t_fire_ns <= now_ns + (self.cfg.correct_until_us * 1e3) as u64 =>
+                {
+                    let c = &mut self.cups[i];
+                    c.status = Status::Fired { t_fire_ns };
+                    out.push(Action::Journal(Entry::Fired {
+                        fire_id: fire_id(c.row, c.col),
+                        row: c.row,
+                        col: c.col,
+                        t_fire_ns,
+                    }));
+                }
                 Status::Scheduled { .. } => {
                     self.cancel(i, now_ns, reason, out);
                     self.skip(i, reason, out);

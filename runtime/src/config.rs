@@ -202,6 +202,23 @@ pub struct SceneConfig {
 }
 
 impl SimConfig {
+    /// The true machine's stage: `sim.stage` (the data sheet's) with the true mass
+    /// (`mass_scale` times) and the floor vibration (`vibration_um`, `vibration_hz`, unless
+    /// `sim.stage.vibration` is given itself). sim-proc runs it; `servo lockstep` too.
+    pub fn true_stage(&self) -> Result<sim::stage::StageConfig> {
+        let mut stage = sim::stage::StageConfig::deserialize(toml::Value::Table(self.stage.clone()))
+            .map_err(|e| anyhow!("sim.stage: {e}"))?;
+        for m in stage.mass_kg.iter_mut() {
+            *m *= self.mass_scale;
+        }
+        if !self.stage.contains_key("vibration") {
+            stage.vibration.amplitude_um = [self.vibration_um; 2];
+            stage.vibration.frequency_hz = self.vibration_hz;
+        }
+        stage.validate().map_err(|e| anyhow!("sim.stage: {e}"))?;
+        Ok(stage)
+    }
+
     /// The simulated world's substrate and optics: the scene with the true pitch and the
     /// defects.
     pub fn world_scene(&self) -> sim::Scene {

@@ -44,16 +44,8 @@ pub struct RunArgs {
 /// `sim.stage` with the true mass (`sim.mass_scale` times the data sheet's) and the floor
 /// vibration (`sim.vibration_um`, `sim.vibration_hz`).
 pub fn stage_of(config: &Config) -> Result<(StageConfig, Motion)> {
-    let mut stage = StageConfig::deserialize(toml::Value::Table(config.sim.stage.clone()))
-        .map_err(|e| anyhow!("sim.stage: {e}"))?;
-    for m in stage.mass_kg.iter_mut() {
-        *m *= config.sim.mass_scale;
-    }
-    if !config.sim.stage.contains_key("vibration") {
-        stage.vibration.amplitude_um = [config.sim.vibration_um; 2];
-        stage.vibration.frequency_hz = config.sim.vibration_hz;
-    }
-    stage.validate().map_err(|e| anyhow!("sim.stage: {e}"))?;
+    let stage = config.sim.true_stage()?;
+
     let motion = if config.sim.motion.is_empty() {
         Motion::default()
     } else {

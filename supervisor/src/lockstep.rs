@@ -23,7 +23,7 @@ use print_proc::{Action, Entry, Scheduler};
 use servo_runtime::config::Config;
 use shm_schema::{control_mode, fire_flags, CentreSet, ControlState, FrameHeader, FrameMode, StageTruth};
 use sim::printhead::{Landing, PrintWorld, Printhead};
-use sim::stage::{Drive, Motion, StageConfig};
+use sim::stage::{Drive, Motion};
 use std::collections::HashMap;
 use vision_proc::live::{Worker, WorkerConfig};
 
@@ -62,22 +62,6 @@ pub struct Outcome {
     pub printed: usize,
 }
 
-/// The true machine's stage (as sim-proc builds it).
-fn true_stage(config: &Config) -> Result<StageConfig> {
-    use serde::Deserialize;
-    let mut stage = StageConfig::deserialize(toml::Value::Table(config.sim.stage.clone()))
-        .map_err(|e| anyhow!("sim.stage: {e}"))?;
-    for m in stage.mass_kg.iter_mut() {
-        *m *= config.sim.mass_scale;
-    }
-    if !config.sim.stage.contains_key("vibration") {
-        stage.vibration.amplitude_um = [config.sim.vibration_um; 2];
-        stage.vibration.frequency_hz = config.sim.vibration_hz;
-    }
-    stage.validate().map_err(|e| anyhow!("sim.stage: {e}"))?;
-    Ok(stage)
-}
-
 /// Runs the job of `config` to its end (or `max_s` of simulated time).
 pub fn run(config: &Config, lat: Latencies, lose: Option<DropFrame>, max_s: f64) -> Result<Outcome> {
     let ccfg = control_config_of(&config.control).map_err(|e| anyhow!(e))?;
@@ -90,7 +74,7 @@ pub fn run(config: &Config, lat: Latencies, lose: Option<DropFrame>, max_s: f64)
     let t0: u64 = 1_000_000_000;
 
     // The world.
-    let stage = true_stage(config)?;
+    let stage = config.sim.true_stage()?;
     let mut drive = Drive::new(stage, config.sim.seed, t0, ccfg.start_um).map_err(|e| anyhow!("sim.stage: {e}"))?;
     drive
         .follow(t0, Motion::Hold { at_um: ccfg.start_um })
@@ -110,7 +94,10 @@ pub fn run(config: &Config, lat: Latencies, lose: Option<DropFrame>, max_s: f64)
         .and_then(vision_proc::live::algorithm_from_code)
         .context("vision.algorithm")?;
     let mut worker = Worker::new(WorkerConfig::with_algorithm(algorithm));
-    let geometry = Geometry::default();
+    let geometry = Geometry {
+        nozzle_um: ccfg.nozzle_from_view_um,
+        ..Geometry::default()
+    };
     let mut control = Controller::new(ccfg, geometry, &job, period_ns).map_err(|e| anyhow!("job: {e}"))?;
     let mut actions = Vec::new();
     let mut print = Scheduler::new(pcfg, geometry, &job, &HashMap::new(), &mut actions);
@@ -275,6 +262,13 @@ pub fn run(config: &Config, lat: Latencies, lose: Option<DropFrame>, max_s: f64)
         &mut next_tick,
         t_last,
     );
+    // At the time limit the job is stopped: every open cup on record.
+    actions.clear();
+    print.finish(t_last, print_proc::Reason::JobStopped, &mut actions);
+    journal.extend(actions.drain(..).filter_map(|a| match a {
+        Action::Journal(e) => Some(e),
+        Action::Fire(_) => None,
+    }));
     let tally = print.tally();
     Ok(Outcome {
         frames,

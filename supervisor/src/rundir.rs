@@ -168,6 +168,7 @@ impl Drop for RunLock {
             "status.json",
             "status.json.tmp",
             "bench-raw.json",
+            "journal.jsonl",
             "lock",
         ] {
             let _ = std::fs::remove_file(self.dir.join(f));

@@ -76,3 +76,20 @@ fn blind_beyond_the_limit_stops_the_job_and_fires_nothing_blind() {
     assert_eq!(o.final_mode, shm_schema::control_mode::DONE, "{:?}", o.stop_reason);
     assert!(o.printed >= 185, "{} printed {:?}", o.printed, o.skipped);
 }
+
+#[test]
+fn a_nozzle_beside_the_camera_prints_where_the_cups_are() {
+    // The nozzle 60 µm below the image centre (stage axes): control plans the nozzle over
+    // the cups, print-proc aims it, the printhead judges where it pointed.
+    let o = lockstep::run(
+        &config("[control]\nnozzle_from_view_um = [0.0, 60.0]\n[job]\nrows = [0, 3]\n"),
+        Latencies::default(),
+        None,
+        30.0,
+    )
+    .expect("run");
+    assert_eq!(o.final_mode, shm_schema::control_mode::DONE, "{:?}", o.stop_reason);
+    assert!(o.printed >= 75, "{} of 80 printed, skipped {:?}", o.printed, o.skipped);
+    let (rms, _, max) = lockstep::placement(&o.landings, false);
+    assert!(max < 10.0 && rms < 2.0, "aim error rms {rms} max {max} µm");
+}

@@ -167,6 +167,11 @@ pub fn run(opts: &RunOptions) -> Result<RunResult, Failure> {
 
     let lock = RunLock::acquire(&opts.instance).map_err(|e| fail(1)(e.into()))?;
     let dir = lock.dir().to_path_buf();
+    // A run is a new job: a journal left by a run that did not clean up (killed) is not
+    // this job's (print-proc resumes from the journal within a run, after a restart).
+    if let Some(p) = &print {
+        let _ = std::fs::remove_file(&p.journal);
+    }
     let config_path = rundir::config_path(&dir);
     std::fs::write(&config_path, config.to_toml())
         .with_context(|| format!("writing {}", config_path.display()))

@@ -75,13 +75,17 @@ impl PrintCollect {
         let records = Journal::read(&self.journal).unwrap_or_default();
         let mut c = Cups::default();
         let mut skipped: BTreeMap<String, u64> = BTreeMap::new();
+        let dropped: std::collections::BTreeSet<(i32, i32)> = self.drops.iter().map(|d| (d.row, d.col)).collect();
         for (row, col) in self.job.cups() {
             c.total += 1;
             match records.get(&(row, col)) {
                 Some(CupRecord::Fired { .. }) => c.printed += 1,
-                // Scheduled and not cancelled, its firing not on record: the printhead
-                // fired it (print-proc stopped before its time passed).
-                Some(CupRecord::Uncertain { .. }) => c.printed += 1,
+                // Scheduled and not cancelled, its firing not on record (print-proc stopped
+                // first): printed if the printhead reports the drop.
+                Some(CupRecord::Uncertain { .. }) if dropped.contains(&(row, col)) => c.printed += 1,
+                Some(CupRecord::Uncertain { .. }) => {
+                    *skipped.entry("uncertain (no drop reported)".into()).or_insert(0) += 1
+                }
                 Some(CupRecord::Skipped { reason }) => *skipped.entry(reason.clone()).or_insert(0) += 1,
                 None => *skipped.entry("not reached".into()).or_insert(0) += 1,
             }

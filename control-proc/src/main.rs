@@ -74,7 +74,7 @@ fn run(cli: &Cli) -> Result<()> {
         .map_err(|e| anyhow!("attaching vision/centres: {e:?}"))?;
     let mut started = false;
     let mut last_seq = 0u64;
-    let send = |out: control_proc::Output, health: &mut Reporter, t_in: u64| -> Result<()> {
+    let send = |out: control_proc::Output, control: &Controller, health: &mut Reporter, t_in: u64| -> Result<()> {
         let mut state = out.state;
         state.t_published_ns = now_ns();
         commands.send(out.command)?;
@@ -82,6 +82,11 @@ fn run(cli: &Cli) -> Result<()> {
         let done = now_ns();
         health.processing.record_between(t_in, done);
         health.health.items += 1;
+        if state.mode != health.health.mode {
+            if let Some(why) = control.stopped_for() {
+                health.error(now_ns(), &format!("job stopped: {}", why.reason()));
+            }
+        }
         health.health.mode = state.mode;
         health.health.last_command_seq = out.command.seq;
         Ok(())
@@ -116,7 +121,7 @@ fn run(cli: &Cli) -> Result<()> {
                 }
                 health.latency.record_between(set.t_exposure_ns, now);
                 let out = control.on_centres(&set, now);
-                send(out, &mut health, now)?;
+                send(out, &control, &mut health, now)?;
                 got = true;
             }
             centres.drain_events();
@@ -128,7 +133,7 @@ fn run(cli: &Cli) -> Result<()> {
             let now = now_ns();
             health.health.late += 1;
             let out = control.on_missed(now);
-            send(out, &mut health, now)?;
+            send(out, &control, &mut health, now)?;
         }
         health.tick(now_ns());
     }

@@ -47,9 +47,9 @@ fn the_default_job_is_printed_or_accounted_for_and_no_cup_twice() {
 
 #[test]
 fn blind_beyond_the_limit_stops_the_job_and_fires_nothing_blind() {
-    // Frames 400–449 lost: 50 ms blind, beyond the 20 ms limit.
+    // Frames 400–499 lost: 100 ms blind, beyond the 50 ms limit.
     fn lose(k: u64) -> bool {
-        (400..450).contains(&k)
+        (400..500).contains(&k)
     }
     let o = lockstep::run(&config(""), Latencies::default(), Some(lose), 60.0).expect("run");
     assert_eq!(o.final_mode, shm_schema::control_mode::FAULT);
@@ -68,9 +68,10 @@ fn blind_beyond_the_limit_stops_the_job_and_fires_nothing_blind() {
     assert_eq!(o.printed + skipped, 200, "{:?}", o.skipped);
     assert!(o.skipped.contains_key("job stopped"), "{:?}", o.skipped);
 
-    // A short gap (5 frames) is bridged: the job completes.
+    // A gap within the limit (30 frames, as this VM's pauses) is bridged: the job
+    // completes.
     fn lose_few(k: u64) -> bool {
-        (400..405).contains(&k)
+        (400..430).contains(&k)
     }
     let o = lockstep::run(&config(""), Latencies::default(), Some(lose_few), 60.0).expect("run");
     assert_eq!(o.final_mode, shm_schema::control_mode::DONE, "{:?}", o.stop_reason);

@@ -7,7 +7,8 @@
 //!   service, with the settings all openers must agree on (safe overflow everywhere);
 //! - [`hist`]: latency histograms (hdrhistogram) and their percentiles;
 //! - [`health`]: the `health` heartbeat every process publishes;
-//! - [`config`]: the machine's TOML configuration, shared by `servo` and its children.
+//! - [`config`]: the machine's TOML configuration, shared by `servo` and its children;
+//! - [`sim_io`]: the simulation's messages to the `sim` crate's types.
 
 pub mod clock;
 pub mod config;
@@ -15,6 +16,7 @@ pub mod health;
 pub mod hist;
 pub mod ipc;
 pub mod rt;
+pub mod sim_io;
 
 pub use clock::{now_ns, sleep_until_ns};
 pub use config::Config;

@@ -16,10 +16,10 @@ use servo_runtime::config::Config;
 use servo_runtime::health::Reporter;
 use servo_runtime::ipc::{self, Inlet, Outlet};
 use servo_runtime::rt;
+use servo_runtime::sim_io::printhead_order;
 use servo_runtime::{now_ns, sleep_until_ns};
 use shm_schema::{
-    fire_flags, process_kind, process_state, service, DropReport, FireCommand, MotorCommand, StageTruth,
-    DEFAULT_INSTANCE,
+    process_kind, process_state, service, DropReport, FireCommand, MotorCommand, StageTruth, DEFAULT_INSTANCE,
 };
 use sim::printhead::{PrintWorld, Printhead};
 use sim::stage::{Drive, Motion, StageConfig};
@@ -55,31 +55,16 @@ pub fn stage_of(config: &Config) -> Result<(StageConfig, Motion)> {
     Ok((stage, motion))
 }
 
-/// The nozzle's offset from the image centre: the controller's calibrated value
-/// (`control.nozzle_from_view_um`), taken as exact.
-fn nozzle_of(config: &Config) -> Result<[f64; 2]> {
-    match config.control.get("nozzle_from_view_um") {
-        None => Ok([0.0; 2]),
-        Some(v) => <[f64; 2]>::deserialize(v.clone()).map_err(|e| anyhow!("control.nozzle_from_view_um: {e}")),
-    }
-}
-
-/// `control.start_um`: where the job starts (0 = the upper-left cup centred).
-fn start_of(config: &Config) -> Result<[f64; 2]> {
-    match config.control.get("start_um") {
-        None => Ok([0.0; 2]),
-        Some(v) => <[f64; 2]>::deserialize(v.clone()).map_err(|e| anyhow!("control.start_um: {e}")),
-    }
-}
-
 pub fn run(args: &RunArgs) -> Result<()> {
     let config = Config::load(args.config.as_deref())?;
     let (stage, mut motion) = stage_of(&config)?;
+    // The controller's calibrated nozzle offset (taken as exact) and the job's start.
+    let control = control_proc::controller::config_of(&config.control).map_err(|e| anyhow!(e))?;
     if args.job_start {
         // The job's start: the drive holds it on its own until control-proc commands
         // (homing through the loop is still to come, so the stage starts there).
         motion = Motion::Hold {
-            at_um: start_of(&config)?,
+            at_um: control.start_um,
         };
     }
     let rt = rt::apply_configured(&config, config.cores.sim, "sim-proc");
@@ -94,7 +79,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
         Printhead::new(config.sim.printhead, config.sim.seed),
         &config.sim.world_scene().substrate,
         config.sim.rotation_rad(),
-        nozzle_of(&config)?,
+        control.nozzle_from_view_um,
     );
     let mut history = TruthHistory::new();
     let mut landings = Vec::new();
@@ -131,14 +116,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
         fires.drain_events();
         fires.drain(|f| {
             world.head.command(
-                sim::printhead::Order {
-                    fire_id: f.fire_id,
-                    row: f.row,
-                    col: f.col,
-                    t_fire_ns: f.t_fire_ns,
-                    revision: f.revision,
-                    cancel: f.flags & fire_flags::CANCEL != 0,
-                },
+                printhead_order(&f),
                 // Received when sent (the hop is microseconds; this loop looks every tick).
                 f.t_sent_ns.min(now),
             )

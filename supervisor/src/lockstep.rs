@@ -12,6 +12,7 @@
 //! a command on arrival); print-proc schedules from control's state; the printhead fires
 //! at the scheduled times and judges each drop at the stage's true position.
 
+use crate::summary::ErrorUm;
 use anyhow::{anyhow, Context, Result};
 use camera_proc::source::{Exposure, FrameSource, SimSource, Window};
 use camera_proc::truth::TruthHistory;
@@ -21,7 +22,8 @@ use control_proc::{Controller, Geometry};
 use print_proc::schedule::config_of as print_config_of;
 use print_proc::{Action, Entry, Scheduler};
 use servo_runtime::config::Config;
-use shm_schema::{control_mode, fire_flags, CentreSet, ControlState, FrameHeader, FrameMode, StageTruth};
+use servo_runtime::sim_io::printhead_order;
+use shm_schema::{control_mode, CentreSet, ControlState, FrameHeader, FrameMode, StageTruth};
 use sim::printhead::{Landing, PrintWorld, Printhead};
 use sim::stage::{Drive, Motion};
 use std::collections::HashMap;
@@ -62,6 +64,41 @@ pub struct Outcome {
     pub printed: usize,
 }
 
+/// sim-proc's part: the drive, the truth it publishes on its tick grid (to the renderer,
+/// and the exact record the printhead judges against) and the printhead.
+struct World {
+    drive: Drive,
+    source: SimSource,
+    exact: TruthHistory,
+    world: PrintWorld,
+    landings: Vec<Landing>,
+    next_tick: u64,
+    tick_ns: u64,
+}
+
+impl World {
+    /// Advances to `t`: each tick publishes the truth and judges the drops landed by then.
+    fn advance(&mut self, t: u64) {
+        while self.next_tick <= t {
+            self.drive.advance(self.next_tick);
+            let d = self.drive.truth();
+            let s = StageTruth {
+                t_ns: d.t_ns,
+                pos_um: d.position_um,
+                vel_um_s: d.velocity_um_s,
+                ..StageTruth::default()
+            };
+            self.source.truth.push(s);
+            self.exact.push(s);
+            let exact = &self.exact;
+            self.world
+                .land(self.next_tick, |tl| exact.position_at(tl), &mut self.landings);
+            self.next_tick += self.tick_ns;
+        }
+        self.drive.advance(t);
+    }
+}
+
 /// Runs the job of `config` to its end (or `max_s` of simulated time).
 pub fn run(config: &Config, lat: Latencies, lose: Option<DropFrame>, max_s: f64) -> Result<Outcome> {
     let ccfg = control_config_of(&config.control).map_err(|e| anyhow!(e))?;
@@ -80,14 +117,22 @@ pub fn run(config: &Config, lat: Latencies, lose: Option<DropFrame>, max_s: f64)
         .follow(t0, Motion::Hold { at_um: ccfg.start_um })
         .map_err(|e| anyhow!("{e}"))?;
     let scene = config.sim.world_scene();
-    let mut world = PrintWorld::new(
+    let world = PrintWorld::new(
         Printhead::new(config.sim.printhead, config.sim.seed),
         &scene.substrate,
         config.sim.rotation_rad(),
         ccfg.nozzle_from_view_um,
     );
-    let mut source = SimSource::new(scene, config.sim.rotation_rad(), config.sim.seed ^ 0xca3e_0000);
-    let mut exact = TruthHistory::new();
+    let mut sim = World {
+        drive,
+        source: SimSource::new(scene, config.sim.rotation_rad(), config.sim.seed ^ 0xca3e_0000),
+        exact: TruthHistory::new(),
+        world,
+        landings: Vec::new(),
+        next_tick: t0,
+        tick_ns,
+    };
+    let command_delay_ns = (ccfg.command_delay_us * 1e3) as u64;
 
     // The machine.
     let algorithm = servo_runtime::config::vision_algorithm(&config.vision.algorithm)
@@ -113,41 +158,11 @@ pub fn run(config: &Config, lat: Latencies, lose: Option<DropFrame>, max_s: f64)
     };
     let mut pixels = vec![0u8; window.width as usize * window.height as usize];
     let mut set = CentreSet::default();
-    let mut landings = Vec::new();
     let mut tracking = Vec::new();
-    let mut next_tick = t0;
     let mut started = false;
     let mut frames = 0u64;
     let mut last_state = ControlState::default();
     let end_ns = t0 + (max_s * 1e9) as u64;
-
-    let publish_truth = |drive: &Drive, source: &mut SimSource, exact: &mut TruthHistory| {
-        let t = drive.truth();
-        let s = StageTruth {
-            t_ns: t.t_ns,
-            pos_um: t.position_um,
-            vel_um_s: t.velocity_um_s,
-            ..StageTruth::default()
-        };
-        source.truth.push(s);
-        exact.push(s);
-    };
-    // Advances the world to `t`: ticks publish the truth, fires are judged as they land.
-    let advance = |drive: &mut Drive,
-                   source: &mut SimSource,
-                   exact: &mut TruthHistory,
-                   world: &mut PrintWorld,
-                   landings: &mut Vec<Landing>,
-                   next_tick: &mut u64,
-                   t: u64| {
-        while *next_tick <= t {
-            drive.advance(*next_tick);
-            publish_truth(drive, source, exact);
-            world.land(*next_tick, |tl| exact.position_at(tl), landings);
-            *next_tick += tick_ns;
-        }
-        drive.advance(t);
-    };
 
     let mut k = 1u64;
     loop {
@@ -155,15 +170,7 @@ pub fn run(config: &Config, lat: Latencies, lose: Option<DropFrame>, max_s: f64)
         if t_end > end_ns {
             break;
         }
-        advance(
-            &mut drive,
-            &mut source,
-            &mut exact,
-            &mut world,
-            &mut landings,
-            &mut next_tick,
-            t_end,
-        );
+        sim.advance(t_end);
         let exposure = Exposure {
             seq: k,
             t_start_ns: t_end - exposure_ns,
@@ -174,7 +181,7 @@ pub fn run(config: &Config, lat: Latencies, lose: Option<DropFrame>, max_s: f64)
         let lost = lose.is_some_and(|f| f(k));
         let mut got = false;
         if !lost {
-            if let Ok(Some(_)) = source.capture(&window, &exposure, &mut pixels) {
+            if let Ok(Some(_)) = sim.source.capture(&window, &exposure, &mut pixels) {
                 let header = FrameHeader {
                     seq: k,
                     t_exposure_ns: exposure.t_mid_ns,
@@ -190,15 +197,7 @@ pub fn run(config: &Config, lat: Latencies, lose: Option<DropFrame>, max_s: f64)
             }
         }
         // The world runs on to the moment control computes.
-        advance(
-            &mut drive,
-            &mut source,
-            &mut exact,
-            &mut world,
-            &mut landings,
-            &mut next_tick,
-            t_centres,
-        );
+        sim.advance(t_centres);
         if !started {
             control.start(t_centres);
             started = true;
@@ -209,13 +208,12 @@ pub fn run(config: &Config, lat: Latencies, lose: Option<DropFrame>, max_s: f64)
         } else {
             control.on_missed(t_centres)
         };
-        let t_cmd = t_centres + (control_delay_us(config) * 1e3) as u64;
-        drive.command(t_cmd, out.command.force_n);
+        sim.drive.command(t_centres + command_delay_ns, out.command.force_n);
         frames += 1;
         last_state = out.state;
         // Diagnostics: the estimate against the truth at the same exposure.
         if out.state.mode == control_mode::SERVO && out.state.t_ns == exposure.t_mid_ns {
-            if let Some(p) = exact.position_at(out.state.t_ns) {
+            if let Some(p) = sim.exact.position_at(out.state.t_ns) {
                 tracking.push((
                     out.state.t_ns,
                     out.state.tracking_um,
@@ -230,22 +228,12 @@ pub fn run(config: &Config, lat: Latencies, lose: Option<DropFrame>, max_s: f64)
         for a in actions.drain(..) {
             match a {
                 Action::Journal(e) => journal.push(e),
-                Action::Fire(f) => world.head.command(
-                    sim::printhead::Order {
-                        fire_id: f.fire_id,
-                        row: f.row,
-                        col: f.col,
-                        t_fire_ns: f.t_fire_ns,
-                        revision: f.revision,
-                        cancel: f.flags & fire_flags::CANCEL != 0,
-                    },
-                    t_print,
-                ),
+                Action::Fire(f) => sim.world.head.command(printhead_order(&f), t_print),
             }
         }
         if matches!(out.state.mode, control_mode::DONE | control_mode::FAULT)
             && print.done()
-            && world.head.pending() == 0
+            && sim.world.head.pending() == 0
         {
             break;
         }
@@ -253,15 +241,7 @@ pub fn run(config: &Config, lat: Latencies, lose: Option<DropFrame>, max_s: f64)
     }
     // Let the last drops land.
     let t_last = t0 + k * period_ns + 5 * period_ns;
-    advance(
-        &mut drive,
-        &mut source,
-        &mut exact,
-        &mut world,
-        &mut landings,
-        &mut next_tick,
-        t_last,
-    );
+    sim.advance(t_last);
     // At the time limit the job is stopped: every open cup on record.
     actions.clear();
     print.finish(t_last, print_proc::Reason::JobStopped, &mut actions);
@@ -273,7 +253,7 @@ pub fn run(config: &Config, lat: Latencies, lose: Option<DropFrame>, max_s: f64)
     Ok(Outcome {
         frames,
         duration_s: (k * period_ns) as f64 * 1e-9,
-        landings,
+        landings: sim.landings,
         journal,
         tracking,
         final_mode: last_state.mode,
@@ -284,25 +264,18 @@ pub fn run(config: &Config, lat: Latencies, lose: Option<DropFrame>, max_s: f64)
     })
 }
 
-fn control_delay_us(config: &Config) -> f64 {
-    control_config_of(&config.control).map_or(50.0, |c| c.command_delay_us)
-}
-
-/// Placement statistics of a run: RMS, p99 and max of the aim error's length, µm.
+/// Placement statistics of a run: RMS, p99 and max of the aim (or landed) error's length,
+/// µm; NaN without drops.
 pub fn placement(landings: &[Landing], landed: bool) -> (f64, f64, f64) {
-    let mut e: Vec<f64> = landings
-        .iter()
-        .map(|l| {
-            let v = if landed { l.landed_error_um } else { l.aim_error_um };
-            v[0].hypot(v[1])
-        })
-        .filter(|v| v.is_finite())
-        .collect();
-    if e.is_empty() {
-        return (f64::NAN, f64::NAN, f64::NAN);
-    }
-    e.sort_by(f64::total_cmp);
-    let rms = (e.iter().map(|v| v * v).sum::<f64>() / e.len() as f64).sqrt();
-    let p99 = e[((e.len() as f64 * 0.99).ceil() as usize).clamp(1, e.len()) - 1];
-    (rms, p99, e[e.len() - 1])
+    let e = ErrorUm::of(
+        landings
+            .iter()
+            .map(|l| {
+                let v = if landed { l.landed_error_um } else { l.aim_error_um };
+                v[0].hypot(v[1])
+            })
+            .collect(),
+    );
+    let nan = |v: Option<f64>| v.unwrap_or(f64::NAN);
+    (nan(e.rms), nan(e.p99), nan(e.max))
 }

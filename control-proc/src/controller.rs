@@ -16,11 +16,12 @@
 
 use crate::encoder::{self, EncoderConfig, NoReading, Reading};
 use crate::geometry::Geometry;
+use crate::home::{HomeConfig, HomeEvent, HomeFailure, HomeRun};
 use crate::job::JobConfig;
 use crate::kalman::{Estimator, FilterConfig, State};
 use crate::trajectory::{PlanError, Purpose, Reference, Trajectory};
 use serde::{Deserialize, Serialize};
-use shm_schema::{control_mode, purpose, CentreSet, ControlState, MotorCommand};
+use shm_schema::{control_mode, purpose, CameraCommand, CentreSet, ControlState, FrameMode, MotorCommand};
 use std::collections::HashMap;
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -73,6 +74,8 @@ pub struct ControlConfig {
     pub angle_frames: f64,
     pub filter: FilterConfig,
     pub encoder: EncoderConfig,
+    /// Calibration and homing before the job.
+    pub home: HomeConfig,
 }
 
 impl Default for ControlConfig {
@@ -99,6 +102,7 @@ impl Default for ControlConfig {
             angle_frames: 200.0,
             filter: FilterConfig::default(),
             encoder: EncoderConfig::default(),
+            home: HomeConfig::default(),
         }
     }
 }
@@ -122,26 +126,45 @@ impl ControlConfig {
         {
             return Err("control.filter: noise figures must be > 0".into());
         }
-        Ok(())
+        self.home.validate()
     }
 }
 
 /// Why the job ended early.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Stop {
     Blind,
     LockLost,
     Tracking,
+    /// Calibration refused, or homing failed.
+    Home(HomeFailure),
+    /// The job could not be planned from where homing ended.
+    Plan,
 }
 
 impl Stop {
-    pub fn reason(self) -> &'static str {
+    pub fn reason(self) -> String {
         match self {
-            Stop::Blind => "blind too long",
-            Stop::LockLost => "lock lost",
-            Stop::Tracking => "tracking error beyond the limit",
+            Stop::Blind => "blind too long".into(),
+            Stop::LockLost => "lock lost".into(),
+            Stop::Tracking => "tracking error beyond the limit".into(),
+            Stop::Home(f) => f.to_string(),
+            Stop::Plan => "the job does not fit the substrate from where homing ended".into(),
         }
     }
+}
+
+/// How homing went, for the report.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Homed {
+    /// From the first full frame to servoing on the ROI, s.
+    pub time_s: f64,
+    pub moves: usize,
+    /// The ROI's origin on the sensor, px.
+    pub roi_offset: [usize; 2],
+    /// How far the first full frame's estimate was from the absolute position, µm (the
+    /// cups counted from the first upper-left cup to the substrate's corner).
+    pub origin_shift_um: [f64; 2],
 }
 
 /// A controlled stop from a state: constant deceleration along the velocity.
@@ -205,6 +228,13 @@ pub struct Controller {
     settle_count: u32,
     held_ns: u64,
     last_step_ns: u64,
+    job: JobConfig,
+    /// Homing under way (or done, waiting for the ROI's frames).
+    home: Option<HomeRun>,
+    homed: Option<Homed>,
+    origin_shift_um: [f64; 2],
+    /// A camera command to send with this step's output.
+    camera: Option<CameraCommand>,
 }
 
 /// What one step produces.
@@ -212,6 +242,8 @@ pub struct Controller {
 pub struct Output {
     pub command: MotorCommand,
     pub state: ControlState,
+    /// Switch the camera (homing's full frames → the ROI it chose).
+    pub camera: Option<CameraCommand>,
 }
 
 impl Controller {
@@ -223,10 +255,7 @@ impl Controller {
         // The start, at the angle known now (0 until frames measure it; the default start
         // is 0, where the angle does not matter).
         let start_substrate = g.substrate_of(cfg.start_um);
-        // The planned accelerations leave 40 % of each drive's force for the model's
-        // errors (a heavier carriage, friction) and the feedback.
-        let accel = std::array::from_fn(|i| 0.6 * cfg.force_limit_n[i] / cfg.model_mass_kg[i]);
-        let traj = Trajectory::plan_limited(job, &g, start_substrate, accel)?;
+        let traj = Trajectory::plan_limited(job, &g, start_substrate, accel_limits(&cfg))?;
         Ok(Self {
             est: Estimator::new(cfg.model_mass_kg, period_ns as f64 * 1e-9, &cfg.filter),
             cfg,
@@ -253,7 +282,37 @@ impl Controller {
             settle_count: 0,
             held_ns: 0,
             last_step_ns: 0,
+            job: job.clone(),
+            home: None,
+            homed: None,
+            origin_shift_um: [0.0; 2],
+            camera: None,
         })
+    }
+
+    /// Calibrates and homes on full frames (`vga_period_ns` apart) before the job, if
+    /// `home.enabled`: the camera command to send first (full frames), `None` otherwise.
+    pub fn with_homing(&mut self, vga_period_ns: u64) -> Option<CameraCommand> {
+        if !self.cfg.home.enabled {
+            return None;
+        }
+        self.home = Some(HomeRun::new(self.cfg.home, vga_period_ns));
+        self.est = Estimator::new(self.cfg.model_mass_kg, vga_period_ns as f64 * 1e-9, &self.cfg.filter);
+        Some(CameraCommand {
+            seq: 1,
+            mode: FrameMode::Vga as u32,
+            ..CameraCommand::default()
+        })
+    }
+
+    /// Homing's outcome once servoing has started on the ROI.
+    pub fn homed(&self) -> Option<Homed> {
+        self.homed
+    }
+
+    /// Whether the loop is still homing.
+    pub fn homing(&self) -> bool {
+        self.home.is_some()
     }
 
     pub fn trajectory(&self) -> &Trajectory {
@@ -279,6 +338,14 @@ impl Controller {
     /// Locks at the start position (at rest) at `t_ns`; the trajectory starts
     /// `start_hold_ms` later.
     pub fn start(&mut self, t_ns: u64) {
+        if let Some(h) = &mut self.home {
+            // The estimate starts with the first full frame that shows cups.
+            h.t_start_ns = t_ns;
+            self.last_measured_ns = t_ns;
+            self.locked = false;
+            self.mode = control_mode::HOME;
+            return;
+        }
         self.est.reset(t_ns, self.cfg.start_um, [0.0; 2]);
         self.t_traj_ns = t_ns + (self.cfg.start_hold_ms * 1e6) as u64;
         self.last_measured_ns = t_ns;
@@ -290,6 +357,9 @@ impl Controller {
     fn reference(&self, t_ns: u64) -> (Reference, usize, Purpose) {
         if let Some(r) = &self.stop_ramp {
             return (r.reference(t_ns), self.traj.segments.len(), Purpose::End);
+        }
+        if let Some(h) = &self.home {
+            return (h.reference(t_ns), 0, Purpose::Approach);
         }
         let t_s = if t_ns >= self.t_traj_ns {
             (t_ns - self.t_traj_ns) as f64 * 1e-9
@@ -369,44 +439,158 @@ impl Controller {
 
     /// A centre set arrived at `now_ns`.
     pub fn on_centres(&mut self, set: &CentreSet, now_ns: u64) -> Output {
+        if self.home.is_some() {
+            return self.on_home_centres(set, now_ns);
+        }
         self.track_angle(set);
         let mut measured = false;
-        if self.est.started() && set.t_exposure_ns > self.est.time_ns() {
-            let predicted = self.est.predict(set.t_exposure_ns);
-            match encoder::read(
-                &self.geometry,
-                &self.cfg.encoder,
-                set,
-                predicted.pos_um,
-                &mut self.scratch,
-            ) {
-                Ok(reading) => {
-                    self.est.correct(set.t_exposure_ns, reading.pos_um);
-                    let post = self.est.posterior().pos_um;
-                    for &(cell, p, _) in &self.scratch {
-                        let e = [post[0] - p[0], post[1] - p[1]];
-                        if e[0].abs() <= self.cfg.encoder.outlier_um && e[1].abs() <= self.cfg.encoder.outlier_um {
-                            let entry = self.cup_offsets.entry(cell).or_insert(([0.0; 2], 0));
-                            entry.0[0] += e[0];
-                            entry.0[1] += e[1];
-                            entry.1 += 1;
-                        }
+        if self.est.started() && set.t_exposure_ns > self.est.time_ns() && set.mode == FrameMode::Roi as u8 {
+            measured = self.measure(set);
+            if measured {
+                let post = self.est.posterior().pos_um;
+                for &(cell, p, _) in &self.scratch {
+                    let e = [post[0] - p[0], post[1] - p[1]];
+                    if e[0].abs() <= self.cfg.encoder.outlier_um && e[1].abs() <= self.cfg.encoder.outlier_um {
+                        let entry = self.cup_offsets.entry(cell).or_insert(([0.0; 2], 0));
+                        entry.0[0] += e[0];
+                        entry.0[1] += e[1];
+                        entry.1 += 1;
                     }
-                    self.last_reading = Some(reading);
-                    self.last_measured_ns = set.t_exposure_ns;
-                    self.frame_seq = set.seq;
-                    self.blind_frames = 0;
-                    self.refused_frames = 0;
-                    measured = true;
                 }
-                Err(NoReading::Ambiguous) => self.refused_frames += 1,
-                Err(NoReading::NoCups) => {}
             }
         }
         if !measured {
             self.blind_frames += 1;
         }
         self.step(now_ns)
+    }
+
+    /// The encoder's reading of `set` corrects the estimate; false if it gave none.
+    fn measure(&mut self, set: &CentreSet) -> bool {
+        let predicted = self.est.predict(set.t_exposure_ns);
+        match encoder::read(
+            &self.geometry,
+            &self.cfg.encoder,
+            set,
+            predicted.pos_um,
+            &mut self.scratch,
+        ) {
+            Ok(reading) => {
+                self.est.correct(set.t_exposure_ns, reading.pos_um);
+                self.last_reading = Some(reading);
+                self.last_measured_ns = set.t_exposure_ns;
+                self.frame_seq = set.seq;
+                self.blind_frames = 0;
+                self.refused_frames = 0;
+                true
+            }
+            Err(NoReading::Ambiguous) => {
+                self.refused_frames += 1;
+                false
+            }
+            Err(NoReading::NoCups) => false,
+        }
+    }
+
+    /// A centre set while homing: full frames measure and step homing; once homed, the
+    /// first ROI frame starts the job.
+    fn on_home_centres(&mut self, set: &CentreSet, now_ns: u64) -> Output {
+        let homed = self.home.as_ref().is_some_and(|h| h.result.is_some());
+        if homed && set.mode == FrameMode::Roi as u8 && self.stop_ramp.is_none() {
+            self.finish_homing(now_ns);
+            return self.on_centres(set, now_ns);
+        }
+        if set.mode != FrameMode::Vga as u8 || self.stop_ramp.is_some() {
+            self.blind_frames += 1;
+            return self.step(now_ns);
+        }
+        self.track_angle(set);
+        let mut measured = false;
+        if !self.est.started() {
+            let Some(h) = self.home.as_mut() else {
+                return self.step(now_ns);
+            };
+            if let Some(p0) = h.origin_of(&self.geometry, set) {
+                self.est.reset(set.t_exposure_ns, p0, [0.0; 2]);
+                self.locked = true;
+                self.last_measured_ns = set.t_exposure_ns;
+                self.frame_seq = set.seq;
+                self.blind_frames = 0;
+                measured = true;
+            }
+        } else if set.t_exposure_ns > self.est.time_ns() {
+            measured = self.measure(set);
+            if measured && self.home.as_ref().is_some_and(|h| h.parked(set.t_exposure_ns)) {
+                let p = self.est.posterior().pos_um;
+                self.est.reset(set.t_exposure_ns, p, [0.0; 2]);
+            }
+        }
+        if measured || !self.est.started() {
+            let post = self.est.posterior().pos_um;
+            let mut shift = [0.0; 2];
+            let g = self.geometry;
+            let ev = match self.home.as_mut() {
+                Some(h) => h.on_frame(&g, set, post, set.t_exposure_ns, &mut shift),
+                None => HomeEvent::None,
+            };
+            if shift != [0.0; 2] {
+                self.est.shift(shift);
+                self.origin_shift_um = [self.origin_shift_um[0] + shift[0], self.origin_shift_um[1] + shift[1]];
+            }
+            match ev {
+                HomeEvent::Done(r) => {
+                    self.camera = Some(CameraCommand {
+                        seq: 2,
+                        mode: FrameMode::Roi as u32,
+                        width: self.geometry.roi_px[0] as u32,
+                        height: self.geometry.roi_px[1] as u32,
+                        offset_x: r.roi_offset[0] as i32,
+                        offset_y: r.roi_offset[1] as i32,
+                        fps: 0.0,
+                    });
+                }
+                HomeEvent::Failed(f) => self.begin_stop(now_ns, Some(Stop::Home(f))),
+                _ => {}
+            }
+        }
+        if !measured {
+            self.blind_frames += 1;
+        }
+        self.step(now_ns)
+    }
+
+    /// Homed, and the ROI's frames have come: the filter takes the ROI's rate, the
+    /// geometry the ROI homing chose, and the job is planned from where the stage rests.
+    fn finish_homing(&mut self, now_ns: u64) {
+        let Some(h) = self.home.take() else {
+            return;
+        };
+        let Some(r) = h.result else {
+            return;
+        };
+        // At rest, held by static friction: the ROI's filter starts there with no velocity
+        // and no disturbance.
+        let post = self.est.posterior();
+        self.est = Estimator::new(self.cfg.model_mass_kg, self.period_ns as f64 * 1e-9, &self.cfg.filter);
+        self.est.reset(post.t_ns, post.pos_um, [0.0; 2]);
+        self.geometry.roi_offset_px = [r.roi_offset[0] as f64, r.roi_offset[1] as f64];
+        let start = self.geometry.substrate_of(h.target_um());
+        match Trajectory::plan_limited(&self.job, &self.geometry, start, accel_limits(&self.cfg)) {
+            Ok(t) => self.traj = t,
+            Err(_) => self.begin_stop(now_ns, Some(Stop::Plan)),
+        }
+        self.t_traj_ns = now_ns + (self.cfg.start_hold_ms * 1e6) as u64;
+        self.blind_frames = 0;
+        self.refused_frames = 0;
+        if self.stop_ramp.is_none() {
+            self.mode = control_mode::SERVO;
+        }
+        self.homed = Some(Homed {
+            time_s: now_ns.saturating_sub(h.t_start_ns) as f64 * 1e-9,
+            moves: r.moves,
+            roi_offset: r.roi_offset,
+            origin_shift_um: self.origin_shift_um,
+        });
     }
 
     /// A frame period passed at `now_ns` without a centre set.
@@ -440,14 +624,21 @@ impl Controller {
         // Modes and safety.
         if started && !matches!(self.mode, control_mode::FAULT | control_mode::DONE) {
             let blind_ns = now_ns.saturating_sub(self.last_measured_ns);
+            let blind_limit_ms = if self.home.is_some() {
+                self.cfg.home.blind_limit_ms
+            } else {
+                self.cfg.blind_limit_ms
+            };
             if self.refused_frames >= self.cfg.encoder.unlock_frames {
                 self.locked = false;
                 self.begin_stop(now_ns, Some(Stop::LockLost));
-            } else if blind_ns as f64 > self.cfg.blind_limit_ms * 1e6 {
+            } else if blind_ns as f64 > blind_limit_ms * 1e6 {
                 self.begin_stop(now_ns, Some(Stop::Blind));
             }
             if self.stop_ramp.is_none() {
-                self.mode = if self.blind_frames > 0 {
+                self.mode = if self.home.is_some() {
+                    control_mode::HOME
+                } else if self.blind_frames > 0 {
                     control_mode::BLIND
                 } else {
                     control_mode::SERVO
@@ -455,7 +646,7 @@ impl Controller {
             }
         }
         // A dwell waits, its clock held, until the stage has settled at the cup.
-        if started && self.stop_ramp.is_none() && self.last_step_ns > 0 {
+        if started && self.stop_ramp.is_none() && self.home.is_none() && self.last_step_ns > 0 {
             let (_, seg, purp) = self.reference(now_ns);
             if matches!(purp, Purpose::Dwell { .. }) && self.settled_segment != Some(seg) {
                 let post = self.est.posterior();
@@ -498,11 +689,19 @@ impl Controller {
             && tracking[0].hypot(tracking[1]) > self.cfg.max_tracking_um
             && self.blind_frames == 0
         {
-            self.begin_stop(now_ns, Some(Stop::Tracking));
+            match self.home.as_mut() {
+                // Homing starts over from where the stage comes to rest (a few times).
+                Some(h) if h.aborted() < 3 => h.abort_move(post.pos_um),
+                _ => self.begin_stop(now_ns, Some(Stop::Tracking)),
+            }
         }
         // End of the trajectory: hold, then done.
         let end_s = self.traj.duration_s();
-        if started && self.stop_ramp.is_none() && t_act > self.t_traj_ns + (end_s * 1e9) as u64 + 20_000_000 {
+        if started
+            && self.stop_ramp.is_none()
+            && self.home.is_none()
+            && t_act > self.t_traj_ns + (end_s * 1e9) as u64 + 20_000_000
+        {
             self.mode = control_mode::DONE;
         }
         if let Some(ramp) = &self.stop_ramp {
@@ -515,8 +714,16 @@ impl Controller {
             }
         }
         let mut force = [0.0; 2];
-        if started {
-            let w = 2.0 * std::f64::consts::PI * self.cfg.bandwidth_hz;
+        let parked = self.stop_ramp.is_none() && self.home.as_ref().is_some_and(|h| h.parked(t_act));
+        if started && parked {
+            self.est.apply(t_act, [0.0; 2]);
+        } else if started {
+            let bandwidth = if self.home.is_some() {
+                self.cfg.home.bandwidth_hz
+            } else {
+                self.cfg.bandwidth_hz
+            };
+            let w = 2.0 * std::f64::consts::PI * bandwidth;
             let mut net = [0.0; 2];
             for i in 0..2 {
                 let m = self.cfg.model_mass_kg[i] * 1e-6; // N per µm/s²
@@ -580,8 +787,15 @@ impl Controller {
                 reserved: 0,
             },
             state,
+            camera: self.camera.take(),
         }
     }
+}
+
+/// The planned accelerations leave 40 % of each drive's force for the model's errors (a
+/// heavier carriage, friction) and the feedback.
+fn accel_limits(cfg: &ControlConfig) -> [f64; 2] {
+    std::array::from_fn(|i| 0.6 * cfg.force_limit_n[i] / cfg.model_mass_kg[i])
 }
 
 /// `[control]` of the configuration, typed and checked.

@@ -23,8 +23,10 @@ pub struct Geometry {
     pub pitch_um: [f64; 2],
     /// Nominal cup size, µm.
     pub cup_size_um: [f64; 2],
-    /// The ROI the camera servos with, px.
+    /// The ROI the camera servos with, px, and its origin (top-left pixel) on the sensor:
+    /// centred by default, where homing puts it after homing.
     pub roi_px: [f64; 2],
+    pub roi_offset_px: [f64; 2],
     /// Object-side pixel size, µm.
     pub um_per_px: f64,
     /// Substrate rotation in stage axes (and in the image), rad.
@@ -39,6 +41,7 @@ impl Default for Geometry {
             pitch_um: [264.0, 90.0],
             cup_size_um: [216.0, 66.0],
             roi_px: [132.0, 45.0],
+            roi_offset_px: [263.0, 224.0],
             um_per_px: 6.0,
             angle_rad: 0.0,
             nozzle_um: [0.0; 2],
@@ -87,12 +90,21 @@ impl Geometry {
         [p[0] - self.nozzle_um[0], p[1] - self.nozzle_um[1]]
     }
 
-    /// How far the view may go beyond the substrate's outer cups with a whole column
-    /// (x) or row (y) of cups still inside the ROI, 2 px from its edge, µm.
-    pub fn view_margin_um(&self) -> [f64; 2] {
-        std::array::from_fn(|i| {
+    /// How far the view may go beyond the substrate's first (`[0]`) and last (`[1]`) cups
+    /// with a whole column (x) or row (y) of them still inside the ROI, 2 px from its edge,
+    /// µm, per axis. An ROI off the sensor's centre sees farther to one side.
+    pub fn view_margin_um(&self) -> [[f64; 2]; 2] {
+        let shift = self.offset_um([
+            self.roi_offset_px[0] + 0.5 * (self.roi_px[0] - 1.0),
+            self.roi_offset_px[1] + 0.5 * (self.roi_px[1] - 1.0),
+        ]);
+        let m: [f64; 2] = std::array::from_fn(|i| {
             (0.5 * self.roi_px[i] - 0.5 * self.cup_size_um[i] / self.um_per_px - 2.0).max(0.0) * self.um_per_px
-        })
+        });
+        [
+            [(m[0] + shift[0]).max(0.0), (m[1] + shift[1]).max(0.0)],
+            [(m[0] - shift[0]).max(0.0), (m[1] - shift[1]).max(0.0)],
+        ]
     }
 
     /// The nearest cup (row, col) to substrate point `s`, and the remainder (s minus the

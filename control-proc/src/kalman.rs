@@ -203,6 +203,14 @@ impl Estimator {
         self.started = true;
     }
 
+    /// Moves the position's origin: the estimate becomes `pos + delta_um` (homing learns
+    /// which cup it has counted from).
+    pub fn shift(&mut self, delta_um: [f64; 2]) {
+        for a in 0..2 {
+            self.axes[a].x[0] += delta_um[a];
+        }
+    }
+
     /// The force `force_n` takes effect at `t_ns` (not before the last one).
     pub fn apply(&mut self, t_ns: u64, force_n: [f64; 2]) {
         let t = self.inputs.back().map_or(t_ns, |l| l.0.max(t_ns));

@@ -342,13 +342,13 @@ impl Trajectory {
     fn check_limits(&self, job: &JobConfig) -> Result<(), PlanError> {
         let g = &self.geometry;
         // 20 µm inside what the ROI allows: room for the tracking error of a turnaround.
-        let margin = g.view_margin_um().map(|m| (m - 20.0).max(0.0));
+        let [lo, hi] = g.view_margin_um().map(|s| s.map(|m| (m - 20.0).max(0.0)));
         let max = g.cup_um(job.substrate_cups[0] - 1, job.substrate_cups[1] - 1);
         let mut t = 0.0;
         while t <= self.duration_s() {
             let (seg, r) = self.substrate_reference(t);
             let p = r.pos_um;
-            if p[0] < -margin[0] || p[1] < -margin[1] || p[0] > max[0] + margin[0] || p[1] > max[1] + margin[1] {
+            if p[0] < -lo[0] || p[1] < -lo[1] || p[0] > max[0] + hi[0] || p[1] > max[1] + hi[1] {
                 let what = match seg.purpose {
                     Purpose::Approach => "the approach",
                     Purpose::Pass { .. } => "a pass",

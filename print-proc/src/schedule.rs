@@ -28,7 +28,7 @@
 use crate::journal::{CupRecord, Entry};
 use control_proc::{Geometry, JobConfig, JobMode};
 use serde::{Deserialize, Serialize};
-use shm_schema::{control_mode, fire_flags, purpose, CentreSet, ControlState, CupState, FireCommand};
+use shm_schema::{control_mode, fire_flags, purpose, CentreSet, ControlState, CupState, FireCommand, FrameMode};
 use std::collections::{HashMap, VecDeque};
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -356,7 +356,12 @@ impl Scheduler {
         }
         if let Some(pos) = self.sets.iter().position(|s| s.seq == st.frame_seq) {
             let set = self.sets[pos];
-            if set.t_exposure_ns == st.t_ns {
+            // Homing's full frames count cups from a provisional origin: not the job's.
+            let servoing = !matches!(
+                st.mode,
+                control_mode::HOME | control_mode::CALIBRATE | control_mode::IDLE
+            );
+            if set.t_exposure_ns == st.t_ns && set.mode == FrameMode::Roi as u8 && servoing {
                 self.observe(&set, st);
             }
             self.sets.drain(..=pos);
@@ -378,6 +383,13 @@ impl Scheduler {
         }
         if matches!(st.mode, control_mode::DONE | control_mode::FAULT) {
             self.finish(now_ns, Reason::JobStopped, out);
+            return;
+        }
+        // Not yet at the job (calibrating, homing).
+        if matches!(
+            st.mode,
+            control_mode::HOME | control_mode::CALIBRATE | control_mode::IDLE
+        ) {
             return;
         }
         let horizon_ns = (self.cfg.horizon_ms * 1e6) as u64;

@@ -168,6 +168,11 @@ pub struct SimConfig {
     /// Share of defective cups (missing or broken, half each), on top of
     /// `sim.scene.p_missing` and `p_broken`.
     pub defect_fraction: f64,
+    /// Where the stage is when the run starts, µm from the homed position (the
+    /// substrate's corner cup at the image centre): where the loader left it. Homing
+    /// finds the corner from there (`control.home`); without homing the stage starts at
+    /// `control.start_um`.
+    pub start_um: [f64; 2],
     pub scene: SceneConfig,
     /// `sim::printhead::PrintheadConfig`: timing jitter, flight, drop direction.
     #[serde(default)]
@@ -379,6 +384,9 @@ impl Config {
         }
         if !within(m.rotation_deg, -3.0, 3.0) {
             bail!("sim.rotation_deg: {} outside [-3, 3]", m.rotation_deg);
+        }
+        if !m.start_um.iter().all(|&v| within(v, -20_000.0, 20_000.0)) {
+            bail!("sim.start_um: {:?} outside ±20 mm", m.start_um);
         }
         if !within(m.defect_fraction, 0.0, 0.5) {
             bail!("sim.defect_fraction: {} outside [0, 0.5]", m.defect_fraction);

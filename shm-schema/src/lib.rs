@@ -183,7 +183,7 @@ pub const MAX_CUPS: usize = 16;
 ///     float    angle_rad;            //  56  grid angle: x axis (cos a, sin a)
 ///     int32_t  offset_x, offset_y;   //  60, 64  the frame's origin on the sensor, px
 ///     float    upper_left_px[2];     //  68  VGA: the upper-left cup, NaN if none
-///     uint32_t reserved;             //  76
+///     uint32_t calib;                //  76  VGA: calib_refusal (0: may servo)
 ///     CupCentre cups[16];            //  80
 /// };                                 // 336
 /// ```
@@ -208,7 +208,8 @@ pub struct CentreSet {
     pub offset_x: i32,
     pub offset_y: i32,
     pub upper_left_px: [f32; 2],
-    pub reserved: u32,
+    /// A full frame: why calibration refuses to let servoing start ([`calib_refusal`]).
+    pub calib: u32,
     pub cups: [CupCentre; MAX_CUPS],
 }
 
@@ -231,6 +232,28 @@ pub mod centre_flags {
     pub const BAD_FRAME: u8 = 8;
 }
 
+/// `CentreSet::calib` of a full frame: what calibration (grid, focus, orientation) says.
+pub mod calib_refusal {
+    /// Servoing may start.
+    pub const NONE: u32 = 0;
+    /// No cup grid: the orientation cannot be measured.
+    pub const NO_GRID: u32 = 1;
+    /// Edges wider than the limit: out of focus.
+    pub const OUT_OF_FOCUS: u32 = 2;
+    /// The substrate is turned beyond the limit.
+    pub const ANGLE_TOO_LARGE: u32 = 3;
+
+    pub fn name(code: u32) -> &'static str {
+        match code {
+            NONE => "calibrated",
+            NO_GRID => "no cup grid found: the orientation cannot be measured",
+            OUT_OF_FOCUS => "out of focus: adjust the camera's height",
+            ANGLE_TOO_LARGE => "the substrate is turned beyond the allowed angle: re-place it",
+            _ => "unknown calibration refusal",
+        }
+    }
+}
+
 impl Default for CentreSet {
     fn default() -> Self {
         Self {
@@ -251,7 +274,7 @@ impl Default for CentreSet {
             offset_x: 0,
             offset_y: 0,
             upper_left_px: [f32::NAN; 2],
-            reserved: 0,
+            calib: 0,
             cups: [CupCentre::default(); MAX_CUPS],
         }
     }

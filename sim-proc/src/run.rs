@@ -34,8 +34,9 @@ pub struct RunArgs {
     /// Configuration (TOML), merged over the embedded default.
     #[arg(long)]
     config: Option<PathBuf>,
-    /// Hold the job's start (`control.start_um`) until motor commands come, instead of
-    /// following `sim.motion` (`servo run` passes it for a print run).
+    /// Hold the stage where the run starts (`sim.start_um` with homing, else
+    /// `control.start_um`) until motor commands come, instead of following `sim.motion`
+    /// (`servo run` passes it for a print run).
     #[arg(long)]
     job_start: bool,
 }
@@ -61,10 +62,15 @@ pub fn run(args: &RunArgs) -> Result<()> {
     // The controller's calibrated nozzle offset (taken as exact) and the job's start.
     let control = control_proc::controller::config_of(&config.control).map_err(|e| anyhow!(e))?;
     if args.job_start {
-        // The job's start: the drive holds it on its own until control-proc commands
-        // (homing through the loop is still to come, so the stage starts there).
+        // Where the loader left the stage (control-proc homes from there), or, without
+        // homing, the job's start; the drive holds it on its own until control-proc
+        // commands.
         motion = Motion::Hold {
-            at_um: control.start_um,
+            at_um: if control.home.enabled {
+                config.sim.start_um
+            } else {
+                control.start_um
+            },
         };
     }
     let rt = rt::apply_configured(&config, config.cores.sim, "sim-proc");
@@ -92,6 +98,8 @@ pub fn run(args: &RunArgs) -> Result<()> {
     health.set_state(t0, process_state::RUNNING);
     let mut seq = 0u64;
     let mut last_command_seq = 0u64;
+    let mut watchdog = false;
+    let watchdog_ms = stage.watchdog_ms;
     // Ticks on the monotonic clock's multiples of the tick, the grid camera-proc's frame
     // clock is phased against (`camera.phase_us`).
     let mut next = next_on_grid_ns(t0, tick_ns, 0);
@@ -111,6 +119,20 @@ pub fn run(args: &RunArgs) -> Result<()> {
         })?;
         drive.advance(now);
         let t = drive.truth();
+        let tripped = t.flags & shm_schema::stage_flags::WATCHDOG != 0;
+        if tripped && !watchdog {
+            // Worth a line each: the stage was braked under a job.
+            let v = t.velocity_um_s[0].hypot(t.velocity_um_s[1]) * 1e-3;
+            let msg = format!(
+                "the drive's watchdog tripped (no motor command for {watchdog_ms} ms): braking from {v:.2} mm/s"
+            );
+            eprintln!("sim-proc: {msg}");
+            health.error(now, &msg);
+        }
+        watchdog = tripped;
+        // The drive's fault output disables the printhead: nothing fires over a braking
+        // stage (the fires that come while it holds are dropped as they come, below).
+        let inhibit_from = drive.watchdog_trip_ns();
         // The printhead: commands in, then the drops that have landed by now, judged at
         // the stage's true position when they landed.
         fires.drain_events();
@@ -121,6 +143,14 @@ pub fn run(args: &RunArgs) -> Result<()> {
                 f.t_sent_ns.min(now),
             )
         })?;
+        if let Some(t_trip) = inhibit_from {
+            let n = world.head.inhibit(t_trip);
+            if n > 0 {
+                eprintln!(
+                    "sim-proc: {n} fire(s) not fired: the printhead is disabled while the drive's watchdog holds"
+                );
+            }
+        }
         history.push(StageTruth {
             t_ns: t.t_ns,
             pos_um: t.position_um,

@@ -172,6 +172,14 @@ impl Printhead {
         }
     }
 
+    /// The printhead's enable is off from `t_ns` (the drive's fault output, wired to it):
+    /// fires scheduled from then on are dropped, not fired. Returns how many.
+    pub fn inhibit(&mut self, t_ns: u64) -> usize {
+        let before = self.pending.len();
+        self.pending.retain(|_, f| f.t_scheduled_ns < t_ns);
+        before - self.pending.len()
+    }
+
     /// Fires waiting for their time.
     pub fn pending(&self) -> usize {
         self.pending.len()

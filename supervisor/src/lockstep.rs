@@ -58,7 +58,7 @@ pub struct Outcome {
     /// Per frame while servoing: (t_ns, control's tracking error µm, estimate − truth µm).
     pub tracking: Vec<(u64, [f64; 2], [f64; 2])>,
     pub final_mode: u8,
-    pub stop_reason: Option<&'static str>,
+    pub stop_reason: Option<String>,
     pub cups_total: usize,
     pub skipped: HashMap<String, usize>,
     pub printed: usize,

@@ -23,7 +23,7 @@
 //!  "events": [{"t_s": 1.2, "process": "vision-proc", "pid": 5, "what": "exited: signal 9 (SIGKILL)"}],
 //!  "leftover": {"nodes": [], "services": []},
 //!  "job": {"mode": "on-the-fly", "speed_mm_s": 20.0, "control_mode": "done", "drops": 199,
-//!          "folder": "servo-runs/line0-1765950000"},
+//!          "homing_s": 1.9, "folder": "servo-runs/line0-1765950000"},
 //!  "cups": {"total": 200, "printed": 199, "skipped": {"outside tolerance": 1}, "double_fired": 0},
 //!  "placement_um": E, "landed_um": E, "tracking_um": E}
 //! ```
@@ -185,6 +185,9 @@ pub struct Job {
     pub control_mode: String,
     /// Drops reported by the printhead.
     pub drops: u64,
+    /// Calibration and homing on full frames, from control's first homing state to its
+    /// last, s (null without homing).
+    pub homing_s: Option<f64>,
     /// The run folder with report.json and the journal.
     pub folder: String,
 }
@@ -302,6 +305,9 @@ impl Summary {
                 "job      {} at {} mm/s, control {}: {} of {} cups printed, skipped {:?}, {} fired twice; folder {}",
                 j.mode, j.speed_mm_s, j.control_mode, c.printed, c.total, c.skipped, c.double_fired, j.folder
             );
+            if let Some(h) = j.homing_s {
+                println!("  homing                 {h:.2} s (calibration and homing on full frames)");
+            }
             let show = |name: &str, e: &Option<ErrorUm>| {
                 if let Some(e) = e {
                     println!(

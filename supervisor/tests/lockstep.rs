@@ -53,7 +53,7 @@ fn blind_beyond_the_limit_stops_the_job_and_fires_nothing_blind() {
     }
     let o = lockstep::run(&config(""), Latencies::default(), Some(lose), 60.0).expect("run");
     assert_eq!(o.final_mode, shm_schema::control_mode::FAULT);
-    assert_eq!(o.stop_reason, Some("blind too long"));
+    assert_eq!(o.stop_reason, Some("blind too long".to_string()));
     let t0 = 1_000_000_000u64;
     // No drop scheduled for after the blind spell began (plus the fires already on their
     // way: at most one lead of 1 ms ahead).

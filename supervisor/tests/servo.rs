@@ -321,7 +321,12 @@ fn a_print_run_does_the_job_and_accounts_for_every_cup() {
     let out_dir = std::env::temp_dir().join(format!("servo-print-runs-{}", std::process::id()));
     let cfg = TempFile::new(
         "print.toml",
-        &format!("[run]\nout_dir = \"{}\"\n[job]\nrows = [0, 3]\n", out_dir.display()),
+        // The stage starts 3 mm right of and 2 mm below the corner cup, which is then out
+        // of the first full frame: homing has to walk to it.
+        &format!(
+            "[run]\nout_dir = \"{}\"\n[job]\nrows = [0, 3]\n[sim]\nstart_um = [3000.0, 2000.0]\n",
+            out_dir.display()
+        ),
     );
     let mut servo = Guard::servo(
         &name,
@@ -342,6 +347,10 @@ fn a_print_run_does_the_job_and_accounts_for_every_cup() {
     let text = std::fs::read_to_string(summary.path()).expect("the summary JSON");
     let s: serde_json::Value = serde_json::from_str(&text).expect("summary parses");
     assert_eq!(s["job"]["control_mode"], "done", "{text}");
+    // Calibrated and homed on full frames first; counted from the corner, or every drop
+    // below would miss its cup by a pitch.
+    assert!(stderr.contains("control-proc: homed in"), "{stderr}");
+    assert!(f64_at(&s, &["job", "homing_s"]) > 0.0, "{text}");
     // 4 rows × 20 cups, each printed or skipped with a reason, none twice.
     let total = f64_at(&s, &["cups", "total"]);
     let printed = f64_at(&s, &["cups", "printed"]);

@@ -11,10 +11,12 @@
 //! (DESIGN.md §7). A blank or saturated frame is not bad input: it simply has no cups.
 
 use crate::calib::grid_fit::GridFitConfig;
-use crate::calib::{CalibConfig, Calibration, Calibrator};
+use crate::calib::{CalibConfig, CalibError, Calibration, Calibrator};
 use crate::detector::{Algorithm, DetectError, Detector, DetectorConfig};
 use crate::message::{algorithm_code, fill_centre_set};
-use shm_schema::{centre_flags, CentreSet, CupCentre, CupState, FrameHeader, FrameMode, MAX_CUPS, NO_CELL};
+use shm_schema::{
+    calib_refusal, centre_flags, CentreSet, CupCentre, CupState, FrameHeader, FrameMode, MAX_CUPS, NO_CELL,
+};
 
 /// The paper's camera: 659 × 493 px, the largest frame of either mode.
 pub const SENSOR_WIDTH: usize = 659;
@@ -250,6 +252,12 @@ impl Worker {
             .measure_into(pixels, w, h, self.angle_hint_rad, &mut self.calibration)?;
         let c = &self.calibration;
         out.algorithm = algorithm_code(Algorithm::EdgeFit);
+        out.calib = match self.calib.check(c) {
+            Ok(()) => calib_refusal::NONE,
+            Err(CalibError::NoGrid) => calib_refusal::NO_GRID,
+            Err(CalibError::OutOfFocus { .. }) => calib_refusal::OUT_OF_FOCUS,
+            Err(CalibError::AngleTooLarge { .. }) => calib_refusal::ANGLE_TOO_LARGE,
+        };
         if let Some(a) = c.angle_rad {
             out.angle_rad = a as f32;
             out.flags |= centre_flags::ANGLE_MEASURED;

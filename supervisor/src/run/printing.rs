@@ -24,6 +24,8 @@ pub struct PrintCollect {
     t_first_ns: u64,
     last_frame: u64,
     pub control_mode: u8,
+    t_home_start_ns: u64,
+    t_home_end_ns: u64,
 }
 
 impl PrintCollect {
@@ -38,6 +40,8 @@ impl PrintCollect {
             tracking_series: Vec::new(),
             t_first_ns: 0,
             last_frame: 0,
+            t_home_start_ns: 0,
+            t_home_end_ns: 0,
             control_mode: control_mode::IDLE,
         }
     }
@@ -48,6 +52,14 @@ impl PrintCollect {
 
     pub fn on_state(&mut self, s: ControlState) {
         self.control_mode = s.mode;
+        if s.mode == control_mode::HOME {
+            // Homing's full frames: their latency is not the servo loop's.
+            if self.t_home_start_ns == 0 {
+                self.t_home_start_ns = s.t_published_ns;
+            }
+            self.t_home_end_ns = s.t_published_ns;
+            return;
+        }
         if s.frame_seq > self.last_frame {
             self.last_frame = s.frame_seq;
             self.exposure_to_command.record_between(s.t_ns, s.t_published_ns);
@@ -79,7 +91,10 @@ impl PrintCollect {
         for (row, col) in self.job.cups() {
             c.total += 1;
             match records.get(&(row, col)) {
-                Some(CupRecord::Fired { .. }) => c.printed += 1,
+                Some(CupRecord::Fired { .. }) if dropped.contains(&(row, col)) => c.printed += 1,
+                // Fired, but the printhead reports no drop: it was disabled (the drive's
+                // watchdog braked the stage).
+                Some(CupRecord::Fired { .. }) => *skipped.entry("fired, no drop landed".into()).or_insert(0) += 1,
                 // Scheduled and not cancelled, its firing not on record (print-proc stopped
                 // first): printed if the printhead reports the drop.
                 Some(CupRecord::Uncertain { .. }) if dropped.contains(&(row, col)) => c.printed += 1,
@@ -127,6 +142,8 @@ impl PrintCollect {
             speed_mm_s: self.job.speed_mm_s,
             control_mode: control_mode::name(self.control_mode).into(),
             drops: self.drops.len() as u64,
+            homing_s: (self.t_home_start_ns > 0)
+                .then(|| self.t_home_end_ns.saturating_sub(self.t_home_start_ns) as f64 * 1e-9),
             folder: folder.display().to_string(),
         }
     }

@@ -160,8 +160,9 @@ pub struct Homed {
     /// From the first full frame to servoing on the ROI, s.
     pub time_s: f64,
     pub moves: usize,
-    /// The ROI's origin on the sensor, px.
+    /// The ROI's origin on the sensor, px, and the nine cups' smallest margin in it, px.
     pub roi_offset: [usize; 2],
+    pub roi_margin_px: f64,
     /// How far the first full frame's estimate was from the absolute position, µm (the
     /// cups counted from the first upper-left cup to the substrate's corner).
     pub origin_shift_um: [f64; 2],
@@ -235,6 +236,8 @@ pub struct Controller {
     origin_shift_um: [f64; 2],
     /// A camera command to send with this step's output.
     camera: Option<CameraCommand>,
+    /// Full frames without cups before the first with cups.
+    empty_frames: u32,
 }
 
 /// What one step produces.
@@ -287,6 +290,7 @@ impl Controller {
             homed: None,
             origin_shift_um: [0.0; 2],
             camera: None,
+            empty_frames: 0,
         })
     }
 
@@ -510,6 +514,12 @@ impl Controller {
             let Some(h) = self.home.as_mut() else {
                 return self.step(now_ns);
             };
+            // A bad or empty frame before the first with cups is passed over, a few times:
+            // then homing says the substrate is not there.
+            if set.count == 0 && self.empty_frames < 10 {
+                self.empty_frames += 1;
+                return self.step(now_ns);
+            }
             if let Some(p0) = h.origin_of(&self.geometry, set) {
                 self.est.reset(set.t_exposure_ns, p0, [0.0; 2]);
                 self.locked = true;
@@ -574,7 +584,9 @@ impl Controller {
         self.est = Estimator::new(self.cfg.model_mass_kg, self.period_ns as f64 * 1e-9, &self.cfg.filter);
         self.est.reset(post.t_ns, post.pos_um, [0.0; 2]);
         self.geometry.roi_offset_px = [r.roi_offset[0] as f64, r.roi_offset[1] as f64];
-        let start = self.geometry.substrate_of(h.target_um());
+        // From where the stage rests (static friction holds it a little short of the
+        // target), which is where the ROI was placed.
+        let start = self.geometry.substrate_of(post.pos_um);
         match Trajectory::plan_limited(&self.job, &self.geometry, start, accel_limits(&self.cfg)) {
             Ok(t) => self.traj = t,
             Err(_) => self.begin_stop(now_ns, Some(Stop::Plan)),
@@ -589,6 +601,7 @@ impl Controller {
             time_s: now_ns.saturating_sub(h.t_start_ns) as f64 * 1e-9,
             moves: r.moves,
             roi_offset: r.roi_offset,
+            roi_margin_px: r.roi_margin_px,
             origin_shift_um: self.origin_shift_um,
         });
     }
@@ -714,7 +727,12 @@ impl Controller {
             }
         }
         let mut force = [0.0; 2];
-        let parked = self.stop_ramp.is_none() && self.home.as_ref().is_some_and(|h| h.parked(t_act));
+        // Homing parks at rest, and on any stop (the full frames no longer correct the
+        // estimate then: friction stops the stage).
+        let parked = self
+            .home
+            .as_ref()
+            .is_some_and(|h| self.stop_ramp.is_some() || h.parked(t_act));
         if started && parked {
             self.est.apply(t_act, [0.0; 2]);
         } else if started {

@@ -17,7 +17,7 @@ use crate::trajectory::Reference;
 use serde::{Deserialize, Serialize};
 use shm_schema::{centre_flags, CentreSet, CupState, NO_CELL};
 use vision_proc::calib::grid_fit::GridFit;
-use vision_proc::calib::homing::{Homing, HomingConfig, HomingResult, HomingStep};
+use vision_proc::calib::homing::{plan_roi, Homing, HomingConfig, HomingError, HomingResult, HomingStep};
 use vision_proc::calib::Calibration;
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -135,6 +135,9 @@ pub fn calibration_of(set: &CentreSet) -> Calibration {
     }
 }
 
+/// Frames in a row calibration must refuse before homing gives up.
+const REFUSALS: u32 = 3;
+
 /// A homing move: a quintic from rest to rest (stage µm).
 #[derive(Debug, Clone, Copy)]
 struct Move {
@@ -187,7 +190,7 @@ pub enum HomeEvent {
 /// Why homing failed.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum HomeFailure {
-    Homing(vision_proc::calib::homing::HomingError),
+    Homing(HomingError),
     /// Calibration refuses the frame (`shm_schema::calib_refusal`).
     Calibration(u32),
     Timeout,
@@ -219,6 +222,8 @@ pub struct HomeRun {
     /// The posterior at the last full frame.
     last_post: Option<[f64; 2]>,
     aborted: u32,
+    /// Full frames in a row that calibration refused.
+    refusals: u32,
     pub result: Option<HomingResult>,
     pub t_start_ns: u64,
     pub t_done_ns: u64,
@@ -240,6 +245,7 @@ impl HomeRun {
             settle_count: 0,
             last_post: None,
             aborted: 0,
+            refusals: 0,
             result: None,
             t_start_ns: 0,
             t_done_ns: 0,
@@ -318,12 +324,19 @@ impl HomeRun {
         shift_out: &mut [f64; 2],
     ) -> HomeEvent {
         *shift_out = [0.0; 2];
-        if self.result.is_some() {
-            return HomeEvent::None;
-        }
+        // Also after Done: the ROI's frames must come.
         if t_ns.saturating_sub(self.t_start_ns) as f64 > self.cfg.timeout_s * 1e9 {
             return HomeEvent::Failed(HomeFailure::Timeout);
         }
+        if self.result.is_some() {
+            return HomeEvent::None;
+        }
+        // Calibration's verdict, confirmed over a few frames in a row.
+        self.refusals = if set.calib != shm_schema::calib_refusal::NONE {
+            self.refusals + 1
+        } else {
+            0
+        };
         // Settled: past the move's end and at rest for a few frames.
         let step = self
             .last_post
@@ -342,8 +355,11 @@ impl HomeRun {
             self.settled_move = self.last_move;
             self.settle_count = 0;
         }
-        if set.calib != shm_schema::calib_refusal::NONE {
+        if self.refusals >= REFUSALS {
             return HomeEvent::Failed(HomeFailure::Calibration(set.calib));
+        }
+        if self.refusals > 0 {
+            return HomeEvent::None;
         }
         // A new upper-left cup (up or left of the one counted from): it becomes (0, 0).
         if let Some(ul) = upper_left(set) {
@@ -357,7 +373,8 @@ impl HomeRun {
             }
         }
         let post = [post[0] + shift_out[0], post[1] + shift_out[1]];
-        match self.homing.step(&calibration_of(set), self.settled_move) {
+        let cal = calibration_of(set);
+        match self.homing.step(&cal, self.settled_move) {
             HomingStep::Wait => {
                 if *shift_out != [0.0; 2] {
                     HomeEvent::Reorigin(*shift_out)
@@ -387,8 +404,42 @@ impl HomeRun {
                 self.t_done_ns = t_ns;
                 HomeEvent::Done(r)
             }
+            // The nine cups fit the ROI, only not with the margin the library asks of a
+            // frame taken at rest (and the stage cannot be trimmed by a fraction of a
+            // pixel against static friction): servoing measures whatever cups it sees, so
+            // the ROI is placed around the cup where it is.
+            HomingStep::Failed(e @ (HomingError::TrimNotConverging { .. } | HomingError::RoiDoesNotFit { .. })) => {
+                match self.roi_here(&cal) {
+                    Some(r) => {
+                        self.result = Some(r);
+                        self.t_done_ns = t_ns;
+                        HomeEvent::Done(r)
+                    }
+                    None => HomeEvent::Failed(HomeFailure::Homing(e)),
+                }
+            }
             HomingStep::Failed(e) => HomeEvent::Failed(HomeFailure::Homing(e)),
         }
+    }
+}
+
+impl HomeRun {
+    /// The ROI around the upper-left cup where it is, if its nine cups are inside it.
+    fn roi_here(&self, cal: &Calibration) -> Option<HomingResult> {
+        let (ul, grid) = (cal.upper_left?, cal.grid?);
+        let cfg = &self.homing.config;
+        let angle = cal.angle_rad.unwrap_or(grid.angle_rad);
+        let plan = plan_roi(cfg, ul, grid.u, grid.v, angle).ok()?;
+        let centre = [(cfg.sensor[0] as f64 - 1.0) / 2.0, (cfg.sensor[1] as f64 - 1.0) / 2.0];
+        (plan.margin_px >= 0.0).then_some(HomingResult {
+            upper_left_px: ul,
+            error_px: (ul[0] - centre[0]).hypot(ul[1] - centre[1]),
+            angle_rad: angle,
+            roi_offset: plan.offset,
+            roi_cups: plan.cups,
+            roi_margin_px: plan.margin_px,
+            moves: self.last_move as usize,
+        })
     }
 }
 

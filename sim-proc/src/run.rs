@@ -144,7 +144,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
             )
         })?;
         if let Some(t_trip) = inhibit_from {
-            let n = world.head.inhibit(t_trip);
+            let n = world.head.inhibit(t_trip, now);
             if n > 0 {
                 eprintln!(
                     "sim-proc: {n} fire(s) not fired: the printhead is disabled while the drive's watchdog holds"

@@ -172,11 +172,13 @@ impl Printhead {
         }
     }
 
-    /// The printhead's enable is off from `t_ns` (the drive's fault output, wired to it):
-    /// fires scheduled from then on are dropped, not fired. Returns how many.
-    pub fn inhibit(&mut self, t_ns: u64) -> usize {
+    /// The printhead's enable has been off from `from_ns` until `now_ns` (the drive's
+    /// fault output, wired to it): fires scheduled in between are dropped, not fired;
+    /// later ones wait (the enable may be back by then). Returns how many were dropped.
+    pub fn inhibit(&mut self, from_ns: u64, now_ns: u64) -> usize {
         let before = self.pending.len();
-        self.pending.retain(|_, f| f.t_scheduled_ns < t_ns);
+        self.pending
+            .retain(|_, f| f.t_scheduled_ns < from_ns || f.t_scheduled_ns > now_ns);
         before - self.pending.len()
     }
 

@@ -1212,12 +1212,12 @@ impl Drive {
         }
     }
 
-    /// The true state at the last [`advance`](Self::advance).
     /// When the watchdog tripped, while it holds (a new command clears it).
     pub fn watchdog_trip_ns(&self) -> Option<u64> {
         self.watchdog.then_some(self.last_command_ns + self.watchdog_ns)
     }
 
+    /// The true state at the last [`advance`](Self::advance).
     pub fn truth(&self) -> StageTruth {
         self.truth
     }

@@ -299,12 +299,13 @@ impl Collector {
             self.per_second.resize(second + 1, 0);
         }
         self.per_second[second] += 1;
-        self.hops.record(&set, receive_ns);
         self.seqs.insert(set.seq);
         if set.mode != FrameMode::Roi as u8 {
+            // Homing's full frames: their hops are not the 1 kHz loop's.
             self.sets_not_roi += 1;
             return;
         }
+        self.hops.record(&set, receive_ns);
         match self.truth.get(set.seq) {
             Some(t) => score_set(&set, t, &mut self.errors),
             None => {

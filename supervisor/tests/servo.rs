@@ -363,6 +363,10 @@ fn a_print_run_does_the_job_and_accounts_for_every_cup() {
         .sum();
     assert_eq!(printed + skipped, total, "{text}");
     assert!(printed > 0.5 * total, "{text}");
+    // A fire without its drop only where the drive's watchdog disabled the printhead.
+    if !stderr.contains("watchdog tripped") {
+        assert!(s["cups"]["skipped"].get("fired, no drop landed").is_none(), "{text}");
+    }
     assert_eq!(f64_at(&s, &["cups", "double_fired"]), 0.0, "{text}");
     // Every drop the printhead fired is within 10 µm of its cup (a result, not a timing:
     // one outside is a misprint).

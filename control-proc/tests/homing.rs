@@ -1,0 +1,191 @@
+//! Homing through the controller against a simple plant: full frames of a rotated grid
+//! rendered as centre sets from the true stage position, a stage with mass and viscous
+//! friction under the controller's forces. The controller must walk to the corner cup,
+//! give no force while parked, switch the camera to an ROI, and start the job with its
+//! estimate on the true (absolute) position.
+
+use control_proc::{ControlConfig, Controller, Geometry, JobConfig};
+use shm_schema::{centre_flags, control_mode, CentreSet, CupCentre, CupState, FrameMode};
+
+const UM_PER_PX: f64 = 6.0;
+const CENTRE: [f64; 2] = [329.0, 246.0];
+
+/// The centre set vision would give for a frame at true stage position `p` (µm): a full
+/// frame's 16 measured cups nearest its upper-left cup, cells counted from it; or the
+/// cups inside an ROI at `roi` (its offset).
+fn frame(p: [f64; 2], angle: f64, roi: Option<[i32; 2]>, seq: u64, t_ns: u64) -> CentreSet {
+    let (s, c) = angle.sin_cos();
+    let g = Geometry::default();
+    let mut cups = Vec::new();
+    for r in 0..32 {
+        for col in 0..64 {
+            let sub = g.cup_um(r, col);
+            let stage = [c * sub[0] - s * sub[1], s * sub[0] + c * sub[1]];
+            let px = [
+                CENTRE[0] + (stage[0] - p[0]) / UM_PER_PX,
+                CENTRE[1] + (stage[1] - p[1]) / UM_PER_PX,
+            ];
+            let (ox, oy, w, h) = match roi {
+                Some(o) => (f64::from(o[0]), f64::from(o[1]), 132.0, 45.0),
+                None => (0.0, 0.0, 659.0, 493.0),
+            };
+            let q = [px[0] - ox, px[1] - oy];
+            if q[0] >= 19.0 && q[0] <= w - 20.0 && q[1] >= 6.5 && q[1] <= h - 7.5 {
+                cups.push((r, col, q));
+            }
+        }
+    }
+    let mut set = CentreSet {
+        seq,
+        t_exposure_ns: t_ns,
+        mode: if roi.is_some() { FrameMode::Roi } else { FrameMode::Vga } as u8,
+        angle_rad: angle as f32,
+        flags: centre_flags::ANGLE_MEASURED,
+        offset_x: roi.map_or(0, |o| o[0]),
+        offset_y: roi.map_or(0, |o| o[1]),
+        ..CentreSet::default()
+    };
+    let Some(&(r0, c0, ul)) = cups
+        .iter()
+        .min_by(|a, b| a.2[0].hypot(a.2[1]).total_cmp(&b.2[0].hypot(b.2[1])))
+    else {
+        return set;
+    };
+    if roi.is_none() {
+        set.upper_left_px = [ul[0] as f32, ul[1] as f32];
+        cups.sort_by(|a, b| {
+            let da = (a.2[0] - ul[0]).hypot(a.2[1] - ul[1]);
+            let db = (b.2[0] - ul[0]).hypot(b.2[1] - ul[1]);
+            da.total_cmp(&db)
+        });
+    }
+    for &(r, col, q) in cups.iter().take(16) {
+        set.push(CupCentre {
+            x_px: q[0] as f32,
+            y_px: q[1] as f32,
+            state: CupState::Measured as u8,
+            col: if roi.is_none() { (col - c0) as u8 } else { 0 },
+            row: if roi.is_none() { (r - r0) as u8 } else { 0 },
+            ..CupCentre::default()
+        });
+    }
+    set
+}
+
+#[test]
+fn the_controller_homes_to_the_corner_and_starts_the_job_counted_from_it() {
+    let angle = 0.4f64.to_radians();
+    let cfg = ControlConfig::default();
+    let job = JobConfig {
+        rows: [0, 1],
+        ..JobConfig::default()
+    };
+    let mut control = Controller::new(cfg, Geometry::default(), &job, 1_000_000).expect("plan");
+    let first = control.with_homing(10_000_000).expect("a camera command");
+    assert_eq!(first.mode, FrameMode::Vga as u32);
+    // The stage 2.5 mm right of and 1.6 mm below the corner: the corner is out of view.
+    let mut p = [2_500.0, 1_600.0];
+    let mut v = [0.0f64; 2];
+    let mass = cfg.model_mass_kg;
+    let damping = cfg.model_viscous_n_s_per_m; // N·s/m
+    let coulomb = cfg.model_coulomb_n;
+    let mut force = [0.0f64; 2];
+    let mut roi: Option<[i32; 2]> = None;
+    let mut served_at = None;
+    let t0 = 1_000_000_000u64;
+    control.start(t0);
+    let mut seq = 0;
+    let mut homed_pos_error = None;
+    for k in 1..20_000u64 {
+        let t = t0 + k * 100_000; // 100 µs plant steps
+        for i in 0..2 {
+            // Sliding friction as the model has it; stuck while the force is below it.
+            let fc = coulomb[i];
+            if v[i] == 0.0 && force[i].abs() <= fc {
+                continue;
+            }
+            let dir = if v[i] != 0.0 { v[i].signum() } else { force[i].signum() };
+            let a = (force[i] - fc * dir - damping[i] * v[i] * 1e-6) / mass[i] * 1e6; // µm/s²
+            let v1 = v[i] + a * 1e-4;
+            // Friction stops the axis, it does not reverse it.
+            v[i] = if v[i] != 0.0 && v1.signum() != v[i].signum() {
+                0.0
+            } else {
+                v1
+            };
+            p[i] += v[i] * 1e-4;
+        }
+        let period = if roi.is_some() { 10 } else { 100 };
+        let out = if k % period == 0 {
+            seq += 1;
+            control.on_centres(&frame(p, angle, roi, seq, t), t)
+        } else if k % 15 == 0 {
+            control.on_missed(t)
+        } else {
+            continue;
+        };
+        force = out.command.force_n;
+        if let Some(c) = out.camera {
+            assert_eq!(c.mode, FrameMode::Roi as u32);
+            roi = Some([c.offset_x, c.offset_y]);
+        }
+        if out.state.mode == control_mode::HOME && roi.is_some() {
+            // Homed and parked until the ROI's frames come: no force.
+            assert_eq!(out.command.force_n, [0.0; 2]);
+        }
+        if out.state.mode == control_mode::FAULT {
+            panic!("fault: {:?}", control.stopped_for().map(|s| s.reason()));
+        }
+        if out.state.mode == control_mode::SERVO && served_at.is_none() {
+            served_at = Some(t);
+            let e = [out.state.pos_um[0] - p[0], out.state.pos_um[1] - p[1]];
+            homed_pos_error = Some((e, p));
+        }
+        if served_at.is_some_and(|s| t > s + 100_000_000) {
+            break;
+        }
+    }
+    let homed = control.homed().expect("homed");
+    assert!(homed.moves >= 2, "{homed:?}");
+    // Counted from the cup the first frame saw up-left, which was not the corner.
+    // The count moved by whole cups: R(a)·(c·264, r·90) µm with c, r ≥ 1.
+    let g = Geometry {
+        angle_rad: angle,
+        ..Geometry::default()
+    };
+    let cells = g.to_substrate_axes(homed.origin_shift_um);
+    let (c, r) = (cells[0] / 264.0, cells[1] / 90.0);
+    assert!(c.round() >= 1.0 && r.round() >= 1.0, "{homed:?}");
+    assert!(
+        (c - c.round()).abs() < 0.01 && (r - r.round()).abs() < 0.01,
+        "{homed:?}"
+    );
+    // The estimate is absolute: within a micrometre of the true stage position.
+    let (e, at) = homed_pos_error.expect("servoing");
+    assert!(e[0].abs() < 1.0 && e[1].abs() < 1.0, "{e:?}");
+    // And the stage rested at the corner (cup (0, 0) centred within homing's 2 px).
+    assert!(at[0].hypot(at[1]) < 2.5 * UM_PER_PX, "{at:?}");
+}
+
+#[test]
+fn a_frame_calibration_refuses_stops_homing_with_the_reason_and_no_force() {
+    let cfg = ControlConfig::default();
+    let mut control = Controller::new(cfg, Geometry::default(), &JobConfig::default(), 1_000_000).expect("plan");
+    control.with_homing(10_000_000).expect("a camera command");
+    let t0 = 1_000_000_000u64;
+    control.start(t0);
+    let p = [600.0, 300.0];
+    let mut last = None;
+    for k in 1..40u64 {
+        let t = t0 + k * 10_000_000;
+        let mut set = frame(p, 0.002, None, k, t);
+        set.calib = shm_schema::calib_refusal::OUT_OF_FOCUS;
+        last = Some(control.on_centres(&set, t));
+    }
+    let out = last.expect("outputs");
+    assert_eq!(out.state.mode, control_mode::FAULT);
+    let why = control.stopped_for().expect("a reason").reason();
+    assert!(why.contains("out of focus"), "{why}");
+    assert_eq!(out.command.force_n, [0.0; 2]);
+    assert!(control.homed().is_none());
+}

@@ -16,6 +16,7 @@ pub mod clocks;
 pub mod collect;
 pub mod lockstep;
 pub mod plots;
+pub mod restart;
 pub mod run;
 pub mod rundir;
 pub mod status;

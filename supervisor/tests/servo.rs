@@ -198,7 +198,7 @@ fn status_lists_a_running_instance_and_a_second_run_is_refused() {
 }
 
 #[test]
-fn a_vision_proc_killed_and_started_again_resumes_the_centres() {
+fn a_vision_proc_killed_is_restarted_by_servo_and_the_centres_resume() {
     require_children();
     let _machine = chain_lock();
     let name = instance("restart");
@@ -225,21 +225,18 @@ fn a_vision_proc_killed_and_started_again_resumes_the_centres() {
         (items > 200).then_some(pid)
     });
     kill(vision, libc::SIGKILL);
-    wait_for("the killed vision-proc gone", WATCHDOG, || {
-        (!supervisor::status::pid_alive(vision)).then_some(())
+    // servo reaps it, cleans its node and starts another after the backoff.
+    let again = wait_for("servo's new vision-proc", WATCHDOG, || {
+        let s = status_json(&name)?;
+        let pid = pid_in_status(&s, "vision-proc")?;
+        (pid != vision).then_some(pid)
     });
-
-    let config = run_dir(&name).join("config.toml");
-    let mut cmd = std::process::Command::new(bin_dir().join("vision-proc"));
-    cmd.args(["run", "--instance", &name, "--config"])
-        .arg(&config)
-        .args(["--id", "0"]);
-    let _again = Guard::command(&name, cmd);
+    assert!(!supervisor::status::pid_alive(vision));
 
     let out = servo.wait_output(WATCHDOG);
     let stderr = String::from_utf8_lossy(&out.stderr);
-    // A child died: the run says so in its exit code, and carried on.
-    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    // Restarted within the budget: the run carried on and is not a failure.
+    assert_eq!(out.status.code(), Some(0), "{stderr}");
     let text = std::fs::read_to_string(summary.path()).expect("the summary JSON");
     let s: serde_json::Value = serde_json::from_str(&text).expect("summary parses");
     let events = s["events"].as_array().expect("events");
@@ -247,11 +244,12 @@ fn a_vision_proc_killed_and_started_again_resumes_the_centres() {
         .iter()
         .find(|e| e["process"] == "vision-proc" && e["pid"] == vision)
         .unwrap_or_else(|| panic!("no event for the killed vision-proc\n{text}"));
-    assert!(died["what"].as_str().is_some_and(|w| w.contains("SIGKILL")), "{died}");
+    let what = died["what"].as_str().unwrap_or_default();
+    assert!(what.contains("SIGKILL") && what.contains("restart 1 in"), "{died}");
     let back = events
         .iter()
-        .find(|e| e["what"].as_str().is_some_and(|w| w.contains("not started by servo")))
-        .unwrap_or_else(|| panic!("the new vision-proc was not seen\n{text}"));
+        .find(|e| e["pid"] == again && e["what"].as_str().is_some_and(|w| w.contains("restarted")))
+        .unwrap_or_else(|| panic!("no restart event for pid {again}\n{text}"));
     let t_back = back["t_s"].as_f64().expect("t_s");
     // Centres after the restart: every whole second from the one after it came back.
     let per_second: Vec<u64> = s["centres"]["per_second"]
@@ -265,14 +263,16 @@ fn a_vision_proc_killed_and_started_again_resumes_the_centres() {
         after > 500,
         "centres after the restart at {t_back} s: {per_second:?}\n{text}"
     );
-    let external = s["processes"]
-        .as_array()
-        .and_then(|a| {
-            a.iter()
-                .find(|p| p["supervised"] == false && p["name"] == "vision-proc")
-        })
-        .unwrap_or_else(|| panic!("no external vision-proc in the summary\n{text}"));
-    assert!(external["items"].as_u64().is_some_and(|n| n > 500), "{external}");
+    // Both in the report: the killed one and its successor, each supervised.
+    let procs = s["processes"].as_array().expect("processes");
+    for pid in [vision, again] {
+        assert!(
+            procs.iter().any(|p| p["pid"] == pid && p["supervised"] == true),
+            "pid {pid} not in the report\n{text}"
+        );
+    }
+    let new = procs.iter().find(|p| p["pid"] == again).expect("the new one");
+    assert!(new["items"].as_u64().is_some_and(|n| n > 500), "{new}");
 }
 
 #[test]

@@ -16,6 +16,7 @@
 
 use crate::children::{self, BaseMask, ChildSpec, Phase, Supervised};
 use crate::collect::Collector;
+use crate::restart::{Decision, RestartPolicy, Restarts};
 use crate::rundir::{self, RunLock};
 use crate::summary::{Event, Summary};
 use anyhow::{anyhow, Context};
@@ -113,6 +114,15 @@ struct State {
     inbox: Vec<(CentreSet, u64)>,
     /// The print job's drops, states and cups (when the run prints).
     print: Option<PrintCollect>,
+    /// Children start from this CPU mask (the one servo had before pinning itself).
+    mask: BaseMask,
+    restart_policy: RestartPolicy,
+    /// Restarts per child name, and the restarts waiting for their backoff: (child index,
+    /// when).
+    restarts: BTreeMap<String, Restarts>,
+    pending_restarts: Vec<(usize, u64)>,
+    /// Children that died and were started again (kept for the report).
+    retired: Vec<Supervised>,
 }
 
 impl State {
@@ -200,6 +210,11 @@ pub fn run(opts: &RunOptions) -> Result<RunResult, Failure> {
         stop: false,
         inbox: Vec::with_capacity(64),
         print,
+        mask,
+        restart_policy: RestartPolicy::default(),
+        restarts: BTreeMap::new(),
+        pending_restarts: Vec::new(),
+        retired: Vec::new(),
     };
     write_status(&mut st, true);
     let (measure_s, raw) = {
@@ -467,8 +482,10 @@ fn take_health(ports: &Ports, st: &mut State) {
     }
 }
 
-/// Children that exited on their own: reported and their dead nodes cleaned (restarts come
-/// with #6).
+/// Children that exited on their own: reported, their dead nodes cleaned, and a vision-proc
+/// that crashed after it ran started again after a backoff, within a budget
+/// ([`crate::restart`]; control, print, camera and the stage are not restarted yet: a job
+/// does not survive them, #6).
 fn watch_children(st: &mut State) {
     let mut died = Vec::new();
     for (i, c) in st.children.iter_mut().enumerate() {
@@ -494,15 +511,72 @@ fn watch_children(st: &mut State) {
         } else {
             format!("{how} ({status}); stderr: {tail}")
         };
-        st.failed(format!("{name} (pid {pid}) {what}"));
-        st.event(&name, pid, what);
         ipc::cleanup_dead_nodes();
+        let c = &st.children[i];
+        let restartable = c.spec.kind == Some(process_kind::VISION) && !st.stop;
+        let decision = restartable.then(|| {
+            let policy = st.restart_policy;
+            st.restarts
+                .entry(name.clone())
+                .or_default()
+                .on_exit(&policy, now_ns(), c.started_ns, c.was_ready)
+        });
+        match decision {
+            Some(Decision::RestartAt { t_ns, n }) => {
+                let wait_ms = t_ns.saturating_sub(now_ns()) as f64 / 1e6;
+                st.event(&name, pid, format!("{what}; restart {n} in {wait_ms:.0} ms"));
+                st.pending_restarts.push((i, t_ns));
+            }
+            Some(Decision::GiveUp(why)) => {
+                st.failed(format!("{name} (pid {pid}) {what}; not restarted: {why}"));
+                st.event(&name, pid, format!("{what}; not restarted: {why}"));
+            }
+            None => {
+                st.failed(format!("{name} (pid {pid}) {what}"));
+                st.event(&name, pid, what);
+            }
+        }
+    }
+}
+
+/// Restarts whose backoff has passed: the child's spec spawned again in its place.
+fn restart_due(st: &mut State) {
+    let now = now_ns();
+    let due: Vec<usize> = st
+        .pending_restarts
+        .iter()
+        .filter(|(_, t)| *t <= now)
+        .map(|(i, _)| *i)
+        .collect();
+    st.pending_restarts.retain(|(_, t)| *t > now);
+    for i in due {
+        let spec = st.children[i].spec.clone();
+        let name = spec.name.clone();
+        ipc::cleanup_dead_nodes();
+        match children::spawn(spec, st.mask) {
+            Ok(c) => {
+                let pid = c.pid;
+                let old = std::mem::replace(&mut st.children[i], c);
+                st.retired.push(old);
+                st.event(
+                    &name,
+                    pid,
+                    format!("restarted (was pid {})", st.retired.last().map_or(0, |o| o.pid)),
+                );
+                write_status(st, true);
+            }
+            Err(e) => {
+                st.failed(format!("{name} could not be restarted: {e:#}"));
+                st.event(&name, 0, format!("could not be restarted: {e:#}"));
+            }
+        }
     }
 }
 
 fn housekeeping(ports: &Ports, st: &mut State) {
     take_health(ports, st);
     watch_children(st);
+    restart_due(st);
     let now = now_ns();
     // Centres that stop while the camera runs.
     let camera_running = st

@@ -201,7 +201,7 @@ pub(super) fn build_summary(st: &State, measured_s: f64, leftover: Leftover) -> 
         latency_us: h.map_or_else(Default::default, |h| summary::stats_of(&h.latency)),
         ..Default::default()
     };
-    for c in &st.children {
+    for c in st.retired.iter().chain(&st.children) {
         let mut p = proc_summary(c.spec.name.clone(), c.pid, true, c.health.as_ref().map(|(h, _)| h));
         p.exit = c.exit.as_ref().map(children::describe);
         p.killed = c.killed;

@@ -1,0 +1,155 @@
+//! When a child that crashed is started again: exponential backoff and a restart budget.
+//! Pure: exits and times in, decisions out.
+//!
+//! A child that dies before it was ever ready (a bad configuration, a missing device, a
+//! binary that cannot start) is not restarted: starting it again would fail the same way.
+//! One that dies after it ran is restarted after a backoff that doubles with each restart
+//! in a row (from `backoff_ms`, capped at `backoff_max_ms`; a child that then runs for
+//! `stable_s` starts the doubling over), and at most `budget` times within `window_s`.
+
+use std::collections::VecDeque;
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RestartPolicy {
+    pub backoff_ms: f64,
+    pub backoff_max_ms: f64,
+    pub budget: u32,
+    pub window_s: f64,
+    pub stable_s: f64,
+}
+
+impl Default for RestartPolicy {
+    fn default() -> Self {
+        Self {
+            backoff_ms: 20.0,
+            backoff_max_ms: 2_000.0,
+            budget: 5,
+            window_s: 60.0,
+            stable_s: 10.0,
+        }
+    }
+}
+
+/// What to do about a child that exited.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Decision {
+    /// Start it again at this time, ns; the n-th restart.
+    RestartAt { t_ns: u64, n: u32 },
+    /// Not again: why.
+    GiveUp(String),
+}
+
+/// One child's restarts.
+#[derive(Debug, Clone, Default)]
+pub struct Restarts {
+    /// Times of the restarts within the window, ns.
+    recent: VecDeque<u64>,
+    /// Restarts in a row without a stable run between them.
+    in_a_row: u32,
+    pub total: u32,
+}
+
+impl Restarts {
+    /// The child, started at `started_ns`, exited at `now_ns`; `was_ready`: it reported
+    /// ready at some point.
+    pub fn on_exit(&mut self, p: &RestartPolicy, now_ns: u64, started_ns: u64, was_ready: bool) -> Decision {
+        if !was_ready {
+            return Decision::GiveUp(
+                "it exited before it was ready: a configuration or start-up error, not retried".into(),
+            );
+        }
+        if now_ns.saturating_sub(started_ns) as f64 >= p.stable_s * 1e9 {
+            self.in_a_row = 0;
+        }
+        let window_ns = (p.window_s * 1e9) as u64;
+        while self
+            .recent
+            .front()
+            .is_some_and(|&t| now_ns.saturating_sub(t) >= window_ns)
+        {
+            self.recent.pop_front();
+        }
+        if self.recent.len() as u32 >= p.budget {
+            return Decision::GiveUp(format!(
+                "{} restarts within {} s: the restart budget is spent",
+                self.recent.len(),
+                p.window_s
+            ));
+        }
+        let delay_ms = (p.backoff_ms * 2f64.powi(self.in_a_row.min(30) as i32)).min(p.backoff_max_ms);
+        self.in_a_row += 1;
+        self.total += 1;
+        self.recent.push_back(now_ns);
+        Decision::RestartAt {
+            t_ns: now_ns + (delay_ms * 1e6) as u64,
+            n: self.total,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const S: u64 = 1_000_000_000;
+    const MS: u64 = 1_000_000;
+
+    #[test]
+    fn backoff_doubles_in_a_row_and_starts_over_after_a_stable_run() {
+        let p = RestartPolicy::default();
+        let mut r = Restarts::default();
+        let mut t = 100 * S;
+        let mut delays = Vec::new();
+        for _ in 0..4 {
+            match r.on_exit(&p, t, t - S, true) {
+                Decision::RestartAt { t_ns, .. } => delays.push((t_ns - t) / MS),
+                d => panic!("{d:?}"),
+            }
+            t += 2 * S;
+        }
+        assert_eq!(delays, [20, 40, 80, 160]);
+        // A run of 10 s: the doubling starts over.
+        t += 30 * S;
+        assert_eq!(
+            r.on_exit(&p, t, t - 11 * S, true),
+            Decision::RestartAt {
+                t_ns: t + 20 * MS,
+                n: 5
+            }
+        );
+        // The cap.
+        let mut r = Restarts::default();
+        let p = RestartPolicy { budget: 100, ..p };
+        let mut last = 0;
+        for k in 0..12 {
+            if let Decision::RestartAt { t_ns, .. } = r.on_exit(&p, k * S, k * S, true) {
+                last = t_ns - k * S;
+            }
+        }
+        assert_eq!(last, 2_000 * MS);
+    }
+
+    #[test]
+    fn the_budget_bounds_restarts_within_the_window_and_a_start_failure_is_not_retried() {
+        let p = RestartPolicy::default();
+        let mut r = Restarts::default();
+        for k in 0..5 {
+            assert!(matches!(
+                r.on_exit(&p, (k + 1) * S, k * S, true),
+                Decision::RestartAt { .. }
+            ));
+        }
+        assert!(matches!(r.on_exit(&p, 6 * S, 5 * S, true), Decision::GiveUp(_)));
+        // A minute after the first restarts the budget is back.
+        assert!(matches!(
+            r.on_exit(&p, 62 * S, 61 * S, true),
+            Decision::RestartAt { .. }
+        ));
+        let mut r = Restarts::default();
+        match r.on_exit(&p, S, 0, false) {
+            Decision::GiveUp(why) => assert!(why.contains("before it was ready"), "{why}"),
+            d => panic!("{d:?}"),
+        }
+        assert_eq!(r.total, 0);
+    }
+}

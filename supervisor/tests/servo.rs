@@ -392,3 +392,65 @@ fn a_print_run_does_the_job_and_accounts_for_every_cup() {
         servo_runtime::ipc::services_of(&name)
     );
 }
+
+#[test]
+fn a_print_proc_killed_mid_job_is_restarted_and_resumes_from_its_journal() {
+    require_children();
+    let _machine = chain_lock();
+    let name = instance("printkill");
+    let summary = TempFile::empty("printkill.json");
+    let out_dir = std::env::temp_dir().join(format!("servo-printkill-runs-{}", std::process::id()));
+    let cfg = TempFile::new(
+        "printkill.toml",
+        &format!("[run]\nout_dir = \"{}\"\n[job]\nrows = [0, 5]\n", out_dir.display()),
+    );
+    let mut servo = Guard::servo(
+        &name,
+        &[
+            "run",
+            "--instance",
+            &name,
+            "--config",
+            cfg.str(),
+            "--summary-json",
+            summary.str(),
+        ],
+    );
+    // Killed once it has fired some cups.
+    let print = wait_for("print-proc printing", WATCHDOG, || {
+        let s = status_json(&name)?;
+        let pid = pid_in_status(&s, "print-proc")?;
+        let items = s["processes"].as_array()?.iter().find(|p| p["pid"] == pid)?["items"].as_u64()?;
+        (items >= 20).then_some(pid)
+    });
+    kill(print, libc::SIGKILL);
+    let out = servo.wait_output(WATCHDOG);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(0), "servo run failed:\n{stderr}");
+    let text = std::fs::read_to_string(summary.path()).expect("the summary JSON");
+    let s: serde_json::Value = serde_json::from_str(&text).expect("summary parses");
+    assert_eq!(s["job"]["control_mode"], "done", "{text}");
+    let events = s["events"].as_array().expect("events");
+    assert!(
+        events
+            .iter()
+            .any(|e| e["process"] == "print-proc" && e["what"].as_str().is_some_and(|w| w.starts_with("restarted"))),
+        "{text}"
+    );
+    // Every cup accounted for, none fired twice, no drop outside 10 µm.
+    let total = f64_at(&s, &["cups", "total"]);
+    let printed = f64_at(&s, &["cups", "printed"]);
+    let skipped: f64 = s["cups"]["skipped"]
+        .as_object()
+        .expect("skipped by reason")
+        .values()
+        .map(|v| v.as_f64().expect("a count"))
+        .sum();
+    assert_eq!(total, 120.0, "{text}");
+    assert_eq!(printed + skipped, total, "{text}");
+    assert!(printed > 0.5 * total, "{text}");
+    assert_eq!(f64_at(&s, &["cups", "double_fired"]), 0.0, "{text}");
+    assert!(f64_at(&s, &["placement_um", "max"]) < 10.0, "{text}");
+    let _ = std::fs::remove_dir_all(&out_dir);
+    assert!(pids_of_instance(&name).is_empty());
+}

@@ -513,7 +513,8 @@ fn watch_children(st: &mut State) {
         };
         ipc::cleanup_dead_nodes();
         let c = &st.children[i];
-        let restartable = c.spec.kind == Some(process_kind::VISION) && !st.stop;
+        // vision-proc, and print-proc (it resumes from the journal: nothing fired twice).
+        let restartable = matches!(c.spec.kind, Some(process_kind::VISION | process_kind::PRINT)) && !st.stop;
         let decision = restartable.then(|| {
             let policy = st.restart_policy;
             st.restarts

@@ -312,6 +312,39 @@ fn bench_pipeline_compares_our_hop_with_raw_iceoryx2() {
     assert!(servo_runtime::ipc::services_of(&name).is_empty());
 }
 
+/// `servo run` of a print job under `name` with `cfg`, its summary into `summary`.
+fn print_run(name: &str, cfg: &TempFile, summary: &TempFile) -> Guard {
+    Guard::servo(
+        name,
+        &[
+            "run",
+            "--instance",
+            name,
+            "--config",
+            cfg.str(),
+            "--summary-json",
+            summary.str(),
+        ],
+    )
+}
+
+/// Every one of the job's `total` cups printed or skipped with a reason, more than half
+/// printed, none fired twice; returns the cups printed.
+fn every_cup_accounted_for(s: &serde_json::Value, total: f64, text: &str) -> f64 {
+    let printed = f64_at(s, &["cups", "printed"]);
+    let skipped: f64 = s["cups"]["skipped"]
+        .as_object()
+        .expect("skipped by reason")
+        .values()
+        .map(|v| v.as_f64().expect("a count"))
+        .sum();
+    assert_eq!(f64_at(s, &["cups", "total"]), total, "{text}");
+    assert_eq!(printed + skipped, total, "{text}");
+    assert!(printed > 0.5 * total, "{text}");
+    assert_eq!(f64_at(s, &["cups", "double_fired"]), 0.0, "{text}");
+    printed
+}
+
 #[test]
 fn a_print_run_does_the_job_and_accounts_for_every_cup() {
     require_children();
@@ -328,18 +361,7 @@ fn a_print_run_does_the_job_and_accounts_for_every_cup() {
             out_dir.display()
         ),
     );
-    let mut servo = Guard::servo(
-        &name,
-        &[
-            "run",
-            "--instance",
-            &name,
-            "--config",
-            cfg.str(),
-            "--summary-json",
-            summary.str(),
-        ],
-    );
+    let mut servo = print_run(&name, &cfg, &summary);
     let out = servo.wait_output(WATCHDOG);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(0), "servo run failed:\n{stderr}");
@@ -352,17 +374,7 @@ fn a_print_run_does_the_job_and_accounts_for_every_cup() {
     assert!(stderr.contains("control-proc: homed in"), "{stderr}");
     assert!(f64_at(&s, &["job", "homing_s"]) > 0.0, "{text}");
     // 4 rows × 20 cups, each printed or skipped with a reason, none twice.
-    let total = f64_at(&s, &["cups", "total"]);
-    let printed = f64_at(&s, &["cups", "printed"]);
-    assert_eq!(total, 80.0, "{text}");
-    let skipped: f64 = s["cups"]["skipped"]
-        .as_object()
-        .expect("skipped by reason")
-        .values()
-        .map(|v| v.as_f64().expect("a count"))
-        .sum();
-    assert_eq!(printed + skipped, total, "{text}");
-    assert!(printed > 0.5 * total, "{text}");
+    let printed = every_cup_accounted_for(&s, 80.0, &text);
     // A fire without its drop only where the drive's watchdog disabled the printhead.
     if !stderr.contains("watchdog tripped") {
         assert!(s["cups"]["skipped"].get("fired, no drop landed").is_none(), "{text}");
@@ -404,18 +416,7 @@ fn a_print_proc_killed_mid_job_is_restarted_and_resumes_from_its_journal() {
         "printkill.toml",
         &format!("[run]\nout_dir = \"{}\"\n[job]\nrows = [0, 5]\n", out_dir.display()),
     );
-    let mut servo = Guard::servo(
-        &name,
-        &[
-            "run",
-            "--instance",
-            &name,
-            "--config",
-            cfg.str(),
-            "--summary-json",
-            summary.str(),
-        ],
-    );
+    let mut servo = print_run(&name, &cfg, &summary);
     // Killed once it has fired some cups.
     let print = wait_for("print-proc printing", WATCHDOG, || {
         let s = status_json(&name)?;
@@ -438,18 +439,7 @@ fn a_print_proc_killed_mid_job_is_restarted_and_resumes_from_its_journal() {
         "{text}"
     );
     // Every cup accounted for, none fired twice, no drop outside 10 µm.
-    let total = f64_at(&s, &["cups", "total"]);
-    let printed = f64_at(&s, &["cups", "printed"]);
-    let skipped: f64 = s["cups"]["skipped"]
-        .as_object()
-        .expect("skipped by reason")
-        .values()
-        .map(|v| v.as_f64().expect("a count"))
-        .sum();
-    assert_eq!(total, 120.0, "{text}");
-    assert_eq!(printed + skipped, total, "{text}");
-    assert!(printed > 0.5 * total, "{text}");
-    assert_eq!(f64_at(&s, &["cups", "double_fired"]), 0.0, "{text}");
+    every_cup_accounted_for(&s, 120.0, &text);
     assert!(f64_at(&s, &["placement_um", "max"]) < 10.0, "{text}");
     let _ = std::fs::remove_dir_all(&out_dir);
     assert!(pids_of_instance(&name).is_empty());

@@ -233,7 +233,6 @@ pub struct Controller {
     /// Homing under way (or done, waiting for the ROI's frames).
     home: Option<HomeRun>,
     homed: Option<Homed>,
-    origin_shift_um: [f64; 2],
     /// A camera command to send with this step's output.
     camera: Option<CameraCommand>,
     /// Full frames without cups before the first with cups.
@@ -288,7 +287,6 @@ impl Controller {
             job: job.clone(),
             home: None,
             homed: None,
-            origin_shift_um: [0.0; 2],
             camera: None,
             empty_frames: 0,
         })
@@ -300,7 +298,7 @@ impl Controller {
         if !self.cfg.home.enabled {
             return None;
         }
-        self.home = Some(HomeRun::new(self.cfg.home, vga_period_ns));
+        self.home = Some(HomeRun::new(self.cfg.home));
         self.est = Estimator::new(self.cfg.model_mass_kg, vga_period_ns as f64 * 1e-9, &self.cfg.filter);
         Some(CameraCommand {
             seq: 1,
@@ -537,15 +535,13 @@ impl Controller {
         }
         if measured || !self.est.started() {
             let post = self.est.posterior().pos_um;
-            let mut shift = [0.0; 2];
             let g = self.geometry;
-            let ev = match self.home.as_mut() {
-                Some(h) => h.on_frame(&g, set, post, set.t_exposure_ns, &mut shift),
-                None => HomeEvent::None,
+            let (ev, shift) = match self.home.as_mut() {
+                Some(h) => h.on_frame(&g, set, post, set.t_exposure_ns),
+                None => (HomeEvent::None, [0.0; 2]),
             };
             if shift != [0.0; 2] {
                 self.est.shift(shift);
-                self.origin_shift_um = [self.origin_shift_um[0] + shift[0], self.origin_shift_um[1] + shift[1]];
             }
             match ev {
                 HomeEvent::Done(r) => {
@@ -602,7 +598,7 @@ impl Controller {
             moves: r.moves,
             roi_offset: r.roi_offset,
             roi_margin_px: r.roi_margin_px,
-            origin_shift_um: self.origin_shift_um,
+            origin_shift_um: h.origin_shift_um,
         });
     }
 

@@ -76,11 +76,7 @@ pub fn cup_positions(
         if CupState::from_u8(cup.state) != Some(CupState::Measured) {
             continue;
         }
-        let sensor = [
-            f64::from(cup.x_px) + f64::from(set.offset_x),
-            f64::from(cup.y_px) + f64::from(set.offset_y),
-        ];
-        let d = g.offset_um(sensor);
+        let d = g.offset_um(set.sensor_px(cup.x_px, cup.y_px));
         let s_hat = g.substrate_of([predicted_um[0] + d[0], predicted_um[1] + d[1]]);
         let (cell, rem) = g.nearest_cup(s_hat);
         if (rem[0].abs() / g.pitch_um[0]) > 0.5 - ambiguity || (rem[1].abs() / g.pitch_um[1]) > 0.5 - ambiguity {

@@ -84,8 +84,7 @@ impl HomeConfig {
 /// the measured angle, the cups, and the grid fitted to the cups' cells (counted by vision
 /// from the upper-left cup) by least squares, p = ul + i·u + j·v.
 pub fn calibration_of(set: &CentreSet) -> Calibration {
-    let ul = set.upper_left_px.map(f64::from);
-    let has_ul = set.count > 0 && ul.iter().all(|v| v.is_finite());
+    let ul = upper_left(set);
     let angle = (set.flags & centre_flags::ANGLE_MEASURED != 0 && set.angle_rad.is_finite())
         .then_some(f64::from(set.angle_rad));
     let mut centres = Vec::with_capacity(set.cups().len());
@@ -97,10 +96,7 @@ pub fn calibration_of(set: &CentreSet) -> Calibration {
         if CupState::from_u8(c.state) != Some(CupState::Measured) {
             continue;
         }
-        let p = [
-            f64::from(c.x_px) + f64::from(set.offset_x),
-            f64::from(c.y_px) + f64::from(set.offset_y),
-        ];
+        let p = set.sensor_px(c.x_px, c.y_px);
         centres.push(p);
         if c.col == NO_CELL || c.row == NO_CELL {
             continue;
@@ -111,7 +107,7 @@ pub fn calibration_of(set: &CentreSet) -> Calibration {
         atb[1] += a * p[1];
         n += 1;
     }
-    let grid = (has_ul && n >= 3).then(|| ata.try_inverse()).flatten().and_then(|inv| {
+    let grid = ul.filter(|_| n >= 3).zip(ata.try_inverse()).and_then(|(ul, inv)| {
         let x = inv * atb[0];
         let y = inv * atb[1];
         let (u, v) = ([x[1], y[1]], [x[2], y[2]]);
@@ -130,7 +126,7 @@ pub fn calibration_of(set: &CentreSet) -> Calibration {
         angle_rad: angle,
         grid,
         centres,
-        upper_left: has_ul.then_some(ul),
+        upper_left: ul,
         ..Calibration::default()
     }
 }
@@ -175,14 +171,10 @@ impl Move {
 /// What a full frame did to homing.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum HomeEvent {
-    /// Nothing new (moving, settling, or waiting for the ROI's frames).
+    /// Nothing to act on (a move started, moving, settling, or waiting for the ROI's
+    /// frames).
     None,
-    /// The estimate's origin moved by this much (a new upper-left cup), µm.
-    Reorigin([f64; 2]),
-    /// A move was started.
-    Moving,
-    /// Homed: switch the camera to this ROI; the estimate was shifted by this much to the
-    /// absolute origin.
+    /// Homed: switch the camera to this ROI.
     Done(HomingResult),
     Failed(HomeFailure),
 }
@@ -211,8 +203,6 @@ impl std::fmt::Display for HomeFailure {
 pub struct HomeRun {
     pub cfg: HomeConfig,
     homing: Homing,
-    /// The full frames' period, ns.
-    pub period_ns: u64,
     mv: Option<Move>,
     /// Where the reference rests (stage µm, from the cup counted as (0, 0)).
     target_um: [f64; 2],
@@ -226,18 +216,18 @@ pub struct HomeRun {
     refusals: u32,
     pub result: Option<HomingResult>,
     pub t_start_ns: u64,
-    pub t_done_ns: u64,
+    /// The origin's moves so far, µm: from the first frame's upper-left cup to the corner.
+    pub origin_shift_um: [f64; 2],
 }
 
 impl HomeRun {
-    pub fn new(cfg: HomeConfig, period_ns: u64) -> Self {
+    pub fn new(cfg: HomeConfig) -> Self {
         Self {
             cfg,
             homing: Homing::new(HomingConfig {
                 tolerance_px: cfg.tolerance_px,
                 ..HomingConfig::default()
             }),
-            period_ns,
             mv: None,
             target_um: [0.0; 2],
             last_move: 0,
@@ -248,7 +238,7 @@ impl HomeRun {
             refusals: 0,
             result: None,
             t_start_ns: 0,
-            t_done_ns: 0,
+            origin_shift_um: [0.0; 2],
         }
     }
 
@@ -261,11 +251,6 @@ impl HomeRun {
                 ..Reference::default()
             },
         }
-    }
-
-    /// Where the reference rests at the end.
-    pub fn target_um(&self) -> [f64; 2] {
-        self.target_um
     }
 
     /// At rest between moves (a move's reference has ended, or homing is done): the drive
@@ -305,6 +290,7 @@ impl HomeRun {
 
     fn shift(&mut self, d: [f64; 2]) {
         self.target_um = [self.target_um[0] + d[0], self.target_um[1] + d[1]];
+        self.origin_shift_um = [self.origin_shift_um[0] + d[0], self.origin_shift_um[1] + d[1]];
         if let Some(m) = &mut self.mv {
             m.from = [m.from[0] + d[0], m.from[1] + d[1]];
             m.to = [m.to[0] + d[0], m.to[1] + d[1]];
@@ -312,24 +298,17 @@ impl HomeRun {
     }
 
     /// A measured full frame (`post`: the posterior at its exposure, `t_ns`): settles the
-    /// move, then, at rest, re-origins on a new upper-left cup and steps homing. The caller
-    /// shifts its estimate by a [`HomeEvent::Reorigin`] or [`HomeEvent::Done`]'s shift
-    /// (`shift_out`).
-    pub fn on_frame(
-        &mut self,
-        g: &Geometry,
-        set: &CentreSet,
-        post: [f64; 2],
-        t_ns: u64,
-        shift_out: &mut [f64; 2],
-    ) -> HomeEvent {
-        *shift_out = [0.0; 2];
+    /// move, then, at rest, re-origins on a new upper-left cup and steps homing. Returns
+    /// what happened and the shift of the origin (µm, zero if none), by which the caller
+    /// moves its estimate.
+    pub fn on_frame(&mut self, g: &Geometry, set: &CentreSet, post: [f64; 2], t_ns: u64) -> (HomeEvent, [f64; 2]) {
+        let none = (HomeEvent::None, [0.0; 2]);
         // Also after Done: the ROI's frames must come.
         if t_ns.saturating_sub(self.t_start_ns) as f64 > self.cfg.timeout_s * 1e9 {
-            return HomeEvent::Failed(HomeFailure::Timeout);
+            return (HomeEvent::Failed(HomeFailure::Timeout), [0.0; 2]);
         }
         if self.result.is_some() {
-            return HomeEvent::None;
+            return none;
         }
         // Calibration's verdict, confirmed over a few frames in a row.
         self.refusals = if set.calib != shm_schema::calib_refusal::NONE {
@@ -350,38 +329,33 @@ impl HomeRun {
                 0
             };
             if self.settle_count < self.cfg.settle_frames {
-                return HomeEvent::None;
+                return none;
             }
             self.settled_move = self.last_move;
             self.settle_count = 0;
         }
         if self.refusals >= REFUSALS {
-            return HomeEvent::Failed(HomeFailure::Calibration(set.calib));
+            return (HomeEvent::Failed(HomeFailure::Calibration(set.calib)), [0.0; 2]);
         }
         if self.refusals > 0 {
-            return HomeEvent::None;
+            return none;
         }
         // A new upper-left cup (up or left of the one counted from): it becomes (0, 0).
+        let mut shift = [0.0; 2];
         if let Some(ul) = upper_left(set) {
             let d = g.offset_um(ul);
             let (cell, _) = g.nearest_cup(g.substrate_of([post[0] + d[0], post[1] + d[1]]));
             if cell != (0, 0) {
                 let c = g.stage_of(g.cup_um(cell.0, cell.1));
-                *shift_out = [-c[0], -c[1]];
-                self.shift(*shift_out);
-                self.last_post = Some([post[0] + shift_out[0], post[1] + shift_out[1]]);
+                shift = [-c[0], -c[1]];
+                self.shift(shift);
             }
         }
-        let post = [post[0] + shift_out[0], post[1] + shift_out[1]];
+        let post = [post[0] + shift[0], post[1] + shift[1]];
+        self.last_post = Some(post);
         let cal = calibration_of(set);
-        match self.homing.step(&cal, self.settled_move) {
-            HomingStep::Wait => {
-                if *shift_out != [0.0; 2] {
-                    HomeEvent::Reorigin(*shift_out)
-                } else {
-                    HomeEvent::None
-                }
-            }
+        let event = match self.homing.step(&cal, self.settled_move) {
+            HomingStep::Wait => HomeEvent::None,
             HomingStep::Move { id, delta_view_um } => {
                 let dp = g.stage_of(delta_view_um);
                 let to = [post[0] + dp[0], post[1] + dp[1]];
@@ -397,33 +371,29 @@ impl HomeRun {
                 self.target_um = to;
                 self.last_move = id;
                 self.settle_count = 0;
-                HomeEvent::Moving
+                HomeEvent::None
             }
-            HomingStep::Done(r) => {
-                self.result = Some(r);
-                self.t_done_ns = t_ns;
-                HomeEvent::Done(r)
-            }
+            HomingStep::Done(r) => self.done(r),
             // The nine cups fit the ROI, only not with the margin the library asks of a
             // frame taken at rest (and the stage cannot be trimmed by a fraction of a
             // pixel against static friction): servoing measures whatever cups it sees, so
             // the ROI is placed around the cup where it is.
             HomingStep::Failed(e @ (HomingError::TrimNotConverging { .. } | HomingError::RoiDoesNotFit { .. })) => {
                 match self.roi_here(&cal) {
-                    Some(r) => {
-                        self.result = Some(r);
-                        self.t_done_ns = t_ns;
-                        HomeEvent::Done(r)
-                    }
+                    Some(r) => self.done(r),
                     None => HomeEvent::Failed(HomeFailure::Homing(e)),
                 }
             }
             HomingStep::Failed(e) => HomeEvent::Failed(HomeFailure::Homing(e)),
-        }
+        };
+        (event, shift)
     }
-}
 
-impl HomeRun {
+    fn done(&mut self, r: HomingResult) -> HomeEvent {
+        self.result = Some(r);
+        HomeEvent::Done(r)
+    }
+
     /// The ROI around the upper-left cup where it is, if its nine cups are inside it.
     fn roi_here(&self, cal: &Calibration) -> Option<HomingResult> {
         let (ul, grid) = (cal.upper_left?, cal.grid?);
@@ -445,10 +415,7 @@ impl HomeRun {
 
 /// The frame's upper-left cup on the sensor, px.
 fn upper_left(set: &CentreSet) -> Option<[f64; 2]> {
-    let ul = [
-        f64::from(set.upper_left_px[0]) + f64::from(set.offset_x),
-        f64::from(set.upper_left_px[1]) + f64::from(set.offset_y),
-    ];
+    let ul = set.sensor_px(set.upper_left_px[0], set.upper_left_px[1]);
     (set.count > 0 && ul.iter().all(|v| v.is_finite())).then_some(ul)
 }
 
@@ -510,7 +477,7 @@ mod tests {
         // upper-left; homing follows the upper-left cups to the corner and ends with the
         // estimate's origin at cup (0, 0).
         let g = Geometry::default();
-        let mut h = HomeRun::new(HomeConfig::default(), 20_000_000);
+        let mut h = HomeRun::new(HomeConfig::default());
         let truth = |p: [f64; 2]| {
             // The upper-left visible cup of a 659 × 493 frame at stage position p.
             let (w, hh) = (329.0 * 6.0, 246.0 * 6.0);
@@ -522,7 +489,6 @@ mod tests {
         let mut p_true = [3_000.0, 2_000.0];
         let mut est = h.origin_of(&g, &truth(p_true)).expect("a cup");
         let mut t = 0u64;
-        let mut shift = [0.0; 2];
         let mut done = None;
         for _ in 0..400 {
             t += 20_000_000;
@@ -531,14 +497,15 @@ mod tests {
             let moved = [r.pos_um[0] - est[0], r.pos_um[1] - est[1]];
             p_true = [p_true[0] + moved[0], p_true[1] + moved[1]];
             est = r.pos_um;
-            match h.on_frame(&g, &truth(p_true), est, t, &mut shift) {
+            let (event, shift) = h.on_frame(&g, &truth(p_true), est, t);
+            est = [est[0] + shift[0], est[1] + shift[1]];
+            match event {
                 HomeEvent::Done(res) => {
-                    est = [est[0] + shift[0], est[1] + shift[1]];
                     done = Some(res);
                     break;
                 }
                 HomeEvent::Failed(f) => panic!("{f}"),
-                _ => est = [est[0] + shift[0], est[1] + shift[1]],
+                HomeEvent::None => {}
             }
         }
         let res = done.expect("homed");

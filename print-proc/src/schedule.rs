@@ -155,6 +155,19 @@ struct Cup {
 }
 
 /// What the process does next, in order: journal entries before the fires they announce.
+impl Cup {
+    /// Its fire went off at `t_fire_ns`: so recorded.
+    fn fired(&mut self, t_fire_ns: u64, out: &mut Vec<Action>) {
+        self.status = Status::Fired { t_fire_ns };
+        out.push(Action::Journal(Entry::Fired {
+            fire_id: fire_id(self.row, self.col),
+            row: self.row,
+            col: self.col,
+            t_fire_ns,
+        }));
+    }
+}
+
 #[derive(Debug, Clone, PartialEq)]
 pub enum Action {
     Journal(Entry),
@@ -302,11 +315,7 @@ impl Scheduler {
             if state == Some(CupState::Filled) {
                 continue;
             }
-            let sensor = [
-                f64::from(cup.x_px) + f64::from(set.offset_x),
-                f64::from(cup.y_px) + f64::from(set.offset_y),
-            ];
-            let d = g.offset_um(sensor);
+            let d = g.offset_um(set.sensor_px(cup.x_px, cup.y_px));
             let centred = [st.pos_um[0] + d[0], st.pos_um[1] + d[1]];
             let ((row, col), rem) = g.nearest_cup(g.substrate_of(centred));
             // Only cups clearly on a grid point (a blob between two is not a cup's view).
@@ -410,13 +419,7 @@ impl Scheduler {
         for c in self.cups[self.first_open..].iter_mut() {
             if let Status::Scheduled { t_fire_ns, .. } = c.status {
                 if t_fire_ns <= now_ns {
-                    c.status = Status::Fired { t_fire_ns };
-                    out.push(Action::Journal(Entry::Fired {
-                        fire_id: fire_id(c.row, c.col),
-                        row: c.row,
-                        col: c.col,
-                        t_fire_ns,
-                    }));
+                    c.fired(t_fire_ns, out);
                 }
             }
         }
@@ -673,14 +676,7 @@ impl Scheduler {
                 Status::Scheduled { t_fire_ns, .. }
                     if t_fire_ns <= now_ns + (self.cfg.correct_until_us * 1e3) as u64 =>
                 {
-                    let c = &mut self.cups[i];
-                    c.status = Status::Fired { t_fire_ns };
-                    out.push(Action::Journal(Entry::Fired {
-                        fire_id: fire_id(c.row, c.col),
-                        row: c.row,
-                        col: c.col,
-                        t_fire_ns,
-                    }));
+                    self.cups[i].fired(t_fire_ns, out)
                 }
                 Status::Scheduled { .. } => {
                     self.cancel(i, now_ns, reason, out);

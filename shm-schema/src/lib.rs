@@ -296,6 +296,14 @@ impl CentreSet {
         self.count += 1;
         true
     }
+
+    /// A point of the frame (`x`, `y` px) on the sensor: the frame's origin added.
+    pub fn sensor_px(&self, x: f32, y: f32) -> [f64; 2] {
+        [
+            f64::from(x) + f64::from(self.offset_x),
+            f64::from(y) + f64::from(self.offset_y),
+        ]
+    }
 }
 
 /// The true state of the simulated stage on `sim/truth` (simulation only). Position is the

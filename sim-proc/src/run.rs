@@ -119,8 +119,10 @@ pub fn run(args: &RunArgs) -> Result<()> {
         })?;
         drive.advance(now);
         let t = drive.truth();
-        let tripped = t.flags & shm_schema::stage_flags::WATCHDOG != 0;
-        if tripped && !watchdog {
+        // The drive's fault output disables the printhead: nothing fires over a braking
+        // stage (the fires that come while it holds are dropped as they come, below).
+        let inhibit_from = drive.watchdog_trip_ns();
+        if inhibit_from.is_some() && !watchdog {
             // Worth a line each: the stage was braked under a job.
             let v = t.velocity_um_s[0].hypot(t.velocity_um_s[1]) * 1e-3;
             let msg = format!(
@@ -129,10 +131,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
             eprintln!("sim-proc: {msg}");
             health.error(now, &msg);
         }
-        watchdog = tripped;
-        // The drive's fault output disables the printhead: nothing fires over a braking
-        // stage (the fires that come while it holds are dropped as they come, below).
-        let inhibit_from = drive.watchdog_trip_ns();
+        watchdog = inhibit_from.is_some();
         // The printhead: commands in, then the drops that have landed by now, judged at
         // the stage's true position when they landed.
         fires.drain_events();

@@ -417,13 +417,24 @@ fn a_print_proc_killed_mid_job_is_restarted_and_resumes_from_its_journal() {
         &format!("[run]\nout_dir = \"{}\"\n[job]\nrows = [0, 5]\n", out_dir.display()),
     );
     let mut servo = print_run(&name, &cfg, &summary);
-    // Killed once it has fired some cups.
-    let print = wait_for("print-proc printing", WATCHDOG, || {
+    // Killed once it has fired some cups (a run that ends before is a failure, with its
+    // output).
+    let print = wait_for("print-proc printing, or the run's end", WATCHDOG, || {
+        if servo.exited() {
+            return Some(None);
+        }
         let s = status_json(&name)?;
         let pid = pid_in_status(&s, "print-proc")?;
         let items = s["processes"].as_array()?.iter().find(|p| p["pid"] == pid)?["items"].as_u64()?;
-        (items >= 20).then_some(pid)
+        (items >= 20).then_some(Some(pid))
     });
+    let Some(print) = print else {
+        let out = servo.wait_output(WATCHDOG);
+        panic!(
+            "the run ended before print-proc printed 20 cups:\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
     kill(print, libc::SIGKILL);
     let out = servo.wait_output(WATCHDOG);
     let stderr = String::from_utf8_lossy(&out.stderr);

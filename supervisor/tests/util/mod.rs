@@ -147,6 +147,13 @@ impl Guard {
         self.child.as_ref().map_or(0, Child::id)
     }
 
+    /// Whether it has exited (its output is still there for [`Guard::wait_output`]).
+    pub fn exited(&mut self) -> bool {
+        self.child
+            .as_mut()
+            .is_none_or(|c| c.try_wait().ok().flatten().is_some())
+    }
+
     /// Waits for the exit (watchdog `watchdog`) and returns the output.
     pub fn wait_output(&mut self, watchdog: Duration) -> Output {
         let mut child = self.child.take().expect("a child");

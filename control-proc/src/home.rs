@@ -310,12 +310,6 @@ impl HomeRun {
         if self.result.is_some() {
             return none;
         }
-        // Calibration's verdict, confirmed over a few frames in a row.
-        self.refusals = if set.calib != shm_schema::calib_refusal::NONE {
-            self.refusals + 1
-        } else {
-            0
-        };
         // Settled: past the move's end and at rest for a few frames.
         let step = self
             .last_post
@@ -334,6 +328,13 @@ impl HomeRun {
             self.settled_move = self.last_move;
             self.settle_count = 0;
         }
+        // Calibration's verdict on frames at rest (a moving frame may miss the grid),
+        // confirmed over a few in a row.
+        self.refusals = if set.calib != shm_schema::calib_refusal::NONE {
+            self.refusals + 1
+        } else {
+            0
+        };
         if self.refusals >= REFUSALS {
             return (HomeEvent::Failed(HomeFailure::Calibration(set.calib)), [0.0; 2]);
         }

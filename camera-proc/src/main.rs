@@ -332,6 +332,7 @@ fn clock(clocks: &Clocks, index: usize) -> Result<()> {
 
 fn run(cli: &Cli) -> Result<()> {
     let config = Config::load(cli.config.as_deref())?;
+    let seq_base = now_ns() / config.frame_period_ns(CameraMode::Roi).max(1);
     let source_name = cli.source.clone().unwrap_or_else(|| config.camera.source.clone());
     if source_name != "sim" {
         bail!("source {source_name:?} is not in this build (sim)");
@@ -390,7 +391,11 @@ fn run(cli: &Cli) -> Result<()> {
             late_after_ns,
             window,
             schedule,
-            seq_base: 0,
+            // Numbers run on from the clock in ROI periods (the fastest mode), so those
+            // of a restarted camera-proc follow its predecessor's, a subscriber's "newer
+            // than the last" holds across the restart, and the gap is the frames not
+            // taken meanwhile.
+            seq_base,
             lost_before: 0,
             late_before: 0,
             published: 0,

@@ -10,9 +10,11 @@
 //!
 //! state feedback with the model's mass as feedforward and the estimated disturbance
 //! cancelled (integral action), clipped to the force limit. A frame without a reading is
-//! blind: the command still follows, from the prediction, and printing is inhibited; blind
-//! longer than `blind_limit_ms`, or lock lost, or the estimate beyond the substrate's
-//! limits, and the stage decelerates to a stop and the job ends.
+//! blind: the command still follows, from the prediction (an axis crawling or at rest is
+//! parked: no force, friction holds it), and printing is inhibited. Blind longer than
+//! `blind_limit_ms`: the stage decelerates to a stop and holds (RECOVER) until the centres
+//! lock again, then the job resumes from the interrupted pass. Lock lost, or the estimate
+//! beyond the reference's limit: the stage decelerates to a stop and the job ends.
 
 use crate::encoder::{self, EncoderConfig, NoReading, Reading};
 use crate::geometry::Geometry;
@@ -39,9 +41,10 @@ pub struct ControlConfig {
     /// From computing a command to the drive applying it, µs (publish, the drive's next
     /// servo substep).
     pub command_delay_us: f64,
-    /// Blind longer than this: decelerate to a stop, ms. The prediction itself stays good
-    /// far longer (an unknown 0.2 N on the 3.5 kg axis moves it 70 nm in 50 ms; the cups
-    /// are told apart up to 30 µm); the limit is for a camera or vision that has gone.
+    /// Blind longer than this: decelerate to a stop, ms (then recover). The prediction
+    /// drifts quadratically: an unknown 0.05 N on the 3.5 kg axis moves it 18 µm in 50 ms,
+    /// and the rows are told apart within 45 µm; the limit is for a camera or vision that
+    /// has gone.
     pub blind_limit_ms: f64,
     /// Deceleration of a stop, m/s².
     pub stop_decel_m_s2: f64,
@@ -72,6 +75,18 @@ pub struct ControlConfig {
     pub settle_max_ms: f64,
     /// Frames over which the substrate's measured rotation is averaged.
     pub angle_frames: f64,
+    /// After a stop for lost centres: measured frames in a row, at rest, before the job
+    /// resumes from the pass it was on; at most `max_recoveries` times a job, and no longer
+    /// than `recover_timeout_s` without them (then the job ends on the fault).
+    pub recover_frames: u32,
+    pub max_recoveries: u32,
+    pub recover_timeout_s: f64,
+    /// The drive's watchdog (its data): with no command for this long it brakes at
+    /// `drive_brake_m_s2` (on top of friction) until the next command, ms. Control folds
+    /// that into its estimate when its own commands stopped (a stall of this process, or
+    /// its predecessor's death).
+    pub drive_watchdog_ms: f64,
+    pub drive_brake_m_s2: f64,
     pub filter: FilterConfig,
     pub encoder: EncoderConfig,
     /// Calibration and homing before the job.
@@ -100,6 +115,11 @@ impl Default for ControlConfig {
             settle_frames: 3,
             settle_max_ms: 100.0,
             angle_frames: 200.0,
+            recover_frames: 10,
+            max_recoveries: 100,
+            recover_timeout_s: 10.0,
+            drive_watchdog_ms: 5.0,
+            drive_brake_m_s2: 5.0,
             filter: FilterConfig::default(),
             encoder: EncoderConfig::default(),
             home: HomeConfig::default(),
@@ -118,6 +138,12 @@ impl ControlConfig {
         }
         if !(pos(self.damping) && pos(self.blind_limit_ms) && pos(self.stop_decel_m_s2) && pos(self.max_tracking_um)) {
             return Err("control.damping / blind_limit_ms / stop_decel_m_s2 / max_tracking_um: must be > 0".into());
+        }
+        if !(pos(self.recover_timeout_s) && self.recover_frames > 0) {
+            return Err("control.recover_timeout_s / recover_frames: must be > 0".into());
+        }
+        if !(pos(self.drive_watchdog_ms) && pos(self.drive_brake_m_s2)) {
+            return Err("control.drive_watchdog_ms / drive_brake_m_s2: must be > 0".into());
         }
         if !(self.command_delay_us.is_finite() && (0.0..1000.0).contains(&self.command_delay_us)) {
             return Err("control.command_delay_us: outside [0, 1000)".into());
@@ -140,6 +166,9 @@ pub enum Stop {
     Home(HomeFailure),
     /// The job could not be planned from where homing ended.
     Plan,
+    /// After a stop, the first reading was this far from the prediction (µm): the cups
+    /// may be counted from the wrong one.
+    Relock([f64; 2]),
 }
 
 impl Stop {
@@ -150,6 +179,10 @@ impl Stop {
             Stop::Tracking => "tracking error beyond the limit".into(),
             Stop::Home(f) => f.to_string(),
             Stop::Plan => "the job does not fit the substrate from where homing ended".into(),
+            Stop::Relock(e) => format!(
+                "re-lock uncertain: the first frame after the stop was ({:.0}, {:.0}) µm from the prediction",
+                e[0], e[1]
+            ),
         }
     }
 }
@@ -216,6 +249,8 @@ pub struct Controller {
     command_seq: u64,
     frame_seq: u64,
     last_force: [f64; 2],
+    /// Axes parked while blind (no force, the estimate pinned).
+    blind_parked: [bool; 2],
     last_reading: Option<Reading>,
     scratch: Vec<encoder::CupReading>,
     /// Measured grid angles seen so far (for the start), and whether the angle is known.
@@ -237,6 +272,23 @@ pub struct Controller {
     camera: Option<CameraCommand>,
     /// Full frames without cups before the first with cups.
     empty_frames: u32,
+    /// The segment of the last measured step (where a blind stretch began).
+    last_good_segment: usize,
+    /// Stopped for lost centres: what is left of the job, to resume once re-locked.
+    recover: Option<Recover>,
+    recoveries: u32,
+    drive_trips: u32,
+    /// Taken over from a control-proc that died: the first live set starts the stop and
+    /// the recovery (until then sets are only measured).
+    taking_over: bool,
+}
+
+/// A recovery under way: the rest of the job, since when, measured frames in a row.
+#[derive(Debug, Clone)]
+struct Recover {
+    passes: Vec<(i32, Vec<i32>)>,
+    since_ns: u64,
+    good_frames: u32,
 }
 
 /// What one step produces.
@@ -276,6 +328,7 @@ impl Controller {
             command_seq: 0,
             frame_seq: 0,
             last_force: [0.0; 2],
+            blind_parked: [false; 2],
             last_reading: None,
             scratch: Vec::with_capacity(16),
             angle_samples: 0,
@@ -289,7 +342,122 @@ impl Controller {
             homed: None,
             camera: None,
             empty_frames: 0,
+            last_good_segment: 0,
+            recover: None,
+            recoveries: 0,
+            drive_trips: 0,
+            taking_over: false,
         })
+    }
+
+    /// A controller taking over the job from a control-proc that died, from its last
+    /// published state `last` (homed, the ROI at `roi_offset_px` on the sensor): the
+    /// estimate starts at that state; sets measured since (vision's history) are fed to
+    /// [`catch_up`](Self::catch_up), then the first live set stops the stage where it is
+    /// (the drive's watchdog has braked it), and once re-locked the job resumes from the
+    /// pass `last` was on (or leading to). The command numbering goes on from `last`'s.
+    pub fn take_over(
+        cfg: ControlConfig,
+        geometry: Geometry,
+        job: &JobConfig,
+        period_ns: u64,
+        last: &ControlState,
+        roi_offset_px: [f64; 2],
+    ) -> Result<Self, PlanError> {
+        let mut c = Self::new(cfg, geometry, job, period_ns)?;
+        c.geometry.roi_offset_px = roi_offset_px;
+        if last.angle_rad.is_finite() {
+            c.geometry.angle_rad = f64::from(last.angle_rad);
+            c.angle_samples = c.cfg.angle_frames.max(1.0) as u32;
+        }
+        // The predecessor's last command held until the drive's watchdog (the stage went
+        // on with the reference's acceleration), then the drive braked to rest: where the
+        // stage stopped is the prior (the sets vision measured before then are passed
+        // over; the ones after count the cups from there).
+        let trip_ns = last.t_published_ns.max(last.t_ns) + (c.cfg.drive_watchdog_ms * 1e6) as u64;
+        let hold_s = trip_ns.saturating_sub(last.t_ns) as f64 * 1e-9;
+        let p: [f64; 2] = std::array::from_fn(|i| {
+            last.pos_um[i] + last.vel_um_s[i] * hold_s + 0.5 * last.acc_um_s2[i] * hold_s * hold_s
+        });
+        let v: [f64; 2] = std::array::from_fn(|i| last.vel_um_s[i] + last.acc_um_s2[i] * hold_s);
+        c.est.reset(trip_ns, p, v);
+        let decel = c.cfg.drive_brake_m_s2 * 1e6;
+        let speed = v[0].abs().max(v[1].abs());
+        let stop_ns = trip_ns + (speed / decel * 1e9) as u64 + 1_000_000;
+        c.est.brake(trip_ns, stop_ns, decel);
+        c.last_measured_ns = last.t_ns;
+        c.frame_seq = last.frame_seq;
+        c.seq = last.seq;
+        c.command_seq = last.command_seq;
+        c.locked = true;
+        c.taking_over = true;
+        c.mode = control_mode::RECOVER;
+        let passes = job.passes();
+        let from = passes.iter().position(|(r, _)| *r == last.target_row);
+        let mut rest: Vec<(i32, Vec<i32>)> = match from {
+            Some(i) => passes[i..].to_vec(),
+            // At the end (or before the job): nothing left to resume.
+            None if last.purpose == purpose::END => Vec::new(),
+            None => passes,
+        };
+        if job.mode == crate::job::JobMode::PointToPoint && last.target_col >= 0 {
+            if let Some(first) = rest.first_mut() {
+                if let Some(i) = first.1.iter().position(|c| *c == last.target_col) {
+                    first.1.drain(..i);
+                }
+            }
+        }
+        c.recover = Some(Recover {
+            passes: rest,
+            since_ns: last.t_ns,
+            good_frames: 0,
+        });
+        Ok(c)
+    }
+
+    /// Still catching up on the sets measured before this controller took over.
+    pub fn taking_over(&self) -> bool {
+        self.taking_over
+    }
+
+    /// A set from before the take-over: corrects the estimate (the cups counted from
+    /// frame to frame), commands nothing. False if it gave no reading.
+    pub fn catch_up(&mut self, set: &CentreSet) -> bool {
+        if set.mode != FrameMode::Roi as u8 || set.t_exposure_ns <= self.est.time_ns() {
+            return false;
+        }
+        self.track_angle(set);
+        self.measure(set)
+    }
+
+    /// No command reached the drive from `last_command_ns` to `now_ns`, longer than its
+    /// watchdog: it braked meanwhile. The estimate brakes with it, and the job stops and
+    /// recovers (the stage is off its path).
+    pub fn drive_held(&mut self, last_command_ns: u64, now_ns: u64) {
+        let trip_ns = last_command_ns + (self.cfg.drive_watchdog_ms * 1e6) as u64;
+        if now_ns <= trip_ns || !self.est.started() || self.home.is_some() {
+            return;
+        }
+        self.est.brake(trip_ns, now_ns, self.cfg.drive_brake_m_s2 * 1e6);
+        self.drive_trips += 1;
+        if !matches!(self.mode, control_mode::DONE | control_mode::FAULT)
+            && matches!(self.stopped_for, None | Some(Stop::Blind))
+        {
+            // A stop from where the braked stage is (one under way planned from where it
+            // was is void).
+            self.stop_ramp = None;
+            self.begin_stop(now_ns, Some(Stop::Blind));
+        }
+    }
+
+    /// Times the drive's watchdog braked the stage under this controller.
+    pub fn drive_trips(&self) -> u32 {
+        self.drive_trips
+    }
+
+    /// Times the job resumed after a stop for lost centres.
+    pub fn recoveries(&self) -> u32 {
+        self.recoveries
     }
 
     /// Calibrates and homes on full frames (`vga_period_ns` apart) before the job, if
@@ -444,6 +612,16 @@ impl Controller {
         if self.home.is_some() {
             return self.on_home_centres(set, now_ns);
         }
+        if self.taking_over {
+            // Live: from here the loop commands again. The stage is stopped where it is
+            // (its estimate caught up on the sets since the last state).
+            self.taking_over = false;
+            let _ = self.catch_up(set);
+            self.stop_ramp = None;
+            self.begin_stop(now_ns, Some(Stop::Blind));
+            self.blind_frames = 0;
+            return self.step(now_ns);
+        }
         self.track_angle(set);
         let mut measured = false;
         if self.est.started() && set.t_exposure_ns > self.est.time_ns() && set.mode == FrameMode::Roi as u8 {
@@ -464,7 +642,62 @@ impl Controller {
         if !measured {
             self.blind_frames += 1;
         }
+        if let Some(r) = self.recover.as_mut() {
+            if self.mode == control_mode::RECOVER {
+                // The first reading after the stop says how far the prediction had gone:
+                // beyond a third of the pitch the cups may have been counted from the
+                // wrong one, and nothing may be printed on that count.
+                let inn = self.est.innovation_um;
+                let g = &self.geometry;
+                if measured
+                    && r.good_frames == 0
+                    && (inn[0].abs() > g.pitch_um[0] / 3.0 || inn[1].abs() > g.pitch_um[1] / 3.0)
+                {
+                    self.recover = None;
+                    self.stopped_for = Some(Stop::Relock(inn));
+                    return self.step(now_ns);
+                }
+                r.good_frames = if measured { r.good_frames + 1 } else { 0 };
+                if r.good_frames >= self.cfg.recover_frames {
+                    self.resume(now_ns);
+                }
+            }
+        }
         self.step(now_ns)
+    }
+
+    /// Re-locked at rest after a stop for lost centres: the rest of the job is planned
+    /// from where the stage is, and servoing resumes.
+    fn resume(&mut self, now_ns: u64) {
+        let Some(r) = self.recover.take() else {
+            return;
+        };
+        self.recoveries += 1;
+        self.last_good_segment = 0;
+        if r.passes.is_empty() {
+            // Stopped on the way to the end: the job is done once the stop is.
+            self.stopped_for = None;
+            self.mode = control_mode::STOPPING;
+            return;
+        }
+        let post = self.est.posterior();
+        let start = self.geometry.substrate_of(post.pos_um);
+        match Trajectory::plan_passes(&self.job, &self.geometry, start, accel_limits(&self.cfg), r.passes) {
+            Ok(t) => {
+                self.traj = t;
+                self.t_traj_ns = now_ns + (self.cfg.start_hold_ms * 1e6) as u64;
+                self.stop_ramp = None;
+                self.stopped_for = None;
+                self.settled_segment = None;
+                self.settle_count = 0;
+                self.held_ns = 0;
+                self.blind_frames = 0;
+                self.refused_frames = 0;
+                self.last_measured_ns = post.t_ns;
+                self.mode = control_mode::SERVO;
+            }
+            Err(_) => self.stopped_for = Some(Stop::Plan),
+        }
     }
 
     /// The encoder's reading of `set` corrects the estimate; false if it gave none.
@@ -622,6 +855,19 @@ impl Controller {
         });
         self.stopped_for = why;
         self.mode = control_mode::STOPPING;
+        // Lost centres while servoing the job: the rest of the job from where the blind
+        // stretch began waits for the lock to come back.
+        if why == Some(Stop::Blind)
+            && self.home.is_none()
+            && self.recover.is_none()
+            && self.recoveries < self.cfg.max_recoveries
+        {
+            self.recover = Some(Recover {
+                passes: self.traj.remaining_from(self.last_good_segment),
+                since_ns: now_ns,
+                good_frames: 0,
+            });
+        }
     }
 
     fn step(&mut self, now_ns: u64) -> Output {
@@ -713,9 +959,21 @@ impl Controller {
         {
             self.mode = control_mode::DONE;
         }
+        // Recovering: a lock lost again, or no lock within the timeout, ends the job.
+        if let Some(r) = &self.recover {
+            if self.refused_frames >= self.cfg.encoder.unlock_frames {
+                self.recover = None;
+                self.stopped_for = Some(Stop::LockLost);
+            } else if now_ns.saturating_sub(r.since_ns) as f64 > self.cfg.recover_timeout_s * 1e9 {
+                self.recover = None;
+                self.stopped_for = Some(Stop::Blind);
+            }
+        }
         if let Some(ramp) = &self.stop_ramp {
             if t_act as f64 > ramp.t0_ns as f64 + ramp.dur_s * 1e9 + 20e6 {
-                self.mode = if self.stopped_for.is_some() {
+                self.mode = if self.recover.is_some() {
+                    control_mode::RECOVER
+                } else if self.stopped_for.is_some() {
                     control_mode::FAULT
                 } else {
                     control_mode::DONE
@@ -751,6 +1009,26 @@ impl Controller {
                 let u = m * a - friction - x.disturbance_n[i];
                 let lim = self.cfg.force_limit_n[i];
                 force[i] = if u.is_finite() { u.clamp(-lim, lim) } else { 0.0 };
+                // Blind, an axis crawling or at rest (across a tilted row on a pass,
+                // both once stopped, at a cup) is parked: no force, friction stops it
+                // within a fraction of a µm and holds it, and its estimate is pinned
+                // there. Below the friction's smoothing speed the prediction cannot tell
+                // how much of the force friction takes: on the prediction such an axis
+                // slid by 57 µm in 75 ms (0.15 N off on 3.5 kg), beyond the half pitch
+                // (45 µm) within which the rows are counted when the centres come back.
+                let crawling = r.vel_um_s[i].abs() < self.cfg.friction_smoothing_um_s && r.acc_um_s2[i].abs() < 1e3;
+                // (Homing runs between full frames far apart on the prediction, slowly:
+                // it parks at rest itself.)
+                if self.blind_frames > 0 && crawling && self.home.is_none() {
+                    if !self.blind_parked[i] {
+                        self.blind_parked[i] = true;
+                        self.est.park(i, t_act);
+                    }
+                    force[i] = 0.0;
+                    net[i] = -self.est.predict(t_act).disturbance_n[i];
+                    continue;
+                }
+                self.blind_parked[i] = false;
                 net[i] = force[i] + friction;
             }
             // The filter's input: the force less the modelled friction.
@@ -759,13 +1037,36 @@ impl Controller {
         self.last_force = force;
         self.command_seq += 1;
         self.seq += 1;
+        if started && self.stop_ramp.is_none() && self.home.is_none() && self.blind_frames == 0 {
+            self.last_good_segment = segment;
+        }
+        // Approach and turn name the row they lead to (where a take-over resumes).
+        let next_row = self
+            .traj
+            .segments
+            .get(segment)
+            .and_then(|s| self.traj.passes.get(s.pass))
+            .map_or(-1, |(row, _)| *row);
         let (target_row, target_col, code) = match purp {
-            Purpose::Approach => (-1, -1, purpose::APPROACH),
+            Purpose::Approach => (next_row, -1, purpose::APPROACH),
             Purpose::Pass { row } => (row, -1, purpose::PASS),
-            Purpose::Turn => (-1, -1, purpose::TURN),
+            Purpose::Turn => (next_row, -1, purpose::TURN),
             Purpose::Move { row, col } => (row, col, purpose::MOVE),
             Purpose::Dwell { row, col } => (row, col, purpose::DWELL),
             Purpose::End => (-1, -1, purpose::END),
+        };
+        // Stopped to recover: where the job will resume (a control-proc taking over
+        // resumes there too).
+        let (target_row, target_col) = match (&self.stop_ramp, &self.recover) {
+            (Some(_), Some(r)) => r.passes.first().map_or((-1, -1), |(row, cols)| {
+                let col = if self.job.mode == crate::job::JobMode::PointToPoint {
+                    cols.first().copied().unwrap_or(-1)
+                } else {
+                    -1
+                };
+                (*row, col)
+            }),
+            _ => (target_row, target_col),
         };
         let sigma = self.est.position_sigma_um();
         let cup = self.last_reading.map_or((-1, -1), |r| r.centre_cup);

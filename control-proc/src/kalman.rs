@@ -336,6 +336,36 @@ impl Estimator {
         self.t_ns = t_ns;
     }
 
+    /// The drive braked from `t_from_ns` to `t_to_ns` (its watchdog: no command came): the
+    /// posterior coasts to `t_from_ns`, then each axis decelerates at `decel_um_s2` to
+    /// rest; the posterior is at `t_to_ns`, with no force in effect from then.
+    pub fn brake(&mut self, t_from_ns: u64, t_to_ns: u64, decel_um_s2: f64) {
+        self.coast(t_from_ns.max(self.t_ns));
+        let dt_s = t_to_ns.saturating_sub(self.t_ns) as f64 * 1e-9;
+        for a in 0..2 {
+            let v0 = self.axes[a].x[1];
+            let d = dt_s.min(v0.abs() / decel_um_s2.max(1e-9));
+            self.axes[a].x[0] += v0 * d - v0.signum() * 0.5 * decel_um_s2 * d * d;
+            self.axes[a].x[1] = if d < dt_s {
+                0.0
+            } else {
+                v0 - v0.signum() * decel_um_s2 * d
+            };
+        }
+        let t = t_to_ns.max(self.t_ns);
+        self.inputs.clear();
+        self.inputs.push_back((t, [0.0; 2]));
+        self.t_ns = t;
+    }
+
+    /// Axis `axis` brought to rest at `t_ns` (parked: no force, friction holds it): the
+    /// posterior coasts there and that axis's velocity becomes zero; an input of −d̂ on it
+    /// from then on keeps its prediction in place.
+    pub fn park(&mut self, axis: usize, t_ns: u64) {
+        self.coast(t_ns);
+        self.axes[axis].x[1] = 0.0;
+    }
+
     /// Steady-state 1σ of the position estimate, µm, per axis.
     pub fn position_sigma_um(&self) -> [f64; 2] {
         [

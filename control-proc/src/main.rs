@@ -5,6 +5,8 @@
 //! first asks the camera for full frames on `camera/cmd`, calibrates and homes on them,
 //! and switches the camera to the ROI that homing chose; the job starts on its first ROI
 //! frame. Before the first set nothing is commanded (the drive holds the stage itself).
+//! Every state also goes to `--checkpoint`; with `--resume` (servo restarting it after a
+//! crash) it takes the job over from there (`Controller::take_over`).
 
 use anyhow::{anyhow, Result};
 use clap::Parser;
@@ -13,13 +15,14 @@ use control_proc::job::config_of as job_config_of;
 use control_proc::{Controller, Geometry};
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
+use servo_runtime::checkpoint::Checkpoint;
 use servo_runtime::config::{CameraMode, Config};
 use servo_runtime::health::{self, Reporter};
 use servo_runtime::ipc::{self, Inlet, Outlet, Svc};
 use servo_runtime::{now_ns, rt};
 use shm_schema::{
-    control_mode, process_kind, process_state, service, CameraCommand, CentreSet, ControlState, MotorCommand,
-    DEFAULT_INSTANCE,
+    control_mode, process_kind, process_state, service, CameraCommand, CentreSet, ControlState, FrameMode,
+    MotorCommand, DEFAULT_INSTANCE,
 };
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -38,6 +41,26 @@ struct Cli {
     /// Configuration (TOML), merged over the embedded default.
     #[arg(long)]
     config: Option<PathBuf>,
+    /// Every published state is also kept in this file (memory-mapped), for a
+    /// control-proc that takes over after this one dies.
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// Take over the job from the checkpoint's last state (a restart after a crash): no
+    /// homing; the stage is followed through vision's recent centre sets, stopped, and
+    /// the job resumed from the pass it was on.
+    #[arg(long, requires = "checkpoint")]
+    resume: bool,
+}
+
+/// How this control-proc starts.
+enum Start {
+    /// A new job: calibration and homing first (with `control.home.enabled`).
+    Fresh,
+    /// Taking over from the state a predecessor left; the controller is made with the
+    /// first ROI set (it gives the ROI's place on the sensor).
+    TakeOver(ControlState),
+    /// The predecessor had ended the job (done or fault): nothing to do but say so.
+    Ended(u8),
 }
 
 fn main() -> ExitCode {
@@ -57,7 +80,37 @@ fn run(cli: &Cli) -> Result<()> {
     let job = job_config_of(&config.job).map_err(|e| anyhow!(e))?;
     let period_ns = config.frame_period_ns(CameraMode::Roi);
     let mut control = Controller::new(ccfg, Geometry::default(), &job, period_ns).map_err(|e| anyhow!("job: {e}"))?;
-    let first_camera = control.with_homing(config.frame_period_ns(CameraMode::Vga));
+    let mut checkpoint = match &cli.checkpoint {
+        Some(p) => Some(Checkpoint::<ControlState>::open(p)?),
+        None => None,
+    };
+    let last = checkpoint.as_ref().and_then(|c| c.last());
+    let start = match (cli.resume, last) {
+        (true, Some(st)) if matches!(st.mode, control_mode::DONE | control_mode::FAULT) => Start::Ended(st.mode),
+        (true, Some(st))
+            if !matches!(
+                st.mode,
+                control_mode::IDLE | control_mode::HOME | control_mode::CALIBRATE
+            ) =>
+        {
+            eprintln!(
+                "control-proc: taking over the job from state {} ({} at {:.1}, {:.1} µm, row {})",
+                st.seq,
+                control_mode::name(st.mode),
+                st.pos_um[0],
+                st.pos_um[1],
+                st.target_row
+            );
+            Start::TakeOver(st)
+        }
+        // Nothing on record, or it died homing: start the job over (homing from wherever
+        // the stage is).
+        _ => Start::Fresh,
+    };
+    let first_camera = match start {
+        Start::Fresh => control.with_homing(config.frame_period_ns(CameraMode::Vga)),
+        _ => None,
+    };
     let rt = rt::apply_configured(&config, None, "control-proc");
     let instance = &cli.instance;
     let node = ipc::node(instance, "control-proc")?;
@@ -71,6 +124,17 @@ fn run(cli: &Cli) -> Result<()> {
     }
     let mut health = Reporter::new(&node, instance, process_kind::CONTROL, 0, rt.core_i32())?;
     health.set_state(now_ns(), process_state::WAITING);
+    let mut take_over = match start {
+        Start::TakeOver(st) => Some(st),
+        Start::Ended(mode) => {
+            // The job is over: report it (servo ends the run) and command nothing.
+            health.health.mode = mode;
+            health.set_state(now_ns(), process_state::RUNNING);
+            None
+        }
+        Start::Fresh => None,
+    };
+    let ended = matches!(start, Start::Ended(_));
 
     let ws = WaitSetBuilder::new()
         .create::<Svc>()
@@ -85,12 +149,26 @@ fn run(cli: &Cli) -> Result<()> {
         .map_err(|e| anyhow!("attaching vision/centres: {e:?}"))?;
     let mut started = false;
     let mut next_connect_ns = 0u64;
-    let mut last_seq = 0u64;
-    let send = |out: control_proc::Output, control: &Controller, health: &mut Reporter, t_in: u64| -> Result<()> {
+    let mut last_seq = take_over.map_or(0, |st| st.frame_seq);
+    // The last set was a ROI frame's (sequence gaps between two are frames without
+    // centres: none reached control from any vision instance, or none was taken).
+    let mut last_roi = take_over.is_some();
+    // When this process last commanded the drive (its watchdog brakes after a gap).
+    let last_command_ns = std::cell::Cell::new(0u64);
+    let send = |out: control_proc::Output,
+                control: &Controller,
+                health: &mut Reporter,
+                checkpoint: &mut Option<Checkpoint<ControlState>>,
+                t_in: u64|
+     -> Result<()> {
         let mut state = out.state;
         state.t_published_ns = now_ns();
         commands.send(out.command)?;
+        last_command_ns.set(state.t_published_ns);
         states.send(state)?;
+        if let Some(c) = checkpoint.as_mut() {
+            c.write(&state);
+        }
         if let Some(c) = out.camera {
             camera.send(c)?;
         }
@@ -132,19 +210,62 @@ fn run(cli: &Cli) -> Result<()> {
         loop {
             while let Some(set) = centres.recv()? {
                 // Several vision instances publish the same frame: the first set counts.
-                if set.seq <= last_seq {
+                if set.seq <= last_seq || ended {
                     continue;
                 }
+                let roi = set.mode == FrameMode::Roi as u8;
+                if roi && last_roi && last_seq > 0 && !control.homing() {
+                    health.health.lost += set.seq - last_seq - 1;
+                }
                 last_seq = set.seq;
+                last_roi = roi;
                 let now = now_ns();
+                if let Some(st) = take_over {
+                    if set.mode != FrameMode::Roi as u8 || set.t_exposure_ns <= st.t_ns {
+                        continue;
+                    }
+                    let roi = [f64::from(set.offset_x), f64::from(set.offset_y)];
+                    control = Controller::take_over(ccfg, Geometry::default(), &job, period_ns, &st, roi)
+                        .map_err(|e| anyhow!("job: {e}"))?;
+                    take_over = None;
+                    started = true;
+                    health.set_state(now, process_state::RUNNING);
+                    // The camera stays on (or, restarted, comes back to) the ROI homing chose.
+                    camera.send(CameraCommand {
+                        seq: 2,
+                        mode: FrameMode::Roi as u32,
+                        width: control.geometry().roi_px[0] as u32,
+                        height: control.geometry().roi_px[1] as u32,
+                        offset_x: set.offset_x,
+                        offset_y: set.offset_y,
+                        fps: 0.0,
+                    })?;
+                }
                 if !started {
                     control.start(now);
                     started = true;
                     health.set_state(now, process_state::RUNNING);
                 }
+                // Sets from before this process took over (vision's history) follow the
+                // stage to now without commanding.
+                if control.taking_over() && now.saturating_sub(set.t_exposure_ns) > 3 * period_ns {
+                    control.catch_up(&set);
+                    continue;
+                }
                 health.latency.record_between(set.t_exposure_ns, now);
+                if last_command_ns.get() > 0 {
+                    let trips = control.drive_trips();
+                    control.drive_held(last_command_ns.get(), now);
+                    if control.drive_trips() > trips {
+                        let gap_ms = now.saturating_sub(last_command_ns.get()) as f64 / 1e6;
+                        health.error(
+                            now,
+                            &format!("no command for {gap_ms:.1} ms: the drive braked; stopping to re-lock"),
+                        );
+                    }
+                }
                 let out = control.on_centres(&set, now);
-                send(out, &control, &mut health, now)?;
+                send(out, &control, &mut health, &mut checkpoint, now)?;
                 got = true;
             }
             centres.drain_events();
@@ -152,14 +273,27 @@ fn run(cli: &Cli) -> Result<()> {
                 break;
             }
         }
-        if missed && !got && started {
+        // Until a take-over has caught up the drive's watchdog holds the stage: nothing is
+        // commanded.
+        if missed && !got && started && !control.taking_over() {
             let now = now_ns();
             // Full frames come far apart: between them the loop runs on the prediction.
             if !control.homing() {
                 health.health.late += 1;
             }
+            if last_command_ns.get() > 0 {
+                let trips = control.drive_trips();
+                control.drive_held(last_command_ns.get(), now);
+                if control.drive_trips() > trips {
+                    let gap_ms = now.saturating_sub(last_command_ns.get()) as f64 / 1e6;
+                    health.error(
+                        now,
+                        &format!("no command for {gap_ms:.1} ms: the drive braked; stopping to re-lock"),
+                    );
+                }
+            }
             let out = control.on_missed(now);
-            send(out, &control, &mut health, now)?;
+            send(out, &control, &mut health, &mut checkpoint, now)?;
         }
         let now = now_ns();
         if now >= next_connect_ns {

@@ -99,6 +99,9 @@ pub struct Segment {
     pub t0_s: f64,
     pub dur_s: f64,
     pub purpose: Purpose,
+    /// The index in [`Trajectory::passes`] of the pass this segment is on or leads to
+    /// (the passes' count after the last).
+    pub pass: usize,
     axes: [Piece; 2],
 }
 
@@ -114,6 +117,9 @@ pub enum PlanError {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Trajectory {
     pub segments: Vec<Segment>,
+    /// The rows it passes, with their cups in order (point to point: the cups it visits).
+    pub passes: Vec<(i32, Vec<i32>)>,
+    mode: JobMode,
     geometry: Geometry,
 }
 
@@ -162,6 +168,18 @@ impl Trajectory {
         start_um: [f64; 2],
         accel_m_s2: [f64; 2],
     ) -> Result<Self, PlanError> {
+        Self::plan_passes(job, geometry, start_um, accel_m_s2, job.passes())
+    }
+
+    /// [`plan_limited`](Self::plan_limited) over `passes` (rows with their cups in order,
+    /// as [`JobConfig::passes`] gives them, or the rest of a job after a stop).
+    pub fn plan_passes(
+        job: &JobConfig,
+        geometry: &Geometry,
+        start_um: [f64; 2],
+        accel_m_s2: [f64; 2],
+        passes: Vec<(i32, Vec<i32>)>,
+    ) -> Result<Self, PlanError> {
         let a_max = accel_m_s2.map(|a| a.min(job.accel_m_s2) * 1e6);
         let v = job.speed_mm_s * 1e3;
         let quarter = 0.25 * geometry.pitch_um[0];
@@ -170,7 +188,7 @@ impl Trajectory {
         // the turn (a shorter turn overshoots less; y then settles over the run-up).
         let mut y_share = 0.5;
         loop {
-            match Self::plan_with(job, geometry, start_um, run_up, a_max, y_share) {
+            match Self::plan_with(job, geometry, start_um, run_up, a_max, y_share, &passes) {
                 Err(PlanError::OffSubstrate { .. }) if run_up > quarter && job.mode == JobMode::OnTheFly => {
                     run_up = (run_up * 0.8).max(quarter);
                 }
@@ -189,9 +207,9 @@ impl Trajectory {
         run_up: f64,
         a_max: [f64; 2],
         y_share: f64,
+        passes: &[(i32, Vec<i32>)],
     ) -> Result<Self, PlanError> {
-        let passes = job.passes();
-        if passes.is_empty() {
+        if passes.is_empty() || passes.iter().any(|(_, c)| c.is_empty()) {
             return Err(PlanError::Empty);
         }
         let g = geometry;
@@ -209,6 +227,7 @@ impl Trajectory {
                 t0_s: *t,
                 dur_s: dur,
                 purpose,
+                pass: 0,
                 axes,
             });
             *t += dur;
@@ -296,7 +315,7 @@ impl Trajectory {
                 );
             }
             JobMode::PointToPoint => {
-                for (row, cols) in &passes {
+                for (row, cols) in passes {
                     for &col in cols {
                         let c = aim(*row, col);
                         let to = [(c[0], 0.0), (c[1], 0.0)];
@@ -329,7 +348,25 @@ impl Trajectory {
                 );
             }
         }
+        // Each segment's pass: on the fly the one it is on or turns into; point to point
+        // the row of the cup it moves to or rests at.
+        let mut k = 0;
+        for seg in &mut segs {
+            match seg.purpose {
+                Purpose::Pass { .. } => {
+                    seg.pass = k;
+                    k += 1;
+                }
+                Purpose::Move { row, .. } | Purpose::Dwell { row, .. } => {
+                    seg.pass = passes.iter().position(|(r, _)| *r == row).unwrap_or(0);
+                }
+                Purpose::End => seg.pass = passes.len(),
+                Purpose::Approach | Purpose::Turn => seg.pass = k,
+            }
+        }
         let traj = Self {
+            passes: passes.to_vec(),
+            mode: job.mode,
             segments: segs,
             geometry: *g,
         };
@@ -361,6 +398,24 @@ impl Trajectory {
             t += 5e-4;
         }
         Ok(())
+    }
+
+    /// What is left of the job from segment `seg` on: on the fly its pass and the ones
+    /// after (the pass again from its start: the cups already printed are not fired
+    /// twice); point to point from the cup it moves to or rests at.
+    pub fn remaining_from(&self, seg: usize) -> Vec<(i32, Vec<i32>)> {
+        let Some(s) = self.segments.get(seg) else {
+            return Vec::new();
+        };
+        let mut rest: Vec<(i32, Vec<i32>)> = self.passes.iter().skip(s.pass).cloned().collect();
+        if let (JobMode::PointToPoint, Purpose::Move { col, .. } | Purpose::Dwell { col, .. }, Some(first)) =
+            (self.mode, s.purpose, rest.first_mut())
+        {
+            if let Some(i) = first.1.iter().position(|c| *c == col) {
+                first.1.drain(..i);
+            }
+        }
+        rest
     }
 
     pub fn duration_s(&self) -> f64 {

@@ -21,8 +21,9 @@
 //!   drop leaves while control has just gone blind, at most 300 µs after the last good
 //!   estimate.
 //!
-//! Cups the stage has passed without a fire, and every cup left when the job ends, are
-//! skipped with the reason of their last failed check. Every decision goes to the journal
+//! Cups the stage has passed without a fire stay open: control may come back over them
+//! (it resumes the interrupted pass after a stop). Every cup left when the job ends is
+//! skipped with the reason of its last failed check. Every decision goes to the journal
 //! before it is sent.
 
 use crate::journal::{CupRecord, Entry};
@@ -112,6 +113,8 @@ pub enum Reason {
     JobStopped,
     /// Fired before a restart without the fire on record: never fired again.
     UncertainAfterRestart,
+    /// The stage passed it before it was planned (print-proc was down, or started late).
+    Passed,
 }
 
 impl Reason {
@@ -125,6 +128,7 @@ impl Reason {
             Reason::TooLate => "too late",
             Reason::JobStopped => "job stopped",
             Reason::UncertainAfterRestart => "uncertain after restart",
+            Reason::Passed => "passed unplanned",
         }
     }
 }
@@ -209,6 +213,8 @@ pub struct Scheduler {
     /// First cup (in job order) not yet resolved.
     first_open: usize,
     current_pass: usize,
+    /// The farthest pass control has been on.
+    reached_pass: usize,
     finished: bool,
     /// The ROI's size, px (the frames the centres come from).
     frame_px: [u32; 2],
@@ -275,6 +281,7 @@ impl Scheduler {
             sets: VecDeque::with_capacity(16),
             first_open: 0,
             current_pass: 0,
+            reached_pass: 0,
             finished: false,
             frame_px: [132, 45],
         };
@@ -378,18 +385,20 @@ impl Scheduler {
         self.commit(now_ns, out);
         // Where control is in the job.
         match st.purpose {
+            // Control's pass, also when it goes back to one (resumed after a stop).
             purpose::PASS => {
                 if let Some(&p) = self.pass_of_row.get(&st.target_row) {
-                    self.current_pass = self.current_pass.max(p);
+                    self.current_pass = p;
                 }
             }
             purpose::MOVE | purpose::DWELL => {
                 if let Some(&i) = self.index.get(&(st.target_row, st.target_col)) {
-                    self.current_pass = self.current_pass.max(self.cups[i].pass);
+                    self.current_pass = self.cups[i].pass;
                 }
             }
             _ => {}
         }
+        self.reached_pass = self.reached_pass.max(self.current_pass);
         if matches!(st.mode, control_mode::DONE | control_mode::FAULT) {
             self.finish(now_ns, Reason::JobStopped, out);
             return;
@@ -405,9 +414,14 @@ impl Scheduler {
         let mut i = self.first_open;
         let mut looked = 0;
         while i < self.cups.len() && looked < 6 {
-            if matches!(self.cups[i].status, Status::Pending | Status::Scheduled { .. }) {
-                looked += 1;
-                self.plan_cup(i, st, now_ns, horizon_ns, out);
+            match self.cups[i].status {
+                // Behind control's pass: open, not planned (not counted either).
+                Status::Pending if self.cups[i].pass < self.current_pass => self.passed(i),
+                Status::Pending | Status::Scheduled { .. } => {
+                    looked += 1;
+                    self.plan_cup(i, st, now_ns, horizon_ns, out);
+                }
+                _ => {}
             }
             i += 1;
         }
@@ -424,6 +438,16 @@ impl Scheduler {
             }
         }
         self.advance_first_open();
+    }
+
+    /// The stage passed cup `i` without its fire: it stays open for a later pass over it
+    /// and keeps why it was not fired (passed before any check, it says so).
+    fn passed(&mut self, i: usize) {
+        let c = &mut self.cups[i];
+        if !c.tried {
+            c.tried = true;
+            c.last_reason = Reason::Passed;
+        }
     }
 
     fn skip(&mut self, i: usize, reason: Reason, out: &mut Vec<Action>) {
@@ -500,10 +524,10 @@ impl Scheduler {
                 return;
             }
         }
-        // Passed cups: an earlier pass (or point-to-point cup) than control's.
+        // Passed cups: an earlier pass (or point-to-point cup) than control's. They stay
+        // open: control may come back over them (a pass resumed after a stop).
         if pass < self.current_pass && !matches!(self.cups[i].status, Status::Scheduled { .. }) {
-            let reason = self.cups[i].last_reason;
-            self.skip(i, reason, out);
+            self.passed(i);
             return;
         }
         // Behind the stage on its own pass (whatever the mode): passed, unless its fire is
@@ -518,8 +542,7 @@ impl Scheduler {
                 let along =
                     ((target[0] - st.pos_um[0]) * st.vel_um_s[0] + (target[1] - st.pos_um[1]) * st.vel_um_s[1]) / speed;
                 if along < 0.0 {
-                    let reason = c.last_reason;
-                    self.skip(i, reason, out);
+                    self.passed(i);
                     return;
                 }
             }
@@ -604,8 +627,7 @@ impl Scheduler {
                     && row_pass == Some(pass)
                     && !matches!(self.cups[i].status, Status::Scheduled { .. })
                 {
-                    let reason = self.cups[i].last_reason;
-                    self.skip(i, reason, out);
+                    self.passed(i);
                 }
                 return;
             }
@@ -685,7 +707,7 @@ impl Scheduler {
                 Status::Pending => {
                     // A cup of a pass control reached, tried and refused, keeps why it
                     // was not fired; the rest were not reached.
-                    let r = if self.cups[i].tried && self.cups[i].pass <= self.current_pass {
+                    let r = if self.cups[i].tried && self.cups[i].pass <= self.reached_pass {
                         self.cups[i].last_reason
                     } else {
                         reason
@@ -875,6 +897,54 @@ mod tests {
                 .iter()
                 .any(|a| matches!(a, Action::Fire(f) if f.flags & fire_flags::CANCEL == 0)));
         }
+        // Passed, the cups stay open for a later pass; at the end they are skipped as blind.
+        assert_eq!(s.tally().pending, 4, "{:?}", s.tally());
+        out.clear();
+        s.finish(2_000_000_000, Reason::JobStopped, &mut out);
         assert_eq!(s.tally().skipped.get("blind"), Some(&4), "{:?}", s.tally());
+    }
+
+    #[test]
+    fn cups_passed_blind_are_printed_when_control_comes_back_over_their_pass() {
+        let job = JobConfig {
+            rows: [0, 1],
+            cols: [0, 3],
+            ..JobConfig::default()
+        };
+        let mut out = Vec::new();
+        let mut s = Scheduler::new(
+            PrintConfig::default(),
+            Geometry::default(),
+            &job,
+            &HashMap::new(),
+            &mut out,
+        );
+        // Row 0 blind, then control on row 1's pass (it went on after a stop) ...
+        for (k, row) in [(0u64, 0), (1, 1)] {
+            let t = 1_000_000_000 + k * 1_000_000;
+            let st = ControlState {
+                t_ns: t,
+                pos_um: [-100.0, 0.0],
+                vel_um_s: [20_000.0, 0.0],
+                mode: control_mode::BLIND,
+                locked: 1,
+                purpose: purpose::PASS,
+                target_row: row,
+                ..ControlState::default()
+            };
+            s.on_state(&st, t + 150_000, &mut out);
+        }
+        assert_eq!(s.tally().pending, 8);
+        // ... and back over row 0, measured: all four are fired.
+        let fires = pass(&mut s, &[]);
+        for col in 0..4 {
+            assert!(
+                fires
+                    .iter()
+                    .any(|f| f.row == 0 && f.col == col && f.flags & fire_flags::CANCEL == 0),
+                "cup (0, {col}) not fired on the second pass"
+            );
+        }
+        assert_eq!(s.tally().printed, 4, "{:?}", s.tally());
     }
 }

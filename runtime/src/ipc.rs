@@ -31,6 +31,9 @@ pub type SvcThreads = ipc_threadsafe::Service;
 /// Largest frame payload: the full VGA frame of the paper's camera (659 × 493).
 pub const MAX_FRAME_BYTES: usize = 659 * 493;
 
+/// Centre sets each vision instance keeps for a late subscriber (0.5 s at 1 kHz).
+pub const CENTRES_HISTORY: usize = 512;
+
 /// Queue and port limits of one service.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Spec {
@@ -54,9 +57,11 @@ pub fn spec(suffix: &str) -> Spec {
         // Two publishers: a restarted camera-proc may overlap its predecessor's node for a
         // moment. Four frames of buffer: vision takes the newest and counts the skipped.
         service::FRAMES => s(2, 8, 4, 0),
-        // Two vision instances plus one being swapped in; 64 ms of sets for a subscriber
-        // held off the CPU.
-        service::CENTRES => s(4, 8, 64, 0),
+        // Two vision instances plus one being swapped in. Half a second of sets is kept
+        // as history: a restarted control-proc follows the stage through the frames it
+        // missed (from its last checkpoint); the same depth for a subscriber held off
+        // the CPU.
+        service::CENTRES => s(4, 8, CENTRES_HISTORY, CENTRES_HISTORY),
         // Every process at ~10 Hz; the supervisor drains every 50 ms.
         service::HEALTH => s(16, 4, 64, 0),
         // At 2 kHz of truth camera-proc reads two or three per frame.

@@ -8,8 +8,10 @@
 //! - [`hist`]: latency histograms (hdrhistogram) and their percentiles;
 //! - [`health`]: the `health` heartbeat every process publishes;
 //! - [`config`]: the machine's TOML configuration, shared by `servo` and its children;
-//! - [`sim_io`]: the simulation's messages to the `sim` crate's types.
+//! - [`sim_io`]: the simulation's messages to the `sim` crate's types;
+//! - [`checkpoint`]: a process's last state in a mapped file, for the one taking over.
 
+pub mod checkpoint;
 pub mod clock;
 pub mod config;
 pub mod health;

@@ -519,6 +519,10 @@ pub mod control_mode {
     pub const FAULT: u8 = 6;
     /// The job's trajectory is complete and the stage is at rest.
     pub const DONE: u8 = 7;
+    /// Stopped after a loss of centres (or taken over by a restarted control-proc),
+    /// holding on the prediction until vision's centres lock again; then the job resumes
+    /// from the pass it was on.
+    pub const RECOVER: u8 = 8;
 
     pub fn name(mode: u8) -> &'static str {
         match mode {
@@ -530,6 +534,7 @@ pub mod control_mode {
             STOPPING => "stopping",
             FAULT => "fault",
             DONE => "done",
+            RECOVER => "recover",
             _ => "unknown",
         }
     }

@@ -51,6 +51,16 @@ enum Cmd {
         /// Also write the summary as JSON to FILE (schema: frames, centres, latency_us, cpu, ...).
         #[arg(long, value_name = "FILE")]
         summary_json: Option<PathBuf>,
+        /// Chaos: SIGKILL random processes (camera, vision, control, print) at random
+        /// times of the job, from this seed; the summary's `faults` says what it cost.
+        #[arg(long, value_name = "SEED")]
+        chaos: Option<u64>,
+        /// With --chaos: how many kills.
+        #[arg(long, default_value_t = 20, requires = "chaos")]
+        chaos_kills: u32,
+        /// With --chaos: the mean time between kills, ms (each ± half of it).
+        #[arg(long, default_value_t = 250.0, requires = "chaos")]
+        chaos_interval_ms: f64,
     },
     /// List the processes of a running instance (from its status.json, pids checked now).
     /// Exits 1 when the instance is not running (with --json after printing
@@ -137,12 +147,24 @@ fn main() -> ExitCode {
             config,
             duration,
             summary_json,
+            chaos,
+            chaos_kills,
+            chaos_interval_ms,
         } => {
+            if !(chaos_interval_ms.is_finite() && chaos_interval_ms > 0.0) {
+                eprintln!("servo: --chaos-interval-ms {chaos_interval_ms}: must be > 0");
+                return ExitCode::from(2);
+            }
             let opts = RunOptions {
                 instance: cli.instance,
                 config,
                 duration_s: duration,
                 bench_raw: false,
+                chaos: chaos.map(|seed| run::Chaos {
+                    seed,
+                    kills: chaos_kills,
+                    interval_ms: chaos_interval_ms,
+                }),
             };
             let r = match run::run(&opts) {
                 Ok(r) => r,
@@ -252,6 +274,7 @@ fn main() -> ExitCode {
                     config,
                     duration_s: Some(duration),
                     bench_raw: true,
+                    chaos: None,
                 };
                 match bench::pipeline(&opts, json.as_deref()) {
                     Ok(code) => ExitCode::from(code),

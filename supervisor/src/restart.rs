@@ -20,12 +20,16 @@ pub struct RestartPolicy {
 
 impl Default for RestartPolicy {
     fn default() -> Self {
+        // The first restart comes quickly (the job is waiting: control's blind limit is
+        // 50 ms); a process that keeps dying soon after its start waits longer each time,
+        // and ten within a minute is a fault, not bad luck. One second of running is a
+        // stable run: a crash then is a new one.
         Self {
-            backoff_ms: 20.0,
-            backoff_max_ms: 2_000.0,
-            budget: 5,
+            backoff_ms: 10.0,
+            backoff_max_ms: 1_000.0,
+            budget: 10,
             window_s: 60.0,
-            stable_s: 10.0,
+            stable_s: 1.0,
         }
     }
 }
@@ -94,9 +98,20 @@ mod tests {
     const S: u64 = 1_000_000_000;
     const MS: u64 = 1_000_000;
 
+    /// A policy with round figures (the defaults may change).
+    fn policy() -> RestartPolicy {
+        RestartPolicy {
+            backoff_ms: 20.0,
+            backoff_max_ms: 2_000.0,
+            budget: 5,
+            window_s: 60.0,
+            stable_s: 10.0,
+        }
+    }
+
     #[test]
     fn backoff_doubles_in_a_row_and_starts_over_after_a_stable_run() {
-        let p = RestartPolicy::default();
+        let p = policy();
         let mut r = Restarts::default();
         let mut t = 100 * S;
         let mut delays = Vec::new();
@@ -131,7 +146,7 @@ mod tests {
 
     #[test]
     fn the_budget_bounds_restarts_within_the_window_and_a_start_failure_is_not_retried() {
-        let p = RestartPolicy::default();
+        let p = policy();
         let mut r = Restarts::default();
         for k in 0..5 {
             assert!(matches!(

@@ -58,6 +58,11 @@ pub fn run_dir(instance: &str) -> PathBuf {
     }
 }
 
+/// control-proc's checkpoint in a run directory (its last state, for a restart).
+pub fn checkpoint_path(dir: &Path) -> PathBuf {
+    dir.join("control.ckpt")
+}
+
 /// The effective configuration in a run directory.
 pub fn config_path(dir: &Path) -> PathBuf {
     dir.join("config.toml")

@@ -25,7 +25,9 @@
 //!  "job": {"mode": "on-the-fly", "speed_mm_s": 20.0, "control_mode": "done", "drops": 199,
 //!          "homing_s": 1.9, "folder": "servo-runs/line0-1765950000"},
 //!  "cups": {"total": 200, "printed": 199, "skipped": {"outside tolerance": 1}, "double_fired": 0},
-//!  "placement_um": E, "landed_um": E, "tracking_um": E}
+//!  "placement_um": E, "landed_um": E, "tracking_um": E,
+//!  "faults": {"restarts": {"control-proc": 1}, "frames_without_centres": 41,
+//!             "max_recovery_ms": 63.0, "job_resumed": 1}}
 //! ```
 //! (`job`, `cups`, `placement_um`, `landed_um`, `tracking_um` are null when the run does not
 //! print; `latency_us` then also holds `exposure_to_command`), with
@@ -42,6 +44,23 @@ use serde::Serialize;
 use servo_runtime::hist::StatsUs;
 use shm_schema::Percentiles;
 use std::collections::BTreeMap;
+
+/// Processes that died during the run and what it cost.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Faults {
+    /// Restarts per process (by its name in `processes`).
+    pub restarts: BTreeMap<String, u32>,
+    /// Frames of the job (on the ROI) for which no centre set reached control (from any
+    /// vision instance; a frame the camera did not take counts too), over every
+    /// control-proc of the run, the frames of a control-proc's own downtime included (its
+    /// successor follows them from vision's history).
+    pub frames_without_centres: u64,
+    /// The longest time from a death to the restarted process's first useful output
+    /// (frames, centres, commands, fires: its health says running), ms.
+    pub max_recovery_ms: f64,
+    /// Times the job resumed after a stop for lost centres.
+    pub job_resumed: u64,
+}
 
 /// The run's frames.
 #[derive(Debug, Clone, Default, Serialize)]
@@ -215,6 +234,7 @@ pub struct Summary {
     pub landed_um: Option<ErrorUm>,
     /// Control's reference − estimate, per frame while servoing on a pass or at a cup.
     pub tracking_um: Option<ErrorUm>,
+    pub faults: Faults,
 }
 
 /// Health percentiles (ns) in the summary's form (µs).
@@ -326,6 +346,13 @@ impl Summary {
             println!(
                 "  exposure → command     {:>8} {:>8.1} {:>8.1} {:>8.1} {:>8.1} µs (count p50 p99 p999 max)",
                 l.count, l.p50, l.p99, l.p999, l.max
+            );
+        }
+        let fl = &self.faults;
+        if !fl.restarts.is_empty() || fl.frames_without_centres > 0 {
+            println!(
+                "faults   restarts {:?}; {} frames without centres at control; longest recovery {:.0} ms; job resumed {} times",
+                fl.restarts, fl.frames_without_centres, fl.max_recovery_ms, fl.job_resumed
             );
         }
         if !self.events.is_empty() {

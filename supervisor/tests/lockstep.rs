@@ -46,27 +46,55 @@ fn the_default_job_is_printed_or_accounted_for_and_no_cup_twice() {
 }
 
 #[test]
-fn blind_beyond_the_limit_stops_the_job_and_fires_nothing_blind() {
-    // Frames 400–499 lost: 100 ms blind, beyond the 50 ms limit.
+fn blind_beyond_the_limit_stops_fires_nothing_blind_and_resumes_the_pass_when_centres_return() {
+    // Frames 400–499 lost: 100 ms blind, beyond the 50 ms limit (a camera-proc restarted).
     fn lose(k: u64) -> bool {
         (400..500).contains(&k)
     }
     let o = lockstep::run(&config(""), Latencies::default(), Some(lose), 60.0).expect("run");
-    assert_eq!(o.final_mode, shm_schema::control_mode::FAULT);
-    assert_eq!(o.stop_reason, Some("blind too long".to_string()));
+    assert_eq!(o.final_mode, shm_schema::control_mode::DONE, "{:?}", o.stop_reason);
     let t0 = 1_000_000_000u64;
-    // No drop scheduled for after the blind spell began (plus the fires already on their
-    // way: at most one lead of 1 ms ahead).
-    let blind_from = t0 + 400 * 1_000_000;
-    assert!(
-        o.landings
-            .iter()
-            .all(|l| l.drop.fire.t_scheduled_ns < blind_from + 2_000_000),
-        "a fire after the blind spell began"
-    );
+    // No drop fired in the blind spell (but the fires already on their way: at most one
+    // lead of 1 ms ahead).
+    let (blind_from, blind_to) = (t0 + 400 * 1_000_000, t0 + 500 * 1_000_000);
+    let blind_fires: Vec<_> = o
+        .landings
+        .iter()
+        .filter(|l| l.drop.fire.t_scheduled_ns >= blind_from + 2_000_000 && l.drop.fire.t_scheduled_ns < blind_to)
+        .collect();
+    assert!(blind_fires.is_empty(), "fires in the blind spell: {blind_fires:?}");
+    // The stop, the re-lock and the resumed pass: the cups the blind spell passed are
+    // printed after it, none twice, every drop within 10 µm.
     let skipped: usize = o.skipped.values().sum();
     assert_eq!(o.printed + skipped, 200, "{:?}", o.skipped);
-    assert!(o.skipped.contains_key("job stopped"), "{:?}", o.skipped);
+    assert!(o.printed >= 190, "{} printed, skipped {:?}", o.printed, o.skipped);
+    let mut cups: Vec<_> = o.landings.iter().map(|l| (l.drop.fire.row, l.drop.fire.col)).collect();
+    cups.sort();
+    let n = cups.len();
+    cups.dedup();
+    assert_eq!(cups.len(), n, "a cup fired twice");
+    let (_, _, max) = lockstep::placement(&o.landings, false);
+    assert!(max < 10.0, "aim error max {max} µm");
+
+    // Centres that never come back: after the recovery's timeout the job ends on the fault.
+    fn lose_all(k: u64) -> bool {
+        k >= 400
+    }
+    let o = lockstep::run(
+        &config("[control]\nrecover_timeout_s = 0.5\n"),
+        Latencies::default(),
+        Some(lose_all),
+        60.0,
+    )
+    .expect("run");
+    assert_eq!(o.final_mode, shm_schema::control_mode::FAULT);
+    assert_eq!(o.stop_reason, Some("blind too long".to_string()));
+    assert!(o
+        .landings
+        .iter()
+        .all(|l| l.drop.fire.t_scheduled_ns < blind_from + 2_000_000));
+    let skipped: usize = o.skipped.values().sum();
+    assert_eq!(o.printed + skipped, 200, "{:?}", o.skipped);
 
     // A gap within the limit (30 frames, as this VM's pauses) is bridged: the job
     // completes.

@@ -218,9 +218,10 @@ fn a_vision_proc_killed_is_restarted_by_servo_and_the_centres_resume() {
             summary.str(),
         ],
     );
+    // The first of the two instances (the other, the hot standby, carries on meanwhile).
     let vision = wait_for("vision-proc publishing centres", WATCHDOG, || {
         let s = status_json(&name)?;
-        let pid = pid_in_status(&s, "vision-proc")?;
+        let pid = pid_in_status(&s, "vision-proc-0")?;
         let items = s["processes"].as_array()?.iter().find(|p| p["pid"] == pid)?["items"].as_u64()?;
         (items > 200).then_some(pid)
     });
@@ -228,7 +229,7 @@ fn a_vision_proc_killed_is_restarted_by_servo_and_the_centres_resume() {
     // servo reaps it, cleans its node and starts another after the backoff.
     let again = wait_for("servo's new vision-proc", WATCHDOG, || {
         let s = status_json(&name)?;
-        let pid = pid_in_status(&s, "vision-proc")?;
+        let pid = pid_in_status(&s, "vision-proc-0")?;
         (pid != vision).then_some(pid)
     });
     assert!(!supervisor::status::pid_alive(vision));
@@ -242,7 +243,7 @@ fn a_vision_proc_killed_is_restarted_by_servo_and_the_centres_resume() {
     let events = s["events"].as_array().expect("events");
     let died = events
         .iter()
-        .find(|e| e["process"] == "vision-proc" && e["pid"] == vision)
+        .find(|e| e["process"] == "vision-proc-0" && e["pid"] == vision)
         .unwrap_or_else(|| panic!("no event for the killed vision-proc\n{text}"));
     let what = died["what"].as_str().unwrap_or_default();
     assert!(what.contains("SIGKILL") && what.contains("restart 1 in"), "{died}");
@@ -414,7 +415,10 @@ fn a_print_proc_killed_mid_job_is_restarted_and_resumes_from_its_journal() {
     let out_dir = std::env::temp_dir().join(format!("servo-printkill-runs-{}", std::process::id()));
     let cfg = TempFile::new(
         "printkill.toml",
-        &format!("[run]\nout_dir = \"{}\"\n[job]\nrows = [0, 5]\n", out_dir.display()),
+        &format!(
+            "[run]\nout_dir = \"{}\"\n[job]\nrows = [0, 5]\n[control.home]\nenabled = false\n",
+            out_dir.display()
+        ),
     );
     let mut servo = print_run(&name, &cfg, &summary);
     // Killed once it has fired some cups (a run that ends before is a failure, with its
@@ -452,6 +456,127 @@ fn a_print_proc_killed_mid_job_is_restarted_and_resumes_from_its_journal() {
     // Every cup accounted for, none fired twice, no drop outside 10 µm.
     every_cup_accounted_for(&s, 120.0, &text);
     assert!(f64_at(&s, &["placement_um", "max"]) < 10.0, "{text}");
+    let _ = std::fs::remove_dir_all(&out_dir);
+    assert!(pids_of_instance(&name).is_empty());
+}
+
+#[test]
+fn control_camera_and_vision_killed_one_after_another_the_job_resumes_each_time() {
+    require_children();
+    let _machine = chain_lock();
+    let name = instance("killall");
+    let summary = TempFile::empty("killall.json");
+    let out_dir = std::env::temp_dir().join(format!("servo-killall-runs-{}", std::process::id()));
+    // Started at the homed position (no homing): the kills fall in the job.
+    let cfg = TempFile::new(
+        "killall.toml",
+        &format!(
+            "[run]\nout_dir = \"{}\"\n[job]\nrows = [0, 5]\n[control.home]\nenabled = false\n",
+            out_dir.display()
+        ),
+    );
+    let mut servo = print_run(&name, &cfg, &summary);
+    // Each killed with SIGKILL once print-proc has printed this many cups.
+    for (victim, after) in [("control-proc", 15), ("camera-proc", 45), ("vision-proc-0", 75)] {
+        let pid = wait_for(
+            "the cups printed before the next kill, or the run's end",
+            WATCHDOG,
+            || {
+                if servo.exited() {
+                    return Some(None);
+                }
+                let s = status_json(&name)?;
+                let print = pid_in_status(&s, "print-proc")?;
+                let items = s["processes"].as_array()?.iter().find(|p| p["pid"] == print)?["items"].as_u64()?;
+                (items >= after).then(|| pid_in_status(&s, victim)).flatten().map(Some)
+            },
+        );
+        let Some(pid) = pid else {
+            let out = servo.wait_output(WATCHDOG);
+            panic!(
+                "the run ended before {after} cups were printed (to kill {victim}):\n{}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+        };
+        kill(pid, libc::SIGKILL);
+    }
+    let out = servo.wait_output(WATCHDOG);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(0), "servo run failed:\n{stderr}");
+    let text = std::fs::read_to_string(summary.path()).expect("the summary JSON");
+    let s: serde_json::Value = serde_json::from_str(&text).expect("summary parses");
+    assert_eq!(s["job"]["control_mode"], "done", "{text}");
+    // Each restarted once; control-proc took over from its checkpoint, and the job
+    // resumed after it and after the camera's gap (the vision kill needs no stop: the
+    // other instance's centres carry on).
+    for victim in ["control-proc", "camera-proc", "vision-proc-0"] {
+        assert_eq!(f64_at(&s, &["faults", "restarts", victim]), 1.0, "{victim}: {text}");
+    }
+    assert!(f64_at(&s, &["faults", "job_resumed"]) >= 2.0, "{text}");
+    assert!(f64_at(&s, &["faults", "max_recovery_ms"]) > 0.0, "{text}");
+    f64_at(&s, &["faults", "frames_without_centres"]);
+    assert!(stderr.contains("taking over the job"), "{stderr}");
+    // Every cup accounted for, none fired twice, no drop outside 10 µm.
+    every_cup_accounted_for(&s, 120.0, &text);
+    assert!(f64_at(&s, &["placement_um", "max"]) < 10.0, "{text}");
+    let _ = std::fs::remove_dir_all(&out_dir);
+    assert!(pids_of_instance(&name).is_empty());
+}
+
+#[test]
+fn chaos_mode_kills_processes_during_the_job_and_the_summary_counts_the_faults() {
+    require_children();
+    let _machine = chain_lock();
+    let name = instance("chaos");
+    let summary = TempFile::empty("chaos.json");
+    let out_dir = std::env::temp_dir().join(format!("servo-chaos-runs-{}", std::process::id()));
+    let cfg = TempFile::new(
+        "chaos.toml",
+        &format!(
+            "[run]\nout_dir = \"{}\"\n[job]\nrows = [0, 5]\n[control.home]\nenabled = false\n",
+            out_dir.display()
+        ),
+    );
+    let mut servo = Guard::servo(
+        &name,
+        &[
+            "run",
+            "--instance",
+            &name,
+            "--config",
+            cfg.str(),
+            "--summary-json",
+            summary.str(),
+            "--chaos",
+            "5",
+            "--chaos-kills",
+            "4",
+            "--chaos-interval-ms",
+            "300",
+        ],
+    );
+    let out = servo.wait_output(WATCHDOG);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(0), "servo run failed:\n{stderr}");
+    let text = std::fs::read_to_string(summary.path()).expect("the summary JSON");
+    let s: serde_json::Value = serde_json::from_str(&text).expect("summary parses");
+    let events = s["events"].as_array().expect("events");
+    let kills = events
+        .iter()
+        .filter(|e| e["what"].as_str().is_some_and(|w| w.starts_with("chaos: SIGKILL")))
+        .count();
+    assert_eq!(kills, 4, "{text}");
+    // Every kill restarted and counted by process.
+    let restarts: f64 = s["faults"]["restarts"]
+        .as_object()
+        .expect("restarts by process")
+        .values()
+        .map(|v| v.as_f64().expect("a count"))
+        .sum();
+    assert_eq!(restarts, 4.0, "{text}");
+    assert!(f64_at(&s, &["faults", "max_recovery_ms"]) > 0.0, "{text}");
+    assert_eq!(s["job"]["control_mode"], "done", "{text}");
+    every_cup_accounted_for(&s, 120.0, &text);
     let _ = std::fs::remove_dir_all(&out_dir);
     assert!(pids_of_instance(&name).is_empty());
 }

@@ -401,6 +401,18 @@ impl State {
     fn on_frame(&mut self, ports: &Ports, sample: ipc::FrameSample, t_taken_ns: u64) {
         let prev_published_ns = self.last_frame_published_ns;
         let header = *sample.user_header();
+        if self.id > 0 && header.mode == FrameMode::Vga as u32 {
+            // Full frames (calibration and homing: 1.5 ms each here, 10 ms apart) are
+            // measured by instance 0 alone: a second measuring them doubles the load on
+            // the cores homing's timing depends on, and homing bridges a restart of
+            // instance 0 (300 ms blind). The standby is for the 1 kHz loop.
+            drop(sample);
+            self.last_seq = Some(header.seq);
+            self.last_frame_published_ns = Some(header.t_published_ns);
+            self.last_frame_taken_ns = t_taken_ns;
+            self.mode = FrameMode::Vga;
+            return;
+        }
         let t_start_ns = now_ns();
         let result = self.worker.process(&header, sample.payload(), &mut self.set);
         let t_done_ns = now_ns();

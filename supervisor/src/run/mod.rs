@@ -47,6 +47,9 @@ const STOP_TIMEOUT: Duration = Duration::from_secs(2);
 const DRAIN: Duration = Duration::from_millis(100);
 /// Centre sets stopping for this long (while the camera runs) is a silence, ns.
 const SILENCE_NS: u64 = 100_000_000;
+/// Children are polled for exits (and restarts) at least this often while centre sets
+/// wake the loop, ns.
+const POLL_NS: u64 = 5_000_000;
 /// A running child without health for this long is reported, ns.
 const HEALTH_SILENCE_NS: u64 = 1_000_000_000;
 
@@ -59,6 +62,18 @@ pub struct RunOptions {
     pub duration_s: Option<f64>,
     /// Also run the raw iceoryx2 pair of `servo bench pipeline`.
     pub bench_raw: bool,
+    /// Chaos: SIGKILL random processes (camera, vision, control, print) at random times
+    /// of the job, from this seed.
+    pub chaos: Option<Chaos>,
+}
+
+/// What `--chaos` does: `kills` SIGKILLs, each `interval_ms` (± half) after the one before,
+/// from the job's start on the ROI.
+#[derive(Debug, Clone, Copy)]
+pub struct Chaos {
+    pub seed: u64,
+    pub kills: u32,
+    pub interval_ms: f64,
 }
 
 /// The outcome of a run that got as far as its run directory.
@@ -123,6 +138,45 @@ struct State {
     pending_restarts: Vec<(usize, u64)>,
     /// Children that died and were started again (kept for the report).
     retired: Vec<Supervised>,
+    /// Restarted children waiting for their first useful output (health RUNNING): child
+    /// index, name, when it died (or chaos killed it), ns.
+    recovering: Vec<(usize, String, u64)>,
+    /// From a death to the restarted process's first useful output, ms, per restart.
+    recoveries_ms: Vec<(String, f64)>,
+    /// Chaos mode's state.
+    chaos: Option<ChaosState>,
+    /// The last time the children were polled, ns.
+    last_poll_ns: u64,
+}
+
+/// Chaos mode under way.
+struct ChaosState {
+    cfg: Chaos,
+    rng: u64,
+    next_ns: Option<u64>,
+    done: u32,
+    /// Pids chaos killed, and when (the death's time for the recovery figure).
+    killed: BTreeMap<u32, u64>,
+}
+
+impl ChaosState {
+    /// splitmix64: a uniform u64.
+    fn next(&mut self) -> u64 {
+        self.rng = self.rng.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.rng;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+
+    /// A uniform number in [0, 1).
+    fn unit(&mut self) -> f64 {
+        (self.next() >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    fn interval_ns(&mut self) -> u64 {
+        ((0.5 + self.unit()) * self.cfg.interval_ms * 1e6) as u64
+    }
 }
 
 impl State {
@@ -181,6 +235,7 @@ pub fn run(opts: &RunOptions) -> Result<RunResult, Failure> {
     // this job's (print-proc resumes from the journal within a run, after a restart).
     if let Some(p) = &print {
         let _ = std::fs::remove_file(&p.journal);
+        let _ = std::fs::remove_file(rundir::checkpoint_path(&dir));
     }
     let config_path = rundir::config_path(&dir);
     std::fs::write(&config_path, config.to_toml())
@@ -215,6 +270,16 @@ pub fn run(opts: &RunOptions) -> Result<RunResult, Failure> {
         restarts: BTreeMap::new(),
         pending_restarts: Vec::new(),
         retired: Vec::new(),
+        recovering: Vec::new(),
+        recoveries_ms: Vec::new(),
+        chaos: opts.chaos.map(|cfg| ChaosState {
+            cfg,
+            rng: cfg.seed,
+            next_ns: None,
+            done: 0,
+            killed: BTreeMap::new(),
+        }),
+        last_poll_ns: 0,
     };
     write_status(&mut st, true);
     let (measure_s, raw) = {
@@ -398,11 +463,12 @@ fn child_specs(
     if print {
         // Both wait for their inputs (WAITING counts as started); the camera comes last.
         let ready = vec![process_state::RUNNING, process_state::WAITING];
+        let checkpoint = rundir::checkpoint_path(&rundir::run_dir(instance));
         specs.push(spec(
             "control-proc".into(),
             "control-proc",
             &[],
-            vec![],
+            vec!["--checkpoint".into(), checkpoint.display().to_string()],
             Some(process_kind::CONTROL),
             0,
             ready.clone(),
@@ -513,8 +579,19 @@ fn watch_children(st: &mut State) {
         };
         ipc::cleanup_dead_nodes();
         let c = &st.children[i];
-        // vision-proc, and print-proc (it resumes from the journal: nothing fired twice).
-        let restartable = matches!(c.spec.kind, Some(process_kind::VISION | process_kind::PRINT)) && !st.stop;
+        // Every process but the simulated world: vision (the other instance carries on
+        // meanwhile), print-proc (it resumes from the journal: nothing fired twice),
+        // control-proc (it takes over from its checkpoint, the drive's watchdog having
+        // braked the stage), camera-proc (control is blind meanwhile, and stops).
+        let restartable = matches!(
+            c.spec.kind,
+            Some(process_kind::VISION | process_kind::PRINT | process_kind::CONTROL | process_kind::CAMERA)
+        ) && !st.stop;
+        let died_ns = st
+            .chaos
+            .as_ref()
+            .and_then(|ch| ch.killed.get(&pid).copied())
+            .unwrap_or_else(now_ns);
         let decision = restartable.then(|| {
             let policy = st.restart_policy;
             st.restarts
@@ -527,6 +604,8 @@ fn watch_children(st: &mut State) {
                 let wait_ms = t_ns.saturating_sub(now_ns()) as f64 / 1e6;
                 st.event(&name, pid, format!("{what}; restart {n} in {wait_ms:.0} ms"));
                 st.pending_restarts.push((i, t_ns));
+                st.recovering.retain(|(k, _, _)| *k != i);
+                st.recovering.push((i, name.clone(), died_ns));
             }
             Some(Decision::GiveUp(why)) => {
                 st.failed(format!("{name} (pid {pid}) {what}; not restarted: {why}"));
@@ -551,7 +630,11 @@ fn restart_due(st: &mut State) {
         .collect();
     st.pending_restarts.retain(|(_, t)| *t > now);
     for i in due {
-        let spec = st.children[i].spec.clone();
+        let mut spec = st.children[i].spec.clone();
+        if spec.kind == Some(process_kind::CONTROL) && !spec.args.iter().any(|a| a == "--resume") {
+            // It takes over the job from its predecessor's checkpoint.
+            spec.args.push("--resume".into());
+        }
         let name = spec.name.clone();
         ipc::cleanup_dead_nodes();
         match children::spawn(spec, st.mask) {
@@ -574,10 +657,96 @@ fn restart_due(st: &mut State) {
     }
 }
 
-fn housekeeping(ports: &Ports, st: &mut State) {
+/// Restarted children whose first useful output (health RUNNING) has come: the time
+/// from the death to it.
+fn note_recoveries(st: &mut State) {
+    let mut done = Vec::new();
+    for (k, (i, name, died_ns)) in st.recovering.iter().enumerate() {
+        let c = &st.children[*i];
+        if c.started_ns < *died_ns {
+            continue; // not restarted yet
+        }
+        if let Some((h, _)) = &c.health {
+            if h.state == process_state::RUNNING {
+                done.push((k, name.clone(), h.t_ns.saturating_sub(*died_ns) as f64 / 1e6));
+            }
+        }
+    }
+    for (k, name, ms) in done.into_iter().rev() {
+        st.recovering.remove(k);
+        let pid = st.children.iter().find(|c| c.spec.name == name).map_or(0, |c| c.pid);
+        st.event(
+            &name,
+            pid,
+            format!("recovered: first output {ms:.0} ms after the death"),
+        );
+        st.recoveries_ms.push((name, ms));
+    }
+}
+
+/// Children polled for exits and restarts; called often (not only on the tick), so a
+/// death is seen and its restart spawned within a few ms.
+fn poll_children(ports: &Ports, st: &mut State) {
     take_health(ports, st);
     watch_children(st);
     restart_due(st);
+    note_recoveries(st);
+    st.last_poll_ns = now_ns();
+}
+
+/// Chaos mode: the next SIGKILL when its time has come (from the job's start on the ROI).
+fn chaos_step(st: &mut State) {
+    let servoing = st.print.as_ref().is_none_or(|p| p.servoed);
+    let Some(ch) = st.chaos.as_mut() else {
+        return;
+    };
+    if ch.done >= ch.cfg.kills || !servoing {
+        return;
+    }
+    let now = now_ns();
+    let next = match ch.next_ns {
+        Some(t) => t,
+        None => {
+            let t = now + ch.interval_ns();
+            ch.next_ns = Some(t);
+            t
+        }
+    };
+    if now < next {
+        return;
+    }
+    let victims: Vec<usize> = st
+        .children
+        .iter()
+        .enumerate()
+        .filter(|(_, c)| {
+            c.phase == Phase::Running
+                && matches!(
+                    c.spec.kind,
+                    Some(process_kind::CAMERA | process_kind::VISION | process_kind::CONTROL | process_kind::PRINT)
+                )
+        })
+        .map(|(i, _)| i)
+        .collect();
+    if victims.is_empty() {
+        ch.next_ns = Some(now + 10_000_000);
+        return;
+    }
+    let i = victims[(ch.next() % victims.len() as u64) as usize];
+    let (pid, name) = (st.children[i].pid, st.children[i].spec.name.clone());
+    // SAFETY: kill(2) on our own child's pid (not yet reaped: its phase is Running).
+    unsafe {
+        libc::kill(pid as libc::pid_t, libc::SIGKILL);
+    }
+    ch.killed.insert(pid, now);
+    ch.done += 1;
+    ch.next_ns = Some(now + ch.interval_ns());
+    let what = format!("chaos: SIGKILL {} of {}", ch.done, ch.cfg.kills);
+    st.event(&name, pid, what);
+}
+
+fn housekeeping(ports: &Ports, st: &mut State) {
+    poll_children(ports, st);
     let now = now_ns();
     // Centres that stop while the camera runs.
     let camera_running = st
@@ -768,7 +937,11 @@ fn phases(
         loop {
             let w = wait(TICK)?;
             pump(ports, st);
+            chaos_step(st);
             let now = now_ns();
+            if now.saturating_sub(st.last_poll_ns) >= POLL_NS {
+                poll_children(ports, st);
+            }
             let tick = matches!(w, Wake::Events { tick: true });
             if tick || now >= next_tick {
                 housekeeping(ports, st);

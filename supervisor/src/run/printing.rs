@@ -24,6 +24,10 @@ pub struct PrintCollect {
     t_first_ns: u64,
     last_frame: u64,
     pub control_mode: u8,
+    /// Control has servoed the job on the ROI (homing is over).
+    pub servoed: bool,
+    /// Times control went from recovering back to servoing (the job resumed).
+    pub resumed: u64,
     t_home_start_ns: u64,
     t_home_end_ns: u64,
 }
@@ -40,6 +44,8 @@ impl PrintCollect {
             tracking_series: Vec::new(),
             t_first_ns: 0,
             last_frame: 0,
+            servoed: false,
+            resumed: 0,
             t_home_start_ns: 0,
             t_home_end_ns: 0,
             control_mode: control_mode::IDLE,
@@ -51,7 +57,11 @@ impl PrintCollect {
     }
 
     pub fn on_state(&mut self, s: ControlState) {
+        if self.control_mode == control_mode::RECOVER && s.mode == control_mode::SERVO {
+            self.resumed += 1;
+        }
         self.control_mode = s.mode;
+        self.servoed |= s.mode == control_mode::SERVO;
         if s.mode == control_mode::HOME {
             // Homing's full frames: their latency is not the servo loop's.
             if self.t_home_start_ns == 0 {

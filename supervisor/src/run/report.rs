@@ -124,12 +124,38 @@ pub(super) fn build_summary(st: &State, measured_s: f64, leftover: Leftover) -> 
         exit_code: u8::from(st.failure.is_some()),
         ..Default::default()
     };
+    // Every camera-proc of the run (one restarted goes on from its predecessor).
+    for h in st
+        .children
+        .iter()
+        .chain(&st.retired)
+        .filter(|c| c.spec.kind == Some(process_kind::CAMERA))
+        .filter_map(|c| c.health.as_ref().map(|(h, _)| h))
+    {
+        s.frames.published += h.items;
+        s.frames.late += h.late;
+        s.frames.lost_at_camera += h.lost;
+    }
     if let Some(h) = &camera {
-        s.frames.published = h.items;
-        s.frames.late = h.late;
-        s.frames.lost_at_camera = h.lost;
         s.latency_us.exposure_to_published = summary::stats_of(&h.latency);
     }
+    s.faults = summary::Faults {
+        restarts: st
+            .restarts
+            .iter()
+            .filter(|(_, r)| r.total > 0)
+            .map(|(n, r)| (n.clone(), r.total))
+            .collect(),
+        frames_without_centres: st
+            .children
+            .iter()
+            .chain(&st.retired)
+            .filter(|c| c.spec.kind == Some(process_kind::CONTROL))
+            .filter_map(|c| c.health.as_ref().map(|(h, _)| h.lost))
+            .sum(),
+        max_recovery_ms: st.recoveries_ms.iter().map(|(_, ms)| *ms).fold(0.0, f64::max),
+        job_resumed: st.print.as_ref().map_or(0, |p| p.resumed),
+    };
     s.frames.without_centres = s.frames.published.saturating_sub(col.seqs.distinct());
     s.frames.lost = s.frames.lost_at_camera + s.frames.without_centres;
 

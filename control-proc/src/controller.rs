@@ -289,6 +289,8 @@ struct Recover {
     passes: Vec<(i32, Vec<i32>)>,
     since_ns: u64,
     good_frames: u32,
+    /// The first reading since the stop has been checked against the prediction.
+    checked: bool,
 }
 
 /// What one step produces.
@@ -411,6 +413,7 @@ impl Controller {
             passes: rest,
             since_ns: last.t_ns,
             good_frames: 0,
+            checked: false,
         });
         Ok(c)
     }
@@ -644,19 +647,6 @@ impl Controller {
         }
         if let Some(r) = self.recover.as_mut() {
             if self.mode == control_mode::RECOVER {
-                // The first reading after the stop says how far the prediction had gone:
-                // beyond a third of the pitch the cups may have been counted from the
-                // wrong one, and nothing may be printed on that count.
-                let inn = self.est.innovation_um;
-                let g = &self.geometry;
-                if measured
-                    && r.good_frames == 0
-                    && (inn[0].abs() > g.pitch_um[0] / 3.0 || inn[1].abs() > g.pitch_um[1] / 3.0)
-                {
-                    self.recover = None;
-                    self.stopped_for = Some(Stop::Relock(inn));
-                    return self.step(now_ns);
-                }
                 r.good_frames = if measured { r.good_frames + 1 } else { 0 };
                 if r.good_frames >= self.cfg.recover_frames {
                     self.resume(now_ns);
@@ -675,7 +665,9 @@ impl Controller {
         self.recoveries += 1;
         self.last_good_segment = 0;
         if r.passes.is_empty() {
-            // Stopped on the way to the end: the job is done once the stop is.
+            // Stopped on the way to the end: the job is done once the stop is (and a
+            // stall meanwhile has nothing left to resume).
+            self.last_good_segment = self.traj.segments.len();
             self.stopped_for = None;
             self.mode = control_mode::STOPPING;
             return;
@@ -711,6 +703,26 @@ impl Controller {
             &mut self.scratch,
         ) {
             Ok(reading) => {
+                // The first reading since a stop for lost centres (or since the
+                // predecessor's last state) says how far the prediction had gone: more
+                // than a quarter pitch and the cups may be counted from the wrong one (a
+                // prediction off by over 0.65 pitch reads as the neighbour, within 0.35):
+                // nothing is printed on that count.
+                if let Some(r) = self.recover.as_mut() {
+                    if !r.checked {
+                        r.checked = true;
+                        let g = &self.geometry;
+                        let e = [
+                            reading.pos_um[0] - predicted.pos_um[0],
+                            reading.pos_um[1] - predicted.pos_um[1],
+                        ];
+                        if e[0].abs() > 0.25 * g.pitch_um[0] || e[1].abs() > 0.25 * g.pitch_um[1] {
+                            self.recover = None;
+                            self.stopped_for = Some(Stop::Relock(e));
+                            return false;
+                        }
+                    }
+                }
                 self.est.correct(set.t_exposure_ns, reading.pos_um);
                 self.last_reading = Some(reading);
                 self.last_measured_ns = set.t_exposure_ns;
@@ -866,6 +878,7 @@ impl Controller {
                 passes: self.traj.remaining_from(self.last_good_segment),
                 since_ns: now_ns,
                 good_frames: 0,
+                checked: false,
             });
         }
     }
@@ -1057,8 +1070,20 @@ impl Controller {
         };
         // Stopped to recover: where the job will resume (a control-proc taking over
         // resumes there too).
-        let (target_row, target_col) = match (&self.stop_ramp, &self.recover) {
-            (Some(_), Some(r)) => r.passes.first().map_or((-1, -1), |(row, cols)| {
+        let blind_rest = (self.blind_frames > 0 && self.stop_ramp.is_none() && self.home.is_none())
+            .then(|| self.traj.remaining_from(self.last_good_segment));
+        let (target_row, target_col) = match (&self.stop_ramp, &self.recover, &blind_rest) {
+            // Blind: where a stop now would resume (a take-over too).
+            (None, _, Some(rest)) if !rest.is_empty() => {
+                let (row, cols) = &rest[0];
+                let col = if self.job.mode == crate::job::JobMode::PointToPoint {
+                    cols.first().copied().unwrap_or(-1)
+                } else {
+                    -1
+                };
+                (*row, col)
+            }
+            (Some(_), Some(r), _) => r.passes.first().map_or((-1, -1), |(row, cols)| {
                 let col = if self.job.mode == crate::job::JobMode::PointToPoint {
                     cols.first().copied().unwrap_or(-1)
                 } else {

@@ -87,6 +87,12 @@ fn run(cli: &Cli) -> Result<()> {
     let last = checkpoint.as_ref().and_then(|c| c.last());
     let start = match (cli.resume, last) {
         (true, Some(st)) if matches!(st.mode, control_mode::DONE | control_mode::FAULT) => Start::Ended(st.mode),
+        // Stopping with nowhere to resume: a stop for a fault (a recoverable one names the
+        // row it resumes at).
+        (true, Some(st)) if st.mode == control_mode::STOPPING && st.target_row < 0 => {
+            eprintln!("control-proc: the predecessor was stopping on a fault: the job ends there");
+            Start::Ended(control_mode::FAULT)
+        }
         (true, Some(st))
             if !matches!(
                 st.mode,
@@ -134,7 +140,12 @@ fn run(cli: &Cli) -> Result<()> {
         }
         Start::Fresh => None,
     };
-    let ended = matches!(start, Start::Ended(_));
+    let mut ended = match start {
+        Start::Ended(mode) => Some(mode),
+        _ => None,
+    };
+    let t_started_ns = now_ns();
+    let mut next_ended_ns = 0u64;
 
     let ws = WaitSetBuilder::new()
         .create::<Svc>()
@@ -210,7 +221,7 @@ fn run(cli: &Cli) -> Result<()> {
         loop {
             while let Some(set) = centres.recv()? {
                 // Several vision instances publish the same frame: the first set counts.
-                if set.seq <= last_seq || ended {
+                if set.seq <= last_seq || ended.is_some() {
                     continue;
                 }
                 let roi = set.mode == FrameMode::Roi as u8;
@@ -301,6 +312,26 @@ fn run(cli: &Cli) -> Result<()> {
             // when the publisher next looks for subscribers.
             camera.update_connections()?;
             next_connect_ns = now + 20_000_000;
+        }
+        // Taking over, no centre set of the job for the recovery's timeout: the job ends
+        // on the fault (nothing else would end it).
+        if take_over.is_some() && now.saturating_sub(t_started_ns) as f64 > ccfg.recover_timeout_s * 1e9 {
+            take_over = None;
+            ended = Some(control_mode::FAULT);
+            health.health.mode = control_mode::FAULT;
+            health.error(now, "job stopped: taking over, no centre set came");
+        }
+        // The job was over before this process: its end is published now and then, for a
+        // print-proc that missed it.
+        if let (Some(mode), Some(st)) = (ended, last) {
+            if now >= next_ended_ns {
+                states.send(ControlState {
+                    mode,
+                    t_published_ns: now,
+                    ..st
+                })?;
+                next_ended_ns = now + 100_000_000;
+            }
         }
         health.tick(now);
     }

@@ -16,9 +16,20 @@ use std::sync::atomic::{fence, Ordering};
 
 const HEADER: usize = 16;
 
+/// Plain data: `#[repr(C)]`, no padding, no pointers, and every bit pattern a valid value
+/// (what a checkpoint may hold: its bytes are read back from a file).
+///
+/// # Safety
+/// The implementer guarantees the above for the type.
+pub unsafe trait Plain: Copy {}
+
+// SAFETY: `ControlState` is `#[repr(C)]` of integers and floats, 160 bytes with no padding
+// (asserted in shm-schema), and any bits are a valid value.
+unsafe impl Plain for shm_schema::ControlState {}
+
 /// The checkpoint file, mapped.
 #[derive(Debug)]
-pub struct Checkpoint<T: Copy> {
+pub struct Checkpoint<T: Plain> {
     base: *mut u8,
     len: usize,
     seq: u64,
@@ -27,7 +38,7 @@ pub struct Checkpoint<T: Copy> {
 
 // SAFETY: the mapping is owned by the value and only touched through `&mut self` (writes)
 // or `&self` reads of plain bytes.
-unsafe impl<T: Copy> Send for Checkpoint<T> {}
+unsafe impl<T: Plain> Send for Checkpoint<T> {}
 
 fn slot_len<T>() -> usize {
     (HEADER + size_of::<T>()).next_multiple_of(8)
@@ -43,7 +54,7 @@ fn check(seq: u64, bytes: &[u8]) -> u64 {
     h
 }
 
-impl<T: Copy> Checkpoint<T> {
+impl<T: Plain> Checkpoint<T> {
     /// Opens (creating it if absent) the checkpoint at `path`.
     pub fn open(path: &Path) -> Result<Self> {
         let len = 2 * slot_len::<T>();
@@ -128,17 +139,19 @@ impl<T: Copy> Checkpoint<T> {
         unsafe {
             let bytes = std::slice::from_raw_parts((value as *const T).cast::<u8>(), size_of::<T>());
             // Invalidate first: a kill in the middle leaves a slot that fails its check.
-            std::ptr::write_unaligned(s.cast::<u64>(), 0);
+            // The slots are 8-byte aligned (the mapping is page aligned, slots a multiple
+            // of 8 long): the header words are written as volatile u64s, in this order.
+            std::ptr::write_volatile(s.cast::<u64>(), 0);
             fence(Ordering::Release);
             std::ptr::copy_nonoverlapping(bytes.as_ptr(), s.add(HEADER), bytes.len());
-            std::ptr::write_unaligned(s.add(8).cast::<u64>(), check(self.seq, bytes));
+            std::ptr::write_volatile(s.add(8).cast::<u64>(), check(self.seq, bytes));
             fence(Ordering::Release);
-            std::ptr::write_unaligned(s.cast::<u64>(), self.seq);
+            std::ptr::write_volatile(s.cast::<u64>(), self.seq);
         }
     }
 }
 
-impl<T: Copy> Drop for Checkpoint<T> {
+impl<T: Plain> Drop for Checkpoint<T> {
     fn drop(&mut self) {
         // SAFETY: the mapping made in `open`, unmapped once.
         unsafe {
@@ -157,6 +170,9 @@ mod tests {
         a: u64,
         b: [f64; 3],
     }
+
+    // SAFETY: repr(C), four 8-byte fields, no padding, any bits valid.
+    unsafe impl Plain for S {}
 
     #[test]
     fn the_last_write_survives_the_writer_and_a_torn_slot_is_passed_over() {

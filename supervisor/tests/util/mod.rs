@@ -11,6 +11,8 @@ use std::time::{Duration, Instant};
 
 /// The child binaries of a run.
 pub const CHILDREN: [&str; 3] = ["sim-proc", "camera-proc", "vision-proc"];
+/// The processes of a chain-only run by name (two vision instances: the hot standby).
+pub const CHAIN_PROCESSES: [&str; 4] = ["sim-proc", "camera-proc", "vision-proc-0", "vision-proc-1"];
 /// The print run's processes beside the chain.
 pub const PRINT_CHILDREN: [&str; 2] = ["control-proc", "print-proc"];
 

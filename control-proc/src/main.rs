@@ -74,6 +74,24 @@ fn main() -> ExitCode {
     }
 }
 
+/// Before a step: if this process's commands stopped for longer than the drive's watchdog
+/// (since `last_command_ns`, 0 before the first), the controller folds the braking in; the
+/// trip goes to health.
+fn drive_check(control: &mut Controller, health: &mut Reporter, last_command_ns: u64, now: u64) {
+    if last_command_ns == 0 {
+        return;
+    }
+    let trips = control.drive_trips();
+    control.drive_held(last_command_ns, now);
+    if control.drive_trips() > trips {
+        let gap_ms = now.saturating_sub(last_command_ns) as f64 / 1e6;
+        health.error(
+            now,
+            &format!("no command for {gap_ms:.1} ms: the drive braked; stopping to re-lock"),
+        );
+    }
+}
+
 fn run(cli: &Cli) -> Result<()> {
     let config = Config::load(cli.config.as_deref())?;
     let ccfg = config_of(&config.control).map_err(|e| anyhow!(e))?;
@@ -264,17 +282,7 @@ fn run(cli: &Cli) -> Result<()> {
                     continue;
                 }
                 health.latency.record_between(set.t_exposure_ns, now);
-                if last_command_ns.get() > 0 {
-                    let trips = control.drive_trips();
-                    control.drive_held(last_command_ns.get(), now);
-                    if control.drive_trips() > trips {
-                        let gap_ms = now.saturating_sub(last_command_ns.get()) as f64 / 1e6;
-                        health.error(
-                            now,
-                            &format!("no command for {gap_ms:.1} ms: the drive braked; stopping to re-lock"),
-                        );
-                    }
-                }
+                drive_check(&mut control, &mut health, last_command_ns.get(), now);
                 let out = control.on_centres(&set, now);
                 send(out, &control, &mut health, &mut checkpoint, now)?;
                 got = true;
@@ -292,17 +300,7 @@ fn run(cli: &Cli) -> Result<()> {
             if !control.homing() {
                 health.health.late += 1;
             }
-            if last_command_ns.get() > 0 {
-                let trips = control.drive_trips();
-                control.drive_held(last_command_ns.get(), now);
-                if control.drive_trips() > trips {
-                    let gap_ms = now.saturating_sub(last_command_ns.get()) as f64 / 1e6;
-                    health.error(
-                        now,
-                        &format!("no command for {gap_ms:.1} ms: the drive braked; stopping to re-lock"),
-                    );
-                }
-            }
+            drive_check(&mut control, &mut health, last_command_ns.get(), now);
             let out = control.on_missed(now);
             send(out, &control, &mut health, &mut checkpoint, now)?;
         }

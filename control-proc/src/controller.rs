@@ -193,6 +193,8 @@ pub struct Homed {
     /// From the first full frame to servoing on the ROI, s.
     pub time_s: f64,
     pub moves: usize,
+    /// Moves abandoned on the way (the stage left their path) and asked for again.
+    pub aborted: u32,
     /// The ROI's origin on the sensor, px, and the nine cups' smallest margin in it, px.
     pub roi_offset: [usize; 2],
     pub roi_margin_px: f64,
@@ -438,11 +440,18 @@ impl Controller {
     /// recovers (the stage is off its path).
     pub fn drive_held(&mut self, last_command_ns: u64, now_ns: u64) {
         let trip_ns = last_command_ns + (self.cfg.drive_watchdog_ms * 1e6) as u64;
-        if now_ns <= trip_ns || !self.est.started() || self.home.is_some() {
+        if now_ns <= trip_ns || !self.est.started() {
             return;
         }
         self.est.brake(trip_ns, now_ns, self.cfg.drive_brake_m_s2 * 1e6);
         self.drive_trips += 1;
+        // Homing: the move under way is abandoned where the braked stage is.
+        if let Some(h) = self.home.as_mut() {
+            if let Err(f) = h.abort_move(self.est.posterior().pos_um, now_ns) {
+                self.begin_stop(now_ns, Some(Stop::Home(f)));
+            }
+            return;
+        }
         if !matches!(self.mode, control_mode::DONE | control_mode::FAULT)
             && matches!(self.stopped_for, None | Some(Stop::Blind))
         {
@@ -695,13 +704,15 @@ impl Controller {
     /// The encoder's reading of `set` corrects the estimate; false if it gave none.
     fn measure(&mut self, set: &CentreSet) -> bool {
         let predicted = self.est.predict(set.t_exposure_ns);
-        match encoder::read(
-            &self.geometry,
-            &self.cfg.encoder,
-            set,
-            predicted.pos_um,
-            &mut self.scratch,
-        ) {
+        // Homing, parked: nothing is commanded on the count, and each settled frame is
+        // counted from its own upper-left cup; the frame is read however far it is from
+        // the prediction (the nearest cups), so that a stage coming to rest after an
+        // abandoned move is followed there.
+        let mut encoder = self.cfg.encoder;
+        if self.home.as_ref().is_some_and(|h| h.parked(set.t_exposure_ns)) {
+            encoder.ambiguity = 0.0;
+        }
+        match encoder::read(&self.geometry, &encoder, set, predicted.pos_um, &mut self.scratch) {
             Ok(reading) => {
                 // The first reading since a stop for lost centres (or since the
                 // predecessor's last state) says how far the prediction had gone: more
@@ -772,10 +783,20 @@ impl Controller {
                 measured = true;
             }
         } else if set.t_exposure_ns > self.est.time_ns() {
+            let refused = self.refused_frames;
             measured = self.measure(set);
             if measured && self.home.as_ref().is_some_and(|h| h.parked(set.t_exposure_ns)) {
                 let p = self.est.posterior().pos_um;
                 self.est.reset(set.t_exposure_ns, p, [0.0; 2]);
+            }
+            // A frame too far from the prediction to count its cups, in a move: the move
+            // is abandoned (the loop would run on a prediction gone astray).
+            if self.refused_frames > refused {
+                let p = self.est.posterior().pos_um;
+                if let Some(Err(f)) = self.home.as_mut().map(|h| h.abort_move(p, set.t_exposure_ns)) {
+                    self.begin_stop(now_ns, Some(Stop::Home(f)));
+                }
+                self.refused_frames = 0;
             }
         }
         if measured || !self.est.started() {
@@ -841,6 +862,7 @@ impl Controller {
         self.homed = Some(Homed {
             time_s: now_ns.saturating_sub(h.t_start_ns) as f64 * 1e-9,
             moves: r.moves,
+            aborted: h.aborted(),
             roi_offset: r.roi_offset,
             roi_margin_px: r.roi_margin_px,
             origin_shift_um: h.origin_shift_um,
@@ -958,9 +980,14 @@ impl Controller {
             && self.blind_frames == 0
         {
             match self.home.as_mut() {
-                // Homing starts over from where the stage comes to rest (a few times).
-                Some(h) if h.aborted() < 3 => h.abort_move(post.pos_um),
-                _ => self.begin_stop(now_ns, Some(Stop::Tracking)),
+                // Homing starts over from where the stage comes to rest (parked, there is
+                // no path to track).
+                Some(h) => {
+                    if let Err(f) = h.abort_move(post.pos_um, post.t_ns) {
+                        self.begin_stop(now_ns, Some(Stop::Home(f)));
+                    }
+                }
+                None => self.begin_stop(now_ns, Some(Stop::Tracking)),
             }
         }
         // End of the trajectory: hold, then done.

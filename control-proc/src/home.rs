@@ -134,6 +134,13 @@ pub fn calibration_of(set: &CentreSet) -> Calibration {
 /// Frames in a row calibration must refuse before homing gives up.
 const REFUSALS: u32 = 3;
 
+/// Moves homing may abandon before it fails. A move is abandoned when the stage leaves its
+/// path: the drive's watchdog braked it under a stalled loop (a loaded machine holds a
+/// process off for more than the watchdog's 5 ms), or a frame came too far from the
+/// prediction to count its cups. Each is asked for again from where the stage comes to
+/// rest, so the homing library gets as many more moves.
+pub const MAX_ABORTS: u32 = 20;
+
 /// A homing move: a quintic from rest to rest (stage µm).
 #[derive(Debug, Clone, Copy)]
 struct Move {
@@ -185,6 +192,8 @@ pub enum HomeFailure {
     Homing(HomingError),
     /// Calibration refuses the frame (`shm_schema::calib_refusal`).
     Calibration(u32),
+    /// More than [`MAX_ABORTS`] moves left their path.
+    Aborted(u32),
     Timeout,
 }
 
@@ -193,6 +202,7 @@ impl std::fmt::Display for HomeFailure {
         match self {
             HomeFailure::Homing(e) => write!(f, "homing: {e}"),
             HomeFailure::Calibration(c) => write!(f, "calibration: {}", shm_schema::calib_refusal::name(*c)),
+            HomeFailure::Aborted(n) => write!(f, "homing: {n} moves left their path"),
             HomeFailure::Timeout => write!(f, "homing did not finish in time"),
         }
     }
@@ -226,6 +236,7 @@ impl HomeRun {
             cfg,
             homing: Homing::new(HomingConfig {
                 tolerance_px: cfg.tolerance_px,
+                max_moves: HomingConfig::default().max_moves + MAX_ABORTS as usize,
                 ..HomingConfig::default()
             }),
             mv: None,
@@ -263,15 +274,24 @@ impl HomeRun {
         self.result.is_some() || self.mv.is_none_or(|m| t_ns >= m.end_ns())
     }
 
-    /// The stage left the move's path (the drive braked under a stalled loop, a knock):
-    /// the move ends where the stage is, the stage is parked, and once it rests homing
-    /// measures again and asks for the rest. The count from the corner is kept right
-    /// whatever happened in between: the corner cup becomes (0, 0) when homing ends.
-    pub fn abort_move(&mut self, at_um: [f64; 2]) {
+    /// The stage left the move under way at `t_ns` (the drive braked under a stalled
+    /// loop, a knock, a frame too far from the prediction): the move ends where the stage
+    /// is (`at_um`, as far as it is known), the stage is parked, and once it rests homing
+    /// measures again and asks for the rest. Nothing depends on the cups having been
+    /// counted right meanwhile: each settled frame's upper-left cup is counted from again,
+    /// and the corner cup becomes (0, 0) when homing ends. Fails after [`MAX_ABORTS`].
+    pub fn abort_move(&mut self, at_um: [f64; 2], t_ns: u64) -> Result<(), HomeFailure> {
+        if self.parked(t_ns) {
+            return Ok(());
+        }
         self.mv = None;
         self.target_um = at_um;
         self.settle_count = 0;
         self.aborted += 1;
+        if self.aborted > MAX_ABORTS {
+            return Err(HomeFailure::Aborted(self.aborted));
+        }
+        Ok(())
     }
 
     /// Moves abandoned so far.

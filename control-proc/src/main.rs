@@ -212,8 +212,8 @@ fn run(cli: &Cli) -> Result<()> {
         if state.mode != health.health.mode && health.health.mode == control_mode::HOME {
             if let Some(h) = control.homed() {
                 eprintln!(
-                    "control-proc: homed in {:.2} s, {} moves: the ROI at ({}, {}), the nine cups {:.2} px inside it; counted {:.0}, {:.0} µm from the first frame's upper-left cup",
-                    h.time_s, h.moves, h.roi_offset[0], h.roi_offset[1], h.roi_margin_px, h.origin_shift_um[0], h.origin_shift_um[1]
+                    "control-proc: homed in {:.2} s, {} moves ({} abandoned and asked for again): the ROI at ({}, {}), the nine cups {:.2} px inside it; counted {:.0}, {:.0} µm from the first frame's upper-left cup",
+                    h.time_s, h.moves, h.aborted, h.roi_offset[0], h.roi_offset[1], h.roi_margin_px, h.origin_shift_um[0], h.origin_shift_um[1]
                 );
             }
         }

@@ -144,6 +144,53 @@ pub fn services_of(instance: &str) -> Vec<String> {
     names
 }
 
+/// The types an existing publish-subscribe service `servo/<instance>/<suffix>` was created
+/// with (its payload's, and its user header's where it has one): how a peer built with
+/// another schema shows (each type is named `servo.<Type>.v<schema>`).
+pub fn service_types(instance: &str, suffix: &str) -> Option<Vec<String>> {
+    let name = service_name(instance, suffix);
+    let mut types = None;
+    let _ = <Svc as Service>::list(Config::global_config(), |s| {
+        if s.static_details.name().to_string() != name {
+            return CallbackProgression::Continue;
+        }
+        if let iceoryx2::service::static_config::messaging_pattern::MessagingPattern::PublishSubscribe(ps) =
+            s.static_details.messaging_pattern()
+        {
+            let d = ps.message_type_details();
+            let mut t = vec![d.payload.type_name().to_string()];
+            let header = d.user_header.type_name().to_string();
+            if header.starts_with("servo.") {
+                t.push(header);
+            }
+            types = Some(t);
+            return CallbackProgression::Stop;
+        }
+        CallbackProgression::Continue
+    });
+    types
+}
+
+/// Opening `suffix` failed (`why`): the error, naming the schema of the peer that made the
+/// service when it is another than this build's.
+fn refused(instance: &str, suffix: &str, why: &str) -> anyhow::Error {
+    let ours = format!(".v{}", shm_schema::SCHEMA_VERSION);
+    let theirs: Vec<String> = service_types(instance, suffix)
+        .unwrap_or_default()
+        .into_iter()
+        .filter(|t| t.starts_with("servo.") && !t.ends_with(&ours))
+        .collect();
+    if theirs.is_empty() {
+        return anyhow!("service {}: {why}", service_name(instance, suffix));
+    }
+    anyhow!(
+        "service {}: {why}: it was made by a peer built with another schema ({}), this process speaks schema v{}",
+        service_name(instance, suffix),
+        theirs.join(", "),
+        shm_schema::SCHEMA_VERSION
+    )
+}
+
 fn iox_name(instance: &str, suffix: &str) -> Result<ServiceName> {
     let full = service_name(instance, suffix);
     ServiceName::new(&full).map_err(|e| anyhow!("service name {full}: {e:?}"))
@@ -193,13 +240,7 @@ fn pubsub<T: Debug + ZeroCopySend + Copy + 'static, S: Service>(
         .history_size(sp.history)
         .max_nodes(32)
         .open_or_create()
-        .map_err(|e| {
-            anyhow!(
-                "service {}: {e:?} (a peer built with another schema than v{} is refused here)",
-                service_name(instance, suffix),
-                shm_schema::SCHEMA_VERSION
-            )
-        })
+        .map_err(|e| refused(instance, suffix, &format!("{e:?}")))
 }
 
 impl<T: Debug + ZeroCopySend + Copy + 'static, S: Service> Outlet<T, S> {
@@ -321,13 +362,7 @@ pub fn frames_service<S: Service>(
         .history_size(sp.history)
         .max_nodes(32)
         .open_or_create()
-        .map_err(|e| {
-            anyhow!(
-                "service {}: {e:?} (a peer built with another schema than v{} is refused here)",
-                service_name(instance, suffix),
-                shm_schema::SCHEMA_VERSION
-            )
-        })
+        .map_err(|e| refused(instance, suffix, &format!("{e:?}")))
 }
 
 impl<S: Service> FrameOutlet<S> {

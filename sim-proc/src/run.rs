@@ -98,7 +98,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
     health.set_state(t0, process_state::RUNNING);
     let mut seq = 0u64;
     let mut last_command_seq = 0u64;
-    let mut watchdog = false;
+    let mut trips = 0u64;
     let watchdog_ms = stage.watchdog_ms;
     // Ticks on the monotonic clock's multiples of the tick, the grid camera-proc's frame
     // clock is phased against (`camera.phase_us`).
@@ -121,8 +121,13 @@ pub fn run(args: &RunArgs) -> Result<()> {
         let t = drive.truth();
         // The drive's fault output disables the printhead: nothing fires over a braking
         // stage (the fires that come while it holds are dropped as they come, below).
-        let inhibit_from = drive.watchdog_trip_ns();
-        if inhibit_from.is_some() && !watchdog {
+        // The drive's fault output disables the printhead: nothing fires over a braking
+        // stage, nor later on a fire planned before it braked (the fires that come while
+        // it holds are dropped as they come, below).
+        let holding = drive.watchdog_trip_ns().is_some();
+        let tripped = drive.watchdog_trips() != trips;
+        trips = drive.watchdog_trips();
+        if tripped {
             // Worth a line each: the stage was braked under a job.
             let v = t.velocity_um_s[0].hypot(t.velocity_um_s[1]) * 1e-3;
             let msg = format!(
@@ -131,7 +136,6 @@ pub fn run(args: &RunArgs) -> Result<()> {
             eprintln!("sim-proc: {msg}");
             health.error(now, &msg);
         }
-        watchdog = inhibit_from.is_some();
         // The printhead: commands in, then the drops that have landed by now, judged at
         // the stage's true position when they landed.
         fires.drain_events();
@@ -142,12 +146,10 @@ pub fn run(args: &RunArgs) -> Result<()> {
                 f.t_sent_ns.min(now),
             )
         })?;
-        if let Some(t_trip) = inhibit_from {
-            let n = world.head.inhibit(t_trip, now);
+        if holding || tripped {
+            let n = world.head.disable();
             if n > 0 {
-                eprintln!(
-                    "sim-proc: {n} fire(s) not fired: the printhead is disabled while the drive's watchdog holds"
-                );
+                eprintln!("sim-proc: {n} fire(s) not fired: the printhead is disabled by the drive's watchdog");
             }
         }
         history.push(StageTruth {

@@ -172,14 +172,14 @@ impl Printhead {
         }
     }
 
-    /// The printhead's enable has been off from `from_ns` until `now_ns` (the drive's
-    /// fault output, wired to it): fires scheduled in between are dropped, not fired;
-    /// later ones wait (the enable may be back by then). Returns how many were dropped.
-    pub fn inhibit(&mut self, from_ns: u64, now_ns: u64) -> usize {
-        let before = self.pending.len();
-        self.pending
-            .retain(|_, f| f.t_scheduled_ns < from_ns || f.t_scheduled_ns > now_ns);
-        before - self.pending.len()
+    /// The printhead's enable went off (the drive's fault output, wired to it): the
+    /// trigger's queue is cleared. Every fire waiting was planned on a path the stage has
+    /// left (the drive braked it), whenever it was due; fires commanded after the enable is
+    /// back are taken. Returns how many were dropped.
+    pub fn disable(&mut self) -> usize {
+        let n = self.pending.len();
+        self.pending.clear();
+        n
     }
 
     /// Fires waiting for their time.
@@ -191,6 +191,30 @@ impl Printhead {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_enable_going_off_drops_every_fire_waiting_and_takes_the_ones_commanded_after() {
+        let mut h = Printhead::new(PrintheadConfig::default(), 1);
+        let ms = 1_000_000;
+        let order = |fire_id, t_fire_ns| Order {
+            fire_id,
+            row: 0,
+            col: fire_id as i32,
+            t_fire_ns,
+            revision: 0,
+            cancel: false,
+        };
+        // Due in 1 ms and in 30 ms (scheduled ahead on the path): both dropped.
+        h.command(order(1, 2 * ms), ms);
+        h.command(order(2, 31 * ms), ms);
+        assert_eq!(h.disable(), 2);
+        assert_eq!(h.pending(), 0);
+        // Commanded once the enable is back: fired.
+        h.command(order(3, 40 * ms), 35 * ms);
+        let mut out = Vec::new();
+        h.land(50 * ms, &mut out);
+        assert_eq!(out.iter().map(|d| d.fire.fire_id).collect::<Vec<_>>(), [3]);
+    }
 
     #[test]
     fn fires_once_per_id_at_the_corrected_time_and_not_when_cancelled() {

@@ -1128,6 +1128,8 @@ pub struct Drive {
     force_cmd_n: [f64; 2],
     last_command_ns: u64,
     watchdog: bool,
+    /// Times the watchdog has tripped.
+    trips: u64,
     bad_command: bool,
     truth: StageTruth,
 }
@@ -1160,6 +1162,7 @@ impl Drive {
             force_cmd_n: [0.0; 2],
             last_command_ns: t_ns,
             watchdog: false,
+            trips: 0,
             bad_command: false,
             truth: StageTruth::default(),
         };
@@ -1217,6 +1220,12 @@ impl Drive {
         self.watchdog.then_some(self.last_command_ns + self.watchdog_ns)
     }
 
+    /// Times the watchdog has tripped so far (one that tripped and was cleared between two
+    /// looks counts too).
+    pub fn watchdog_trips(&self) -> u64 {
+        self.trips
+    }
+
     /// The true state at the last [`advance`](Self::advance).
     pub fn truth(&self) -> StageTruth {
         self.truth
@@ -1255,6 +1264,7 @@ impl Drive {
             DriveMode::External => {
                 if !self.watchdog && t.saturating_sub(self.last_command_ns) >= self.watchdog_ns {
                     self.watchdog = true;
+                    self.trips += 1;
                 }
                 if self.watchdog {
                     brake_n = self.brake_n;
@@ -1612,6 +1622,12 @@ mod tests {
         assert_eq!(tr.flags, 0);
         assert!(tr.velocity_um_s[X] < 0.0 && tr.velocity_um_s[Y] > 0.0);
         assert_eq!(tr.force_n, [-10.0, 5.0]);
+        assert_eq!(d.watchdog_trips(), 1);
+        // A trip cleared before anyone looks is still counted (the printhead's enable).
+        d.command(T0 + 157 * MS, [0.0; 2]);
+        d.advance(T0 + 158 * MS);
+        assert!(d.watchdog_trip_ns().is_none());
+        assert_eq!(d.watchdog_trips(), 2);
     }
 
     #[test]

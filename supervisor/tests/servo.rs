@@ -369,18 +369,9 @@ fn a_print_run_does_the_job_and_accounts_for_every_cup() {
     assert!(stderr.contains("the job is done"), "{stderr}");
     let text = std::fs::read_to_string(summary.path()).expect("the summary JSON");
     let s: serde_json::Value = serde_json::from_str(&text).expect("summary parses");
-    if !stderr.contains("control-proc: homed in") {
-        // Homing on full frames still fails now and then on this machine (a wrong count
-        // between two frames: a tracking fault or a lost lock; ARCHITECTURE.md, #6's
-        // note). It must fail safe: the job stopped on the fault, nothing fired, every cup
-        // reported.
-        assert_eq!(s["job"]["control_mode"], "fault", "{text}");
-        assert_eq!(f64_at(&s, &["job", "drops"]), 0.0, "{text}");
-        assert_eq!(f64_at(&s, &["cups", "printed"]), 0.0, "{text}");
-        assert_eq!(f64_at(&s, &["cups", "skipped", "job stopped"]), 80.0, "{text}");
-        eprintln!("homing failed (fail-safe checked): {stderr}");
-        return;
-    }
+    // Homed on full frames: a move the stage left (the drive braked under a loop held off
+    // on this loaded machine) is asked for again, never a fault.
+    assert!(stderr.contains("control-proc: homed in"), "{stderr}");
     assert_eq!(s["job"]["control_mode"], "done", "{text}");
     // Calibrated and homed on full frames first; counted from the corner, or every drop
     // below would miss its cup by a pitch.

@@ -283,6 +283,11 @@ pub struct Controller {
     /// Taken over from a control-proc that died: the first live set starts the stop and
     /// the recovery (until then sets are only measured).
     taking_over: bool,
+    /// Taking over: when the predecessor's watchdog trips (the drive brakes from there).
+    brake_at_ns: Option<u64>,
+    /// Each re-lock check so far: the exposure, the prediction and the first reading's
+    /// distance from it, µm.
+    relock_checks: Vec<(u64, [f64; 2], [f64; 2])>,
 }
 
 /// A recovery under way: the rest of the job, since when, measured frames in a row.
@@ -351,6 +356,8 @@ impl Controller {
             recoveries: 0,
             drive_trips: 0,
             taking_over: false,
+            brake_at_ns: None,
+            relock_checks: Vec::new(),
         })
     }
 
@@ -374,21 +381,17 @@ impl Controller {
             c.geometry.angle_rad = f64::from(last.angle_rad);
             c.angle_samples = c.cfg.angle_frames.max(1.0) as u32;
         }
-        // The predecessor's last command held until the drive's watchdog (the stage went
-        // on with the reference's acceleration), then the drive braked to rest: where the
-        // stage stopped is the prior (the sets vision measured before then are passed
-        // over; the ones after count the cups from there).
+        // The predecessor's last command held until the drive's watchdog, then the drive
+        // braked to rest. The estimate starts at the last state and follows vision's sets
+        // through the hold (the force is not known: the reference's acceleration stands in
+        // for it, and the sets, a millisecond apart, correct it), and brakes with the
+        // drive once they pass the trip. Predicted over the whole hold instead, a turn's
+        // acceleration put the prior a row off.
         let trip_ns = last.t_published_ns.max(last.t_ns) + (c.cfg.drive_watchdog_ms * 1e6) as u64;
-        let hold_s = trip_ns.saturating_sub(last.t_ns) as f64 * 1e-9;
-        let p: [f64; 2] = std::array::from_fn(|i| {
-            last.pos_um[i] + last.vel_um_s[i] * hold_s + 0.5 * last.acc_um_s2[i] * hold_s * hold_s
-        });
-        let v: [f64; 2] = std::array::from_fn(|i| last.vel_um_s[i] + last.acc_um_s2[i] * hold_s);
-        c.est.reset(trip_ns, p, v);
-        let decel = c.cfg.drive_brake_m_s2 * 1e6;
-        let speed = v[0].abs().max(v[1].abs());
-        let stop_ns = trip_ns + (speed / decel * 1e9) as u64 + 1_000_000;
-        c.est.brake(trip_ns, stop_ns, decel);
+        c.est.reset(last.t_ns, last.pos_um, last.vel_um_s);
+        let net: [f64; 2] = std::array::from_fn(|i| c.cfg.model_mass_kg[i] * 1e-6 * last.acc_um_s2[i]);
+        c.est.apply(last.t_ns, net);
+        c.brake_at_ns = Some(trip_ns);
         c.last_measured_ns = last.t_ns;
         c.frame_seq = last.frame_seq;
         c.seq = last.seq;
@@ -420,6 +423,12 @@ impl Controller {
         Ok(c)
     }
 
+    /// Each re-lock check so far (after a stop for lost centres or a take-over): the
+    /// exposure, the prediction, and the first reading's distance from it, µm.
+    pub fn relock_checks(&self) -> &[(u64, [f64; 2], [f64; 2])] {
+        &self.relock_checks
+    }
+
     /// Still catching up on the sets measured before this controller took over.
     pub fn taking_over(&self) -> bool {
         self.taking_over
@@ -428,8 +437,16 @@ impl Controller {
     /// A set from before the take-over: corrects the estimate (the cups counted from
     /// frame to frame), commands nothing. False if it gave no reading.
     pub fn catch_up(&mut self, set: &CentreSet) -> bool {
-        if set.mode != FrameMode::Roi as u8 || set.t_exposure_ns <= self.est.time_ns() {
+        if set.mode != FrameMode::Roi as u8 {
             return false;
+        }
+        if set.t_exposure_ns <= self.est.time_ns() {
+            return false;
+        }
+        // Past the predecessor's watchdog the drive brakes, to rest: the estimate brakes
+        // with it up to each set (to a nanosecond before, so that the set then corrects it).
+        if let Some(trip_ns) = self.brake_at_ns.filter(|t| set.t_exposure_ns > *t + 1) {
+            self.est.brake(trip_ns, set.t_exposure_ns - 1, self.brake_decel());
         }
         self.track_angle(set);
         self.measure(set)
@@ -443,7 +460,7 @@ impl Controller {
         if now_ns <= trip_ns || !self.est.started() {
             return;
         }
-        self.est.brake(trip_ns, now_ns, self.cfg.drive_brake_m_s2 * 1e6);
+        self.est.brake(trip_ns, now_ns, self.brake_decel());
         self.drive_trips += 1;
         // Homing: the move under way is abandoned where the braked stage is.
         if let Some(h) = self.home.as_mut() {
@@ -460,6 +477,14 @@ impl Controller {
             self.stop_ramp = None;
             self.begin_stop(now_ns, Some(Stop::Blind));
         }
+    }
+
+    /// The drive's braking per axis, µm/s²: its own (`drive_brake_m_s2`) on top of the
+    /// model's sliding friction.
+    fn brake_decel(&self) -> [f64; 2] {
+        std::array::from_fn(|i| {
+            self.cfg.drive_brake_m_s2 * 1e6 + self.cfg.model_coulomb_n[i] / self.cfg.model_mass_kg[i] * 1e6
+        })
     }
 
     /// Times the drive's watchdog braked the stage under this controller.
@@ -629,6 +654,8 @@ impl Controller {
             // (its estimate caught up on the sets since the last state).
             self.taking_over = false;
             let _ = self.catch_up(set);
+            // Commanded again from here: the drive's brake lets go.
+            self.brake_at_ns = None;
             self.stop_ramp = None;
             self.begin_stop(now_ns, Some(Stop::Blind));
             self.blind_frames = 0;
@@ -727,6 +754,7 @@ impl Controller {
                             reading.pos_um[0] - predicted.pos_um[0],
                             reading.pos_um[1] - predicted.pos_um[1],
                         ];
+                        self.relock_checks.push((set.t_exposure_ns, predicted.pos_um, e));
                         if e[0].abs() > 0.25 * g.pitch_um[0] || e[1].abs() > 0.25 * g.pitch_um[1] {
                             self.recover = None;
                             self.stopped_for = Some(Stop::Relock(e));

@@ -337,20 +337,20 @@ impl Estimator {
     }
 
     /// The drive braked from `t_from_ns` to `t_to_ns` (its watchdog: no command came): the
-    /// posterior coasts to `t_from_ns`, then each axis decelerates at `decel_um_s2` to
-    /// rest; the posterior is at `t_to_ns`, with no force in effect from then.
-    pub fn brake(&mut self, t_from_ns: u64, t_to_ns: u64, decel_um_s2: f64) {
+    /// posterior coasts to `t_from_ns`, then each axis decelerates at its `decel_um_s2` (the
+    /// drive's braking and friction) to rest, where the drive holds it; the posterior is at
+    /// `t_to_ns`, with no force in effect from then and no disturbance (the braking model
+    /// stands for every force while the drive brakes and holds).
+    pub fn brake(&mut self, t_from_ns: u64, t_to_ns: u64, decel_um_s2: [f64; 2]) {
         self.coast(t_from_ns.max(self.t_ns));
         let dt_s = t_to_ns.saturating_sub(self.t_ns) as f64 * 1e-9;
         for a in 0..2 {
             let v0 = self.axes[a].x[1];
-            let d = dt_s.min(v0.abs() / decel_um_s2.max(1e-9));
-            self.axes[a].x[0] += v0 * d - v0.signum() * 0.5 * decel_um_s2 * d * d;
-            self.axes[a].x[1] = if d < dt_s {
-                0.0
-            } else {
-                v0 - v0.signum() * decel_um_s2 * d
-            };
+            let decel = decel_um_s2[a].max(1e-9);
+            let d = dt_s.min(v0.abs() / decel);
+            self.axes[a].x[0] += v0 * d - v0.signum() * 0.5 * decel * d * d;
+            self.axes[a].x[1] = if d < dt_s { 0.0 } else { v0 - v0.signum() * decel * d };
+            self.axes[a].x[2] = 0.0;
         }
         let t = t_to_ns.max(self.t_ns);
         self.inputs.clear();

@@ -118,12 +118,15 @@ fn run(cli: &Cli) -> Result<()> {
             ) =>
         {
             eprintln!(
-                "control-proc: taking over the job from state {} ({} at {:.1}, {:.1} µm, row {})",
+                "control-proc: taking over the job from state {} ({} at {:.1}, {:.1} µm, {:.0}, {:.0} µm/s, row {}, exposure {})",
                 st.seq,
                 control_mode::name(st.mode),
                 st.pos_um[0],
                 st.pos_um[1],
-                st.target_row
+                st.vel_um_s[0],
+                st.vel_um_s[1],
+                st.target_row,
+                st.t_ns
             );
             Start::TakeOver(st)
         }
@@ -278,12 +281,20 @@ fn run(cli: &Cli) -> Result<()> {
                 // Sets from before this process took over (vision's history) follow the
                 // stage to now without commanding.
                 if control.taking_over() && now.saturating_sub(set.t_exposure_ns) > 3 * period_ns {
+                    let checks = control.relock_checks().len();
                     control.catch_up(&set);
+                    if let Some((t, p, e)) = control.relock_checks().get(checks) {
+                        eprintln!("control-proc: re-lock check (catching up) at {t}: predicted ({:.1}, {:.1}), read ({:+.1}, {:+.1}) µm from it", p[0], p[1], e[0], e[1]);
+                    }
                     continue;
                 }
                 health.latency.record_between(set.t_exposure_ns, now);
                 drive_check(&mut control, &mut health, last_command_ns.get(), now);
+                let checks = control.relock_checks().len();
                 let out = control.on_centres(&set, now);
+                if let Some((t, p, e)) = control.relock_checks().get(checks) {
+                    eprintln!("control-proc: re-lock check at {t}: predicted ({:.1}, {:.1}), read ({:+.1}, {:+.1}) µm from it", p[0], p[1], e[0], e[1]);
+                }
                 send(out, &control, &mut health, &mut checkpoint, now)?;
                 got = true;
             }

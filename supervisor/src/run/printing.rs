@@ -159,7 +159,33 @@ impl PrintCollect {
     }
 }
 
-/// The run folder's plots; a plot that fails is reported and the others still drawn.
+/// Every drop the printhead fired, one line each (the placement map's data): which cup,
+/// when, and its aim and landed errors against the true cup, µm.
+fn write_drops(path: &Path, drops: &[DropReport]) -> anyhow::Result<()> {
+    use std::fmt::Write as _;
+    let mut text = String::from("fire_id,row,col,t_fired_ns,aim_x_um,aim_y_um,landed_x_um,landed_y_um,late,double\n");
+    for d in drops {
+        let _ = writeln!(
+            text,
+            "{},{},{},{},{:.3},{:.3},{:.3},{:.3},{},{}",
+            d.fire_id,
+            d.row,
+            d.col,
+            d.t_fired_ns,
+            d.aim_error_um[0],
+            d.aim_error_um[1],
+            d.landed_error_um[0],
+            d.landed_error_um[1],
+            u8::from(d.flags & drop_flags::LATE != 0),
+            u8::from(d.flags & drop_flags::DOUBLE != 0),
+        );
+    }
+    std::fs::write(path, text)?;
+    Ok(())
+}
+
+/// The run folder's plots and the drops' table; one that fails is reported and the others
+/// still written.
 pub fn write_plots(folder: &Path, p: &PrintCollect) -> Vec<String> {
     let mut failed = Vec::new();
     let mut run = |name: &str, r: anyhow::Result<()>| {
@@ -167,6 +193,7 @@ pub fn write_plots(folder: &Path, p: &PrintCollect) -> Vec<String> {
             failed.push(format!("{name}: {e:#}"));
         }
     };
+    run("drops.csv", write_drops(&folder.join("drops.csv"), &p.drops));
     run(
         "placement-map.png",
         crate::plots::placement_map(&folder.join("placement-map.png"), &p.drops),

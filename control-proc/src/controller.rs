@@ -437,10 +437,7 @@ impl Controller {
     /// A set from before the take-over: corrects the estimate (the cups counted from
     /// frame to frame), commands nothing. False if it gave no reading.
     pub fn catch_up(&mut self, set: &CentreSet) -> bool {
-        if set.mode != FrameMode::Roi as u8 {
-            return false;
-        }
-        if set.t_exposure_ns <= self.est.time_ns() {
+        if set.mode != FrameMode::Roi as u8 || set.t_exposure_ns <= self.est.time_ns() {
             return false;
         }
         // Past the predecessor's watchdog the drive brakes, to rest: the estimate brakes
@@ -463,10 +460,8 @@ impl Controller {
         self.est.brake(trip_ns, now_ns, self.brake_decel());
         self.drive_trips += 1;
         // Homing: the move under way is abandoned where the braked stage is.
-        if let Some(h) = self.home.as_mut() {
-            if let Err(f) = h.abort_move(self.est.posterior().pos_um, now_ns) {
-                self.begin_stop(now_ns, Some(Stop::Home(f)));
-            }
+        if self.home.is_some() {
+            self.abandon_move(self.est.posterior().pos_um, now_ns, now_ns);
             return;
         }
         if !matches!(self.mode, control_mode::DONE | control_mode::FAULT)
@@ -476,6 +471,14 @@ impl Controller {
             // was is void).
             self.stop_ramp = None;
             self.begin_stop(now_ns, Some(Stop::Blind));
+        }
+    }
+
+    /// Homing: the move under way at `t_ns` is abandoned with the stage at `at_um`
+    /// (`HomeRun::abort_move`); past `home::MAX_ABORTS` homing stops on the failure.
+    fn abandon_move(&mut self, at_um: [f64; 2], t_ns: u64, now_ns: u64) {
+        if let Some(Err(f)) = self.home.as_mut().map(|h| h.abort_move(at_um, t_ns)) {
+            self.begin_stop(now_ns, Some(Stop::Home(f)));
         }
     }
 
@@ -820,10 +823,7 @@ impl Controller {
             // A frame too far from the prediction to count its cups, in a move: the move
             // is abandoned (the loop would run on a prediction gone astray).
             if self.refused_frames > refused {
-                let p = self.est.posterior().pos_um;
-                if let Some(Err(f)) = self.home.as_mut().map(|h| h.abort_move(p, set.t_exposure_ns)) {
-                    self.begin_stop(now_ns, Some(Stop::Home(f)));
-                }
+                self.abandon_move(self.est.posterior().pos_um, set.t_exposure_ns, now_ns);
                 self.refused_frames = 0;
             }
         }
@@ -1007,15 +1007,12 @@ impl Controller {
             && tracking[0].hypot(tracking[1]) > self.cfg.max_tracking_um
             && self.blind_frames == 0
         {
-            match self.home.as_mut() {
+            if self.home.is_some() {
                 // Homing starts over from where the stage comes to rest (parked, there is
                 // no path to track).
-                Some(h) => {
-                    if let Err(f) = h.abort_move(post.pos_um, post.t_ns) {
-                        self.begin_stop(now_ns, Some(Stop::Home(f)));
-                    }
-                }
-                None => self.begin_stop(now_ns, Some(Stop::Tracking)),
+                self.abandon_move(post.pos_um, post.t_ns, now_ns);
+            } else {
+                self.begin_stop(now_ns, Some(Stop::Tracking));
             }
         }
         // End of the trajectory: hold, then done.

@@ -77,6 +77,17 @@ fn main() -> ExitCode {
 /// Before a step: if this process's commands stopped for longer than the drive's watchdog
 /// (since `last_command_ns`, 0 before the first), the controller folds the braking in; the
 /// trip goes to health.
+/// A re-lock check made since there were `before` of them: one line (rare: once per
+/// recovery or take-over).
+fn report_relock(control: &Controller, before: usize, how: &str) {
+    if let Some((t, p, e)) = control.relock_checks().get(before) {
+        eprintln!(
+            "control-proc: re-lock check{how} at {t}: predicted ({:.1}, {:.1}), read ({:+.1}, {:+.1}) µm from it",
+            p[0], p[1], e[0], e[1]
+        );
+    }
+}
+
 fn drive_check(control: &mut Controller, health: &mut Reporter, last_command_ns: u64, now: u64) {
     if last_command_ns == 0 {
         return;
@@ -283,18 +294,14 @@ fn run(cli: &Cli) -> Result<()> {
                 if control.taking_over() && now.saturating_sub(set.t_exposure_ns) > 3 * period_ns {
                     let checks = control.relock_checks().len();
                     control.catch_up(&set);
-                    if let Some((t, p, e)) = control.relock_checks().get(checks) {
-                        eprintln!("control-proc: re-lock check (catching up) at {t}: predicted ({:.1}, {:.1}), read ({:+.1}, {:+.1}) µm from it", p[0], p[1], e[0], e[1]);
-                    }
+                    report_relock(&control, checks, " (catching up)");
                     continue;
                 }
                 health.latency.record_between(set.t_exposure_ns, now);
                 drive_check(&mut control, &mut health, last_command_ns.get(), now);
                 let checks = control.relock_checks().len();
                 let out = control.on_centres(&set, now);
-                if let Some((t, p, e)) = control.relock_checks().get(checks) {
-                    eprintln!("control-proc: re-lock check at {t}: predicted ({:.1}, {:.1}), read ({:+.1}, {:+.1}) µm from it", p[0], p[1], e[0], e[1]);
-                }
+                report_relock(&control, checks, "");
                 send(out, &control, &mut health, &mut checkpoint, now)?;
                 got = true;
             }

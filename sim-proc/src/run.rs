@@ -120,8 +120,6 @@ pub fn run(args: &RunArgs) -> Result<()> {
         drive.advance(now);
         let t = drive.truth();
         // The drive's fault output disables the printhead: nothing fires over a braking
-        // stage (the fires that come while it holds are dropped as they come, below).
-        // The drive's fault output disables the printhead: nothing fires over a braking
         // stage, nor later on a fire planned before it braked (the fires that come while
         // it holds are dropped as they come, below).
         let holding = drive.watchdog_trip_ns().is_some();

@@ -12,8 +12,9 @@
 //! cancelled (integral action), clipped to the force limit. A frame without a reading is
 //! blind: the command still follows, from the prediction (an axis crawling or at rest is
 //! parked: no force, friction holds it), and printing is inhibited. Blind longer than
-//! `blind_limit_ms`: the stage decelerates to a stop and holds (RECOVER) until the centres
-//! lock again, then the job resumes from the interrupted pass. Lock lost, or the estimate
+//! `blind_limit_ms`, or blind for two frames on an approach, a move or at the start of a
+//! turn (where the prediction drifts fast): the stage decelerates to a stop and holds
+//! (RECOVER) until the centres lock again, then the job resumes from the interrupted pass. Lock lost, or the estimate
 //! beyond the reference's limit: the stage decelerates to a stop and the job ends.
 
 use crate::encoder::{self, EncoderConfig, NoReading, Reading};
@@ -253,6 +254,8 @@ pub struct Controller {
     last_force: [f64; 2],
     /// Axes parked while blind (no force, the estimate pinned).
     blind_parked: [bool; 2],
+    /// The reference was crawling or at rest on each axis at the last step.
+    ref_crawling: [bool; 2],
     last_reading: Option<Reading>,
     scratch: Vec<encoder::CupReading>,
     /// Measured grid angles seen so far (for the start), and whether the angle is known.
@@ -338,6 +341,7 @@ impl Controller {
             frame_seq: 0,
             last_force: [0.0; 2],
             blind_parked: [false; 2],
+            ref_crawling: [false; 2],
             last_reading: None,
             scratch: Vec::with_capacity(16),
             angle_samples: 0,
@@ -933,6 +937,58 @@ impl Controller {
         }
     }
 
+    /// Blind for more than one frame where the prediction does not hold: the stage is
+    /// stopped at once rather than after `blind_limit_ms`.
+    ///
+    /// - **On an approach or a point-to-point move**: the way back to a pass after a
+    ///   recovery runs at up to 150 mm/s and 7.5 m/s²; driven blind, it ended 120–165 µm
+    ///   (half a pitch) from the prediction.
+    /// - **About to enter a turn** (within the time a stop takes): through a turn the axis
+    ///   crossing the rows breaks away from static friction at up to 9 m/s², and a turn
+    ///   driven blind ended 45 µm (half a row) from the prediction. Stopped on the pass
+    ///   instead, the job resumes there once the centres are back.
+    ///
+    /// On a pass the prediction holds (constant velocity, sliding friction): a gap there
+    /// is bridged up to the limit. A turn already under way is driven on: a stop in its
+    /// middle is the worse guess (measured 25 µm off after 10 frames, where driving on
+    /// was within 3 µm).
+    fn accelerating_blind(&self, now_ns: u64) -> bool {
+        if self.blind_frames < 2 || self.home.is_some() || self.stop_ramp.is_some() {
+            return false;
+        }
+        let s = self.est.predict(now_ns);
+        let ramp_s = s.vel_um_s[0].hypot(s.vel_um_s[1]) / (self.cfg.stop_decel_m_s2 * 1e6);
+        let ahead = now_ns + (self.cfg.command_delay_us * 1e3) as u64 + (ramp_s * 1e9) as u64 + self.period_ns;
+        let accelerating = |t: u64| {
+            matches!(
+                self.reference(t).2,
+                Purpose::Turn | Purpose::Approach | Purpose::Move { .. }
+            )
+        };
+        // Stopped where the view shows none of the job's cups, the stage could not lock
+        // again (the way back to a pass starts its run-up beside the first column): there
+        // it drives on, to the blind limit.
+        let stop_at = [0, 1].map(|i| s.pos_um[i] + 0.5 * s.vel_um_s[i] * ramp_s);
+        let fast_move =
+            matches!(self.reference(now_ns).2, Purpose::Approach | Purpose::Move { .. }) && self.over_the_job(stop_at);
+        fast_move || (!accelerating(now_ns) && accelerating(ahead))
+    }
+
+    /// The view centred at stage position `p` is on the job's cups: the nearest cup is one
+    /// of the job's rows and columns (or between them).
+    fn over_the_job(&self, p: [f64; 2]) -> bool {
+        let g = &self.geometry;
+        let ((row, col), _) = g.nearest_cup(g.substrate_of(p));
+        let (mut rows, mut cols) = ((i32::MAX, i32::MIN), (i32::MAX, i32::MIN));
+        for (r, cs) in &self.traj.passes {
+            rows = (rows.0.min(*r), rows.1.max(*r));
+            for c in cs {
+                cols = (cols.0.min(*c), cols.1.max(*c));
+            }
+        }
+        (rows.0..=rows.1).contains(&row) && (cols.0..=cols.1).contains(&col)
+    }
+
     fn step(&mut self, now_ns: u64) -> Output {
         let started = self.est.started();
         // Keep the posterior recent while blind (bounded input history).
@@ -950,7 +1006,7 @@ impl Controller {
             if self.refused_frames >= self.cfg.encoder.unlock_frames {
                 self.locked = false;
                 self.begin_stop(now_ns, Some(Stop::LockLost));
-            } else if blind_ns as f64 > blind_limit_ms * 1e6 {
+            } else if blind_ns as f64 > blind_limit_ms * 1e6 || self.accelerating_blind(now_ns) {
                 self.begin_stop(now_ns, Some(Stop::Blind));
             }
             if self.stop_ramp.is_none() {
@@ -1082,6 +1138,16 @@ impl Controller {
                 // slid by 57 µm in 75 ms (0.15 N off on 3.5 kg), beyond the half pitch
                 // (45 µm) within which the rows are counted when the centres come back.
                 let crawling = r.vel_um_s[i].abs() < self.cfg.friction_smoothing_um_s && r.acc_um_s2[i].abs() < 1e3;
+                // The reference leaves a crawl (the axis crossing the rows at a turn's
+                // start, any axis leaving rest): the disturbance estimated while static
+                // friction held the axis is that friction's reaction, gone once it slides
+                // (the model's sliding friction takes over). Kept, it doubled the friction
+                // through the turn, 1.8 N on y: blind, the turn ended 45 µm (half a row)
+                // off; seen, the filter corrects it within frames either way.
+                if self.ref_crawling[i] && !crawling && self.home.is_none() {
+                    self.est.clear_disturbance(i);
+                }
+                self.ref_crawling[i] = crawling;
                 // (Homing runs between full frames far apart on the prediction, slowly:
                 // it parks at rest itself.)
                 if self.blind_frames > 0 && crawling && self.home.is_none() {

@@ -366,6 +366,11 @@ impl Estimator {
         self.axes[axis].x[1] = 0.0;
     }
 
+    /// Axis `axis`'s disturbance estimate is dropped (set to zero at the posterior).
+    pub fn clear_disturbance(&mut self, axis: usize) {
+        self.axes[axis].x[2] = 0.0;
+    }
+
     /// Steady-state 1σ of the position estimate, µm, per axis.
     pub fn position_sigma_um(&self) -> [f64; 2] {
         [

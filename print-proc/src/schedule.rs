@@ -417,9 +417,11 @@ impl Scheduler {
             match self.cups[i].status {
                 // Behind control's pass: open, not planned (not counted either).
                 Status::Pending if self.cups[i].pass < self.current_pass => self.passed(i),
+                // The next cups ahead of the stage (those it has passed on its pass do
+                // not take a place: after a restart they can be many).
                 Status::Pending | Status::Scheduled { .. } => {
-                    looked += 1;
-                    self.plan_cup(i, st, now_ns, horizon_ns, out);
+                    let ahead = self.plan_cup(i, st, now_ns, horizon_ns, out);
+                    looked += usize::from(ahead);
                 }
                 _ => {}
             }
@@ -489,6 +491,13 @@ impl Scheduler {
         }));
     }
 
+    /// Cup `i`'s scheduled fire, if any, is cancelled; the cup keeps why it was last
+    /// refused (a withdrawal is not a failed check).
+    fn withdraw(&mut self, i: usize, now_ns: u64, out: &mut Vec<Action>) {
+        let reason = self.cups[i].last_reason;
+        self.cancel(i, now_ns, reason, out);
+    }
+
     /// Schedules (or corrects, a later `revision`) cup `i`'s fire at `t_fire_ns`: on
     /// record before it is sent.
     fn schedule(&mut self, i: usize, t_fire_ns: u64, revision: u32, now_ns: u64, out: &mut Vec<Action>) {
@@ -513,7 +522,9 @@ impl Scheduler {
         }));
     }
 
-    fn plan_cup(&mut self, i: usize, st: &ControlState, now_ns: u64, horizon_ns: u64, out: &mut Vec<Action>) {
+    /// Schedules, corrects, withdraws or refuses cup `i`'s fire on state `st`. False when
+    /// the cup is behind the stage (passed), true when it is still ahead.
+    fn plan_cup(&mut self, i: usize, st: &ControlState, now_ns: u64, horizon_ns: u64, out: &mut Vec<Action>) -> bool {
         let cfg = self.cfg;
         let g = self.geometry;
         let (row, col, pass) = (self.cups[i].row, self.cups[i].col, self.cups[i].pass);
@@ -521,14 +532,14 @@ impl Scheduler {
         // A scheduled fire this close to its time stands.
         if let Status::Scheduled { t_fire_ns, .. } = self.cups[i].status {
             if t_fire_ns <= now_ns + correct_until {
-                return;
+                return true;
             }
         }
         // Passed cups: an earlier pass (or point-to-point cup) than control's. They stay
         // open: control may come back over them (a pass resumed after a stop).
         if pass < self.current_pass && !matches!(self.cups[i].status, Status::Scheduled { .. }) {
             self.passed(i);
-            return;
+            return false;
         }
         // Behind the stage on its own pass (whatever the mode): passed, unless its fire is
         // already on its way.
@@ -543,7 +554,7 @@ impl Scheduler {
                     ((target[0] - st.pos_um[0]) * st.vel_um_s[0] + (target[1] - st.pos_um[1]) * st.vel_um_s[1]) / speed;
                 if along < 0.0 {
                     self.passed(i);
-                    return;
+                    return false;
                 }
             }
         }
@@ -551,6 +562,7 @@ impl Scheduler {
             s.cups[i].last_reason = reason;
             s.cups[i].tried = true;
             s.cancel(i, now_ns, reason, out);
+            true
         };
         let c = &self.cups[i];
         if c.defect_views >= 2 && c.defect_views >= c.views {
@@ -559,7 +571,7 @@ impl Scheduler {
             if !was_scheduled {
                 self.skip(i, Reason::Defective, out);
             }
-            return;
+            return true;
         }
         if st.mode == control_mode::BLIND
             && st.blind_frames <= cfg.blind_frames_kept
@@ -567,7 +579,7 @@ impl Scheduler {
         {
             // One frame without centres: the fire stands on the prediction (cancelled it
             // could not be scheduled again a frame ahead).
-            return;
+            return true;
         }
         if st.mode != control_mode::SERVO {
             let reason = match st.mode {
@@ -621,15 +633,14 @@ impl Scheduler {
             };
             let s_lin = (target[0] - p[0]) * u[0] + (target[1] - p[1]) * u[1];
             if s_lin < 0.0 {
-                // Behind the stage: passed, unless its fire is already on its way.
+                // Behind the stage: a fire still due later than `correct_until` was timed
+                // on a path the stage did not take, and is withdrawn; the cup is passed.
+                self.withdraw(i, now_ns, out);
                 let row_pass = self.pass_of_row.get(&st.target_row).copied();
-                if st.purpose == purpose::PASS
-                    && row_pass == Some(pass)
-                    && !matches!(self.cups[i].status, Status::Scheduled { .. })
-                {
+                if st.purpose == purpose::PASS && row_pass == Some(pass) {
                     self.passed(i);
                 }
-                return;
+                return false;
             }
             let tau_lin = s_lin / speed;
             let mut tau = tau_lin;
@@ -651,8 +662,12 @@ impl Scheduler {
             let t_cross = st.t_ns as f64 + tau * 1e9;
             if !(t_cross > now_ns as f64 && t_cross < (now_ns + horizon_ns) as f64) {
                 // Not within the horizon yet (or its time has just passed: the state is
-                // older than now).
-                return;
+                // older than now). A fire scheduled on an earlier prediction no longer
+                // holds: an estimate still accelerating at the end of a turn puts the far
+                // cups of the pass within the horizon, tens of ms early, and at cruising
+                // speed they leave it. Withdrawn, it is scheduled again once in the horizon.
+                self.withdraw(i, now_ns, out);
+                return true;
             }
             // On a pass, or at the end of the turn into one (the predicted path, with the
             // reference's acceleration, must then cross the cup within tolerance too).
@@ -664,9 +679,18 @@ impl Scheduler {
         match self.cups[i].status {
             Status::Scheduled { t_fire_ns, revision } => {
                 if t_fire <= now_ns + correct_until {
-                    // The correction would come too late to reach the printhead: let it
-                    // stand rather than fire off a fresh time.
-                    return;
+                    // The correction would come too late to reach the printhead: the fire
+                    // stands rather than go off at a fresh time, if it still lands within
+                    // tolerance; else it is withdrawn (it is still due later than
+                    // `correct_until`, so the cancel is in time).
+                    let off_um = (t_fire_ns as f64 - t_fire as f64).abs() * 1e-9 * speed;
+                    if off_um > cfg.tolerance_um {
+                        let c = &mut self.cups[i];
+                        c.last_reason = Reason::TooLate;
+                        c.tried = true;
+                        self.withdraw(i, now_ns, out);
+                    }
+                    return true;
                 }
                 if t_fire != t_fire_ns {
                     self.schedule(i, t_fire, revision + 1, now_ns, out);
@@ -676,12 +700,13 @@ impl Scheduler {
                 if t_fire < now_ns + lead_ns {
                     self.cups[i].last_reason = Reason::TooLate;
                     self.cups[i].tried = true;
-                    return;
+                    return true;
                 }
                 self.schedule(i, t_fire, 0, now_ns, out);
             }
             _ => {}
         }
+        true
     }
 
     /// The job is over at `now_ns`: fires whose time has come are fired, scheduled ones
@@ -751,14 +776,26 @@ mod tests {
     use super::*;
     use shm_schema::CupCentre;
 
-    /// A pass along row 0 at 20 mm/s, one frame per ms: the frame's centres (the cups
+    /// A pass along row 0 at 20 mm/s, one frame per ms (160 frames, cups 0–11): the frame's centres (the cups
     /// within the ROI at their nominal places) and control's state for it.
     fn pass(s: &mut Scheduler, records_fired: &[(i32, i32)]) -> Vec<FireCommand> {
+        pass_with(s, records_fired, |_, _| true).0
+    }
+
+    /// `pass`, with each frame's state changed by `edit` (frame index, state) first, and
+    /// the frame left out where it says false (print-proc down); also the fires that went
+    /// off, (row, col, time), as the journal has them.
+    fn pass_with(
+        s: &mut Scheduler,
+        records_fired: &[(i32, i32)],
+        edit: impl Fn(u64, &mut ControlState) -> bool,
+    ) -> (Vec<FireCommand>, Vec<(i32, i32, u64)>) {
         let g = Geometry::default();
+        let mut fired = Vec::new();
         let mut fires = Vec::new();
         let v = 20_000.0;
         let mut out = Vec::new();
-        for k in 0..120u64 {
+        for k in 0..160u64 {
             let t = 1_000_000_000 + k * 1_000_000;
             let x = -100.0 + v * (k as f64 * 1e-3);
             let mut set = CentreSet {
@@ -768,7 +805,7 @@ mod tests {
                 offset_y: 224,
                 ..CentreSet::default()
             };
-            for col in 0..6 {
+            for col in 0..12 {
                 for row in 0..2 {
                     let c = g.cup_um(row, col);
                     let d = [c[0] - x, c[1]];
@@ -783,7 +820,7 @@ mod tests {
                     }
                 }
             }
-            let st = ControlState {
+            let mut st = ControlState {
                 frame_seq: k + 1,
                 t_ns: t,
                 pos_um: [x, 0.0],
@@ -794,61 +831,113 @@ mod tests {
                 target_row: 0,
                 ..ControlState::default()
             };
+            if !edit(k, &mut st) {
+                continue;
+            }
             s.on_centres(&set);
             out.clear();
             s.on_state(&st, t + 150_000, &mut out);
             for a in &out {
-                if let Action::Fire(f) = a {
-                    assert!(!records_fired.contains(&(f.row, f.col)), "fired a cup the journal has");
-                    fires.push(*f);
+                match a {
+                    Action::Fire(f) => {
+                        assert!(!records_fired.contains(&(f.row, f.col)), "fired a cup the journal has");
+                        fires.push(*f);
+                    }
+                    Action::Journal(Entry::Fired {
+                        row, col, t_fire_ns, ..
+                    }) => fired.push((*row, *col, *t_fire_ns)),
+                    _ => {}
                 }
             }
         }
-        fires
+        (fires, fired)
+    }
+
+    /// Cup (0, col)'s crossing in `pass` by a nozzle `nozzle_x` µm from the view's
+    /// centre, less the drop's flight, ns.
+    fn fire_time_of(col: i32, nozzle_x: f64) -> f64 {
+        1e9 + (f64::from(col) * 264.0 - nozzle_x + 100.0) / 20_000.0 * 1e9 - 100_000.0
     }
 
     #[test]
-    fn fires_are_timed_to_the_crossing_and_a_resumed_job_never_refires() {
+    fn a_fire_timed_on_a_path_the_stage_did_not_take_is_withdrawn_not_left_standing() {
+        // One state of a turn (velocity across the rows, acceleration bending the path)
+        // predicts the nozzle over cup 0 in 10 ms; the stage, at cruising speed along the
+        // row, takes 42 ms. The next states put the cup beyond the horizon until after the
+        // early fire's time: that fire must not stand. (On the machine: a restarted
+        // print-proc scheduled a cup from a state in the turn, 2.5 pitches off.)
         let job = JobConfig {
             rows: [0, 0],
-            cols: [0, 3],
+            cols: [0, 5],
             ..JobConfig::default()
         };
-        let mut records = HashMap::new();
-        records.insert(
-            (0, 0),
-            CupRecord::Fired {
-                fire_id: 1,
-                t_fire_ns: 5,
-            },
-        );
-        records.insert((0, 1), CupRecord::Uncertain { fire_id: 2 });
+        // The nozzle 800 µm behind the view: cups are seen long before their fire.
+        let nozzle_x = -800.0;
+        let geometry = Geometry {
+            nozzle_um: [nozzle_x, 0.0],
+            ..Geometry::default()
+        };
         let mut out = Vec::new();
-        let mut s = Scheduler::new(PrintConfig::default(), Geometry::default(), &job, &records, &mut out);
-        assert!(out
+        let mut s = Scheduler::new(PrintConfig::default(), geometry, &job, &HashMap::new(), &mut out);
+        let turn = |k: u64, st: &mut ControlState| {
+            if k == 3 {
+                let tau: f64 = 10e-3;
+                let v = [st.vel_um_s[0], 2.0 * st.vel_um_s[0]];
+                let d = [-nozzle_x - st.pos_um[0], 0.0];
+                st.vel_um_s = v;
+                st.acc_um_s2 = [
+                    2.0 * (d[0] - v[0] * tau) / (tau * tau),
+                    2.0 * (d[1] - v[1] * tau) / (tau * tau),
+                ];
+                st.purpose = purpose::TURN;
+            }
+            true
+        };
+        let (fires, fired) = pass_with(&mut s, &[], turn);
+        // It did schedule cup 0 more than a horizon early (the case under test).
+        let early = fires
             .iter()
-            .any(|a| matches!(a, Action::Journal(Entry::Skipped { row: 0, col: 1, .. }))));
-        let fires = pass(&mut s, &[(0, 0), (0, 1)]);
-        // Cups 2 and 3: the last revision of each fire is at the crossing less the flight.
-        for col in [2, 3] {
-            let last = fires
-                .iter()
-                .rev()
-                .find(|f| f.col == col && f.flags & fire_flags::CANCEL == 0);
-            let f = last.unwrap_or_else(|| panic!("no fire for cup {col}: {fires:?}"));
-            let cross_ns = 1e9 + (col as f64 * 264.0 + 100.0) / 20_000.0 * 1e9;
-            let want = cross_ns - 100_000.0;
+            .any(|f| f.flags & fire_flags::CANCEL == 0 && (f.t_fire_ns as f64) < fire_time_of(f.col, nozzle_x) - 30e6);
+        assert!(early, "no early fire: the test does not reach the case: {fires:?}");
+        for col in 0..6 {
+            let shots: Vec<_> = fired.iter().filter(|f| f.1 == col).collect();
+            assert_eq!(shots.len(), 1, "cup (0, {col}): {shots:?}");
+            let want = fire_time_of(col, nozzle_x);
             assert!(
-                (f.t_fire_ns as f64 - want).abs() < 1_000.0,
-                "cup {col}: {} vs {want}",
-                f.t_fire_ns
+                (shots[0].2 as f64 - want).abs() < 1_000.0,
+                "cup (0, {col}) fired at {} for {want}",
+                shots[0].2
             );
-            assert!(f.t_fire_ns >= f.t_sent_ns + 300_000, "corrected too late");
         }
-        let t = s.tally();
-        assert_eq!(t.printed, 3, "{t:?}");
-        assert_eq!(t.skipped.get("uncertain after restart"), Some(&1));
-        assert!(s.done());
+    }
+
+    #[test]
+    fn after_a_restart_the_cups_passed_on_the_current_pass_do_not_hide_the_next_ones() {
+        // print-proc comes back after the stage has passed cups 0–6 of the pass: those are
+        // open (for a later pass) and must not fill the window of cups planned ahead.
+        let job = JobConfig {
+            rows: [0, 0],
+            cols: [0, 11],
+            ..JobConfig::default()
+        };
+        let mut out = Vec::new();
+        let mut s = Scheduler::new(
+            PrintConfig::default(),
+            Geometry::default(),
+            &job,
+            &HashMap::new(),
+            &mut out,
+        );
+        let (_, fired) = pass_with(&mut s, &[], |k, _| k >= 90);
+        for col in 0..12 {
+            let n = fired.iter().filter(|f| f.1 == col).count();
+            assert_eq!(n, usize::from(col >= 7), "cup (0, {col}) fired {n} times: {fired:?}");
+        }
+        for f in &fired {
+            let want = fire_time_of(f.1, 0.0);
+            assert!((f.2 as f64 - want).abs() < 1_000.0, "{f:?} for {want}");
+        }
+        assert_eq!(s.tally().pending, 7, "{:?}", s.tally());
     }
 
     #[test]

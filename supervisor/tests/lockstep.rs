@@ -107,6 +107,99 @@ fn blind_beyond_the_limit_stops_fires_nothing_blind_and_resumes_the_pass_when_ce
 }
 
 #[test]
+fn centres_lost_just_before_a_turn_stop_the_stage_on_the_pass_and_the_job_resumes() {
+    // Frames 300–419 lost: the first turn begins at frame 326 of the default job. Driven
+    // blind, the turn ended 45 µm (half a row) from the prediction and the job stopped on
+    // `lock lost`; a little more, and the rows would have been counted from the wrong one.
+    fn lose(k: u64) -> bool {
+        (300..420).contains(&k)
+    }
+    let o = lockstep::run(
+        &config("[job]\nrows = [0, 3]\n"),
+        Latencies::default(),
+        Some(lose),
+        30.0,
+    )
+    .expect("run");
+    assert_eq!(o.final_mode, shm_schema::control_mode::DONE, "{:?}", o.stop_reason);
+    let skipped: usize = o.skipped.values().sum();
+    assert_eq!(o.printed + skipped, 80, "{:?}", o.skipped);
+    assert!(o.printed >= 78, "{} printed, skipped {:?}", o.printed, o.skipped);
+    let (_, _, max) = lockstep::placement(&o.landings, false);
+    assert!(max < 10.0, "aim error max {max} µm");
+    // The estimate after the re-lock is where the stage is.
+    let t_back = 1_000_000_000 + 420 * 1_000_000;
+    let after = o
+        .tracking
+        .iter()
+        .find(|r| r.0 >= t_back)
+        .expect("servoing after the outage");
+    assert!(
+        after.2[0].hypot(after.2[1]) < 5.0,
+        "estimate − truth after the re-lock: {:?}",
+        after.2
+    );
+}
+
+#[test]
+fn centres_lost_on_the_way_back_to_the_pass_stop_the_stage_at_once() {
+    // Frames 400–519 lost stop the stage on row 0's pass; the way back to the pass's
+    // start (from frame 562, up to 150 mm/s) loses frames 565–714 too. Driven blind, that
+    // move ended 120–165 µm from the prediction, and the job stopped on `lock lost`.
+    fn lose(k: u64) -> bool {
+        (400..520).contains(&k) || (565..715).contains(&k)
+    }
+    let o = lockstep::run(
+        &config("[job]\nrows = [0, 3]\n"),
+        Latencies::default(),
+        Some(lose),
+        30.0,
+    )
+    .expect("run");
+    assert_eq!(o.final_mode, shm_schema::control_mode::DONE, "{:?}", o.stop_reason);
+    let skipped: usize = o.skipped.values().sum();
+    assert_eq!(o.printed + skipped, 80, "{:?}", o.skipped);
+    assert!(o.printed >= 78, "{} printed, skipped {:?}", o.printed, o.skipped);
+    let (_, _, max) = lockstep::placement(&o.landings, false);
+    assert!(max < 10.0, "aim error max {max} µm");
+    let t_back = 1_000_000_000 + 715 * 1_000_000;
+    let after = o
+        .tracking
+        .iter()
+        .find(|r| r.0 >= t_back)
+        .expect("servoing after the outage");
+    assert!(
+        after.2[0].hypot(after.2[1]) < 5.0,
+        "estimate − truth after the re-lock: {:?}",
+        after.2
+    );
+}
+
+#[test]
+fn centres_lost_in_the_middle_of_a_turn_the_turn_is_driven_on_and_nothing_is_misprinted() {
+    // Frames 328–357 lost: two frames into the first turn, where the axis crossing the
+    // rows has just broken away from static friction. With the disturbance learnt at rest
+    // carried into the slide, the turn ended half a row off and the next row was printed
+    // 90 µm off.
+    fn lose(k: u64) -> bool {
+        (328..358).contains(&k)
+    }
+    let o = lockstep::run(
+        &config("[job]\nrows = [0, 3]\n"),
+        Latencies::default(),
+        Some(lose),
+        30.0,
+    )
+    .expect("run");
+    assert_eq!(o.final_mode, shm_schema::control_mode::DONE, "{:?}", o.stop_reason);
+    let skipped: usize = o.skipped.values().sum();
+    assert_eq!(o.printed + skipped, 80, "{:?}", o.skipped);
+    assert!(o.printed >= 78, "{} printed, skipped {:?}", o.printed, o.skipped);
+    let (_, _, max) = lockstep::placement(&o.landings, false);
+    assert!(max < 10.0, "aim error max {max} µm");
+}
+
+#[test]
 fn a_nozzle_beside_the_camera_prints_where_the_cups_are() {
     // The nozzle 60 µm below the image centre (stage axes): control plans the nozzle over
     // the cups, print-proc aims it, the printhead judges where it pointed.

@@ -920,13 +920,12 @@ mod tests {
             cols: [0, 11],
             ..JobConfig::default()
         };
-        let mut out = Vec::new();
         let mut s = Scheduler::new(
             PrintConfig::default(),
             Geometry::default(),
             &job,
             &HashMap::new(),
-            &mut out,
+            &mut Vec::new(),
         );
         let (_, fired) = pass_with(&mut s, &[], |k, _| k >= 90);
         for col in 0..12 {

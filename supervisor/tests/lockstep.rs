@@ -106,14 +106,9 @@ fn blind_beyond_the_limit_stops_fires_nothing_blind_and_resumes_the_pass_when_ce
     assert!(o.printed >= 185, "{} printed {:?}", o.printed, o.skipped);
 }
 
-#[test]
-fn centres_lost_just_before_a_turn_stop_the_stage_on_the_pass_and_the_job_resumes() {
-    // Frames 300–419 lost: the first turn begins at frame 326 of the default job. Driven
-    // blind, the turn ended 45 µm (half a row) from the prediction and the job stopped on
-    // `lock lost`; a little more, and the rows would have been counted from the wrong one.
-    fn lose(k: u64) -> bool {
-        (300..420).contains(&k)
-    }
+/// Rows 0–3 of the default job with the frames `lose` says lost: the job is done, every
+/// cup accounted for, at most two not printed, every drop within 10 µm.
+fn four_rows_completed_within_10_um(lose: lockstep::DropFrame) -> lockstep::Outcome {
     let o = lockstep::run(
         &config("[job]\nrows = [0, 3]\n"),
         Latencies::default(),
@@ -127,8 +122,12 @@ fn centres_lost_just_before_a_turn_stop_the_stage_on_the_pass_and_the_job_resume
     assert!(o.printed >= 78, "{} printed, skipped {:?}", o.printed, o.skipped);
     let (_, _, max) = lockstep::placement(&o.landings, false);
     assert!(max < 10.0, "aim error max {max} µm");
-    // The estimate after the re-lock is where the stage is.
-    let t_back = 1_000_000_000 + 420 * 1_000_000;
+    o
+}
+
+/// The first estimate measured from frame `frame` on is within 5 µm of the truth.
+fn relocked_where_the_stage_is(o: &lockstep::Outcome, frame: u64) {
+    let t_back = 1_000_000_000 + frame * 1_000_000;
     let after = o
         .tracking
         .iter()
@@ -142,6 +141,18 @@ fn centres_lost_just_before_a_turn_stop_the_stage_on_the_pass_and_the_job_resume
 }
 
 #[test]
+fn centres_lost_just_before_a_turn_stop_the_stage_on_the_pass_and_the_job_resumes() {
+    // Frames 300–419 lost: the first turn begins at frame 326 of the default job. Driven
+    // blind, the turn ended 45 µm (half a row) from the prediction and the job stopped on
+    // `lock lost`; a little more, and the rows would have been counted from the wrong one.
+    fn lose(k: u64) -> bool {
+        (300..420).contains(&k)
+    }
+    let o = four_rows_completed_within_10_um(lose);
+    relocked_where_the_stage_is(&o, 420);
+}
+
+#[test]
 fn centres_lost_on_the_way_back_to_the_pass_stop_the_stage_at_once() {
     // Frames 400–519 lost stop the stage on row 0's pass; the way back to the pass's
     // start (from frame 562, up to 150 mm/s) loses frames 565–714 too. Driven blind, that
@@ -149,30 +160,8 @@ fn centres_lost_on_the_way_back_to_the_pass_stop_the_stage_at_once() {
     fn lose(k: u64) -> bool {
         (400..520).contains(&k) || (565..715).contains(&k)
     }
-    let o = lockstep::run(
-        &config("[job]\nrows = [0, 3]\n"),
-        Latencies::default(),
-        Some(lose),
-        30.0,
-    )
-    .expect("run");
-    assert_eq!(o.final_mode, shm_schema::control_mode::DONE, "{:?}", o.stop_reason);
-    let skipped: usize = o.skipped.values().sum();
-    assert_eq!(o.printed + skipped, 80, "{:?}", o.skipped);
-    assert!(o.printed >= 78, "{} printed, skipped {:?}", o.printed, o.skipped);
-    let (_, _, max) = lockstep::placement(&o.landings, false);
-    assert!(max < 10.0, "aim error max {max} µm");
-    let t_back = 1_000_000_000 + 715 * 1_000_000;
-    let after = o
-        .tracking
-        .iter()
-        .find(|r| r.0 >= t_back)
-        .expect("servoing after the outage");
-    assert!(
-        after.2[0].hypot(after.2[1]) < 5.0,
-        "estimate − truth after the re-lock: {:?}",
-        after.2
-    );
+    let o = four_rows_completed_within_10_um(lose);
+    relocked_where_the_stage_is(&o, 715);
 }
 
 #[test]
@@ -184,19 +173,7 @@ fn centres_lost_in_the_middle_of_a_turn_the_turn_is_driven_on_and_nothing_is_mis
     fn lose(k: u64) -> bool {
         (328..358).contains(&k)
     }
-    let o = lockstep::run(
-        &config("[job]\nrows = [0, 3]\n"),
-        Latencies::default(),
-        Some(lose),
-        30.0,
-    )
-    .expect("run");
-    assert_eq!(o.final_mode, shm_schema::control_mode::DONE, "{:?}", o.stop_reason);
-    let skipped: usize = o.skipped.values().sum();
-    assert_eq!(o.printed + skipped, 80, "{:?}", o.skipped);
-    assert!(o.printed >= 78, "{} printed, skipped {:?}", o.printed, o.skipped);
-    let (_, _, max) = lockstep::placement(&o.landings, false);
-    assert!(max < 10.0, "aim error max {max} µm");
+    four_rows_completed_within_10_um(lose);
 }
 
 #[test]

@@ -670,7 +670,8 @@ impl Scheduler {
                 return true;
             }
             // On a pass, or at the end of the turn into one (the predicted path, with the
-            // reference's acceleration, must then cross the cup within tolerance too).
+            // reference's acceleration, must then cross the cup within tolerance too; only
+            // a fire already scheduled is corrected there, below).
             if miss > cfg.tolerance_um || !matches!(st.purpose, purpose::PASS | purpose::TURN | purpose::APPROACH) {
                 return fail(self, Reason::OutsideTolerance, out);
             }
@@ -697,6 +698,14 @@ impl Scheduler {
                 }
             }
             Status::Pending => {
+                // First scheduled only on the pass, on its constant-velocity prediction: a
+                // fire goes to the printhead up to the horizon ahead, and if print-proc dies
+                // it goes off as sent. Timed on a turn's accelerating prediction, two fires
+                // sent just before a kill landed 73 and 230 µm off. (The run-up before a
+                // pass's first cup leaves ample time.) Corrections go on in the turn.
+                if speed >= cfg.rest_speed_um_s && st.purpose != purpose::PASS {
+                    return true;
+                }
                 if t_fire < now_ns + lead_ns {
                     self.cups[i].last_reason = Reason::TooLate;
                     self.cups[i].tried = true;
@@ -861,11 +870,13 @@ mod tests {
 
     #[test]
     fn a_fire_timed_on_a_path_the_stage_did_not_take_is_withdrawn_not_left_standing() {
-        // One state of a turn (velocity across the rows, acceleration bending the path)
-        // predicts the nozzle over cup 0 in 10 ms; the stage, at cruising speed along the
-        // row, takes 42 ms. The next states put the cup beyond the horizon until after the
-        // early fire's time: that fire must not stand. (On the machine: a restarted
-        // print-proc scheduled a cup from a state in the turn, 2.5 pitches off.)
+        // One state with a wrong estimate (velocity across the rows, acceleration bending
+        // the path) predicts the nozzle over cup 0 in 10 ms; the stage, at cruising speed
+        // along the row, takes 42 ms. The next states put the cup beyond the horizon until
+        // after the early fire's time: that fire must not stand. (On the machine: a
+        // restarted print-proc scheduled a cup from such a state in a turn, 2.5 pitches
+        // off; fires are now first scheduled only on a pass, but an estimate can be wrong
+        // there too, for a frame after a take-over.)
         let job = JobConfig {
             rows: [0, 0],
             cols: [0, 5],
@@ -877,37 +888,44 @@ mod tests {
             nozzle_um: [nozzle_x, 0.0],
             ..Geometry::default()
         };
-        let mut out = Vec::new();
-        let mut s = Scheduler::new(PrintConfig::default(), geometry, &job, &HashMap::new(), &mut out);
-        let turn = |k: u64, st: &mut ControlState| {
-            if k == 3 {
-                let tau: f64 = 10e-3;
-                let v = [st.vel_um_s[0], 2.0 * st.vel_um_s[0]];
-                let d = [-nozzle_x - st.pos_um[0], 0.0];
-                st.vel_um_s = v;
-                st.acc_um_s2 = [
-                    2.0 * (d[0] - v[0] * tau) / (tau * tau),
-                    2.0 * (d[1] - v[1] * tau) / (tau * tau),
-                ];
-                st.purpose = purpose::TURN;
+        for wrong_on in [purpose::PASS, purpose::TURN] {
+            let mut s = Scheduler::new(PrintConfig::default(), geometry, &job, &HashMap::new(), &mut Vec::new());
+            let wrong = |k: u64, st: &mut ControlState| {
+                if k == 3 {
+                    let tau: f64 = 10e-3;
+                    let v = [st.vel_um_s[0], 2.0 * st.vel_um_s[0]];
+                    let d = [-nozzle_x - st.pos_um[0], 0.0];
+                    st.vel_um_s = v;
+                    st.acc_um_s2 = [
+                        2.0 * (d[0] - v[0] * tau) / (tau * tau),
+                        2.0 * (d[1] - v[1] * tau) / (tau * tau),
+                    ];
+                    st.purpose = wrong_on;
+                }
+                true
+            };
+            let (fires, fired) = pass_with(&mut s, &[], wrong);
+            let early = fires.iter().any(|f| {
+                f.flags & fire_flags::CANCEL == 0 && (f.t_fire_ns as f64) < fire_time_of(f.col, nozzle_x) - 30e6
+            });
+            if wrong_on == purpose::PASS {
+                // It did schedule cup 0 more than a horizon early (the case under test).
+                assert!(early, "no early fire: the test does not reach the case: {fires:?}");
+            } else {
+                // In a turn nothing is first scheduled: a fire sent there goes off as sent
+                // if print-proc dies.
+                assert!(!early, "a fire first scheduled in the turn: {fires:?}");
             }
-            true
-        };
-        let (fires, fired) = pass_with(&mut s, &[], turn);
-        // It did schedule cup 0 more than a horizon early (the case under test).
-        let early = fires
-            .iter()
-            .any(|f| f.flags & fire_flags::CANCEL == 0 && (f.t_fire_ns as f64) < fire_time_of(f.col, nozzle_x) - 30e6);
-        assert!(early, "no early fire: the test does not reach the case: {fires:?}");
-        for col in 0..6 {
-            let shots: Vec<_> = fired.iter().filter(|f| f.1 == col).collect();
-            assert_eq!(shots.len(), 1, "cup (0, {col}): {shots:?}");
-            let want = fire_time_of(col, nozzle_x);
-            assert!(
-                (shots[0].2 as f64 - want).abs() < 1_000.0,
-                "cup (0, {col}) fired at {} for {want}",
-                shots[0].2
-            );
+            for col in 0..6 {
+                let shots: Vec<_> = fired.iter().filter(|f| f.1 == col).collect();
+                assert_eq!(shots.len(), 1, "cup (0, {col}): {shots:?}");
+                let want = fire_time_of(col, nozzle_x);
+                assert!(
+                    (shots[0].2 as f64 - want).abs() < 1_000.0,
+                    "cup (0, {col}) fired at {} for {want}",
+                    shots[0].2
+                );
+            }
         }
     }
 

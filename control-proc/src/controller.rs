@@ -941,8 +941,8 @@ impl Controller {
     /// stopped at once rather than after `blind_limit_ms`.
     ///
     /// - **On an approach or a point-to-point move**: the way back to a pass after a
-    ///   recovery runs at up to 150 mm/s and 7.5 m/s²; driven blind, it ended 120–165 µm
-    ///   (half a pitch) from the prediction.
+    ///   recovery runs at up to 150 mm/s and 7.5 m/s²; driven blind, it ended 120–250 µm
+    ///   (up to a column) from the prediction.
     /// - **About to enter a turn** (within the time a stop takes): through a turn the axis
     ///   crossing the rows breaks away from static friction at up to 9 m/s², and a turn
     ///   driven blind ended 45 µm (half a row) from the prediction. Stopped on the pass
@@ -965,28 +965,12 @@ impl Controller {
                 Purpose::Turn | Purpose::Approach | Purpose::Move { .. }
             )
         };
-        // Stopped where the view shows none of the job's cups, the stage could not lock
-        // again (the way back to a pass starts its run-up beside the first column): there
-        // it drives on, to the blind limit.
-        let stop_at = [0, 1].map(|i| s.pos_um[i] + 0.5 * s.vel_um_s[i] * ramp_s);
-        let fast_move =
-            matches!(self.reference(now_ns).2, Purpose::Approach | Purpose::Move { .. }) && self.over_the_job(stop_at);
+        // (Stopped where the view shows no whole cup, beside the first column, the stage
+        // cannot lock again and the job ends on the recovery's timeout: a fault, not a
+        // misprint. Driven on to the blind limit instead, at up to 150 mm/s, the way back
+        // ended a column off, 250 µm, and printed the row there.)
+        let fast_move = matches!(self.reference(now_ns).2, Purpose::Approach | Purpose::Move { .. });
         fast_move || (!accelerating(now_ns) && accelerating(ahead))
-    }
-
-    /// The view centred at stage position `p` is on the job's cups: the nearest cup is one
-    /// of the job's rows and columns (or between them).
-    fn over_the_job(&self, p: [f64; 2]) -> bool {
-        let g = &self.geometry;
-        let ((row, col), _) = g.nearest_cup(g.substrate_of(p));
-        let (mut rows, mut cols) = ((i32::MAX, i32::MIN), (i32::MAX, i32::MIN));
-        for (r, cs) in &self.traj.passes {
-            rows = (rows.0.min(*r), rows.1.max(*r));
-            for c in cs {
-                cols = (cols.0.min(*c), cols.1.max(*c));
-            }
-        }
-        (rows.0..=rows.1).contains(&row) && (cols.0..=cols.1).contains(&col)
     }
 
     fn step(&mut self, now_ns: u64) -> Output {

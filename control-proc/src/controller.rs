@@ -14,8 +14,9 @@
 //! parked: no force, friction holds it), and printing is inhibited. Blind longer than
 //! `blind_limit_ms`, or blind for two frames on an approach, a move or at the start of a
 //! turn (where the prediction drifts fast): the stage decelerates to a stop and holds
-//! (RECOVER) until the centres lock again, then the job resumes from the interrupted pass. Lock lost, or the estimate
-//! beyond the reference's limit: the stage decelerates to a stop and the job ends.
+//! (RECOVER) until the centres lock again, then the job resumes from the interrupted pass.
+//! Lock lost, or the estimate beyond the reference's limit: the stage decelerates to a stop
+//! and the job ends.
 
 use crate::encoder::{self, EncoderConfig, NoReading, Reading};
 use crate::geometry::Geometry;
@@ -951,26 +952,26 @@ impl Controller {
     /// On a pass the prediction holds (constant velocity, sliding friction): a gap there
     /// is bridged up to the limit. A turn already under way is driven on: a stop in its
     /// middle is the worse guess (measured 25 µm off after 10 frames, where driving on
-    /// was within 3 µm).
+    /// was within 3 µm). An approach stops wherever it is: beside the first column, with
+    /// no whole cup in view, the stage cannot lock again and the job ends on the
+    /// recovery's timeout, a fault rather than the misprint driving on gave.
     fn accelerating_blind(&self, now_ns: u64) -> bool {
         if self.blind_frames < 2 || self.home.is_some() || self.stop_ramp.is_some() {
             return false;
         }
-        let s = self.est.predict(now_ns);
-        let ramp_s = s.vel_um_s[0].hypot(s.vel_um_s[1]) / (self.cfg.stop_decel_m_s2 * 1e6);
-        let ahead = now_ns + (self.cfg.command_delay_us * 1e3) as u64 + (ramp_s * 1e9) as u64 + self.period_ns;
-        let accelerating = |t: u64| {
-            matches!(
-                self.reference(t).2,
-                Purpose::Turn | Purpose::Approach | Purpose::Move { .. }
-            )
-        };
-        // (Stopped where the view shows no whole cup, beside the first column, the stage
-        // cannot lock again and the job ends on the recovery's timeout: a fault, not a
-        // misprint. Driven on to the blind limit instead, at up to 150 mm/s, the way back
-        // ended a column off, 250 µm, and printed the row there.)
-        let fast_move = matches!(self.reference(now_ns).2, Purpose::Approach | Purpose::Move { .. });
-        fast_move || (!accelerating(now_ns) && accelerating(ahead))
+        match self.reference(now_ns).2 {
+            Purpose::Approach | Purpose::Move { .. } => true,
+            Purpose::Turn => false,
+            _ => {
+                let s = self.est.predict(now_ns);
+                let ramp_s = s.vel_um_s[0].hypot(s.vel_um_s[1]) / (self.cfg.stop_decel_m_s2 * 1e6);
+                let ahead = now_ns + (self.cfg.command_delay_us * 1e3) as u64 + (ramp_s * 1e9) as u64 + self.period_ns;
+                matches!(
+                    self.reference(ahead).2,
+                    Purpose::Turn | Purpose::Approach | Purpose::Move { .. }
+                )
+            }
+        }
     }
 
     fn step(&mut self, now_ns: u64) -> Output {

@@ -663,9 +663,10 @@ impl Scheduler {
             if !(t_cross > now_ns as f64 && t_cross < (now_ns + horizon_ns) as f64) {
                 // Not within the horizon yet (or its time has just passed: the state is
                 // older than now). A fire scheduled on an earlier prediction no longer
-                // holds: an estimate still accelerating at the end of a turn puts the far
-                // cups of the pass within the horizon, tens of ms early, and at cruising
-                // speed they leave it. Withdrawn, it is scheduled again once in the horizon.
+                // holds: a wrong estimate (a turn's acceleration, a frame after a
+                // take-over) put a far cup within the horizon, tens of ms early, and the
+                // next states put it beyond. Withdrawn, it is scheduled again once in the
+                // horizon.
                 self.withdraw(i, now_ns, out);
                 return true;
             }
@@ -686,10 +687,7 @@ impl Scheduler {
                     // `correct_until`, so the cancel is in time).
                     let off_um = (t_fire_ns as f64 - t_fire as f64).abs() * 1e-9 * speed;
                     if off_um > cfg.tolerance_um {
-                        let c = &mut self.cups[i];
-                        c.last_reason = Reason::TooLate;
-                        c.tried = true;
-                        self.withdraw(i, now_ns, out);
+                        return fail(self, Reason::TooLate, out);
                     }
                     return true;
                 }

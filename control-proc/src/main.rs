@@ -14,15 +14,16 @@ use control_proc::controller::config_of;
 use control_proc::job::config_of as job_config_of;
 use control_proc::{Controller, Geometry};
 use iceoryx2::prelude::*;
-use iceoryx2::waitset::WaitSetRunResult;
+use iceoryx2::waitset::{WaitSetAttachmentId, WaitSetRunResult};
 use servo_runtime::checkpoint::Checkpoint;
 use servo_runtime::config::{CameraMode, Config};
 use servo_runtime::health::{self, Reporter};
 use servo_runtime::ipc::{self, Inlet, Outlet, Svc};
+use servo_runtime::select::Selector;
 use servo_runtime::{now_ns, rt};
 use shm_schema::{
     control_mode, process_kind, process_state, service, CameraCommand, CentreSet, ControlState, FrameMode,
-    MotorCommand, DEFAULT_INSTANCE,
+    MotorCommand, VisionActive, DEFAULT_INSTANCE,
 };
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -153,6 +154,7 @@ fn run(cli: &Cli) -> Result<()> {
     let instance = &cli.instance;
     let node = ipc::node(instance, "control-proc")?;
     let centres = Inlet::<CentreSet>::new(&node, instance, service::CENTRES)?;
+    let active = Inlet::<VisionActive>::new(&node, instance, service::VISION_ACTIVE)?;
     let commands = Outlet::<MotorCommand>::new(&node, instance, service::MOTOR_COMMAND)?;
     let states = Outlet::<ControlState>::new(&node, instance, service::CONTROL_STATE)?;
     let camera = Outlet::<CameraCommand>::new(&node, instance, service::CAMERA_CMD)?;
@@ -235,14 +237,25 @@ fn run(cli: &Cli) -> Result<()> {
         health.health.last_command_seq = out.command.seq;
         Ok(())
     };
+    // The active vision instance's set of each frame, a standby's when it is late.
+    let mut selector = Selector::new((config.vision.failover_us * 1e3) as u64);
+    selector.skip_to(last_seq);
+    let mut batch: Vec<CentreSet> = Vec::with_capacity(64);
     loop {
         let mut missed = false;
-        let r = ws.wait_and_process_once(|id| {
+        let on_event = |id: WaitSetAttachmentId<Svc>| {
             if id.has_missed_deadline(&guard) {
                 missed = true;
             }
             CallbackProgression::Continue
-        });
+        };
+        // A standby set held for a late active one wakes the loop at its deadline.
+        let r = match selector.due_ns() {
+            Some(due) => {
+                ws.wait_and_process_once_with_timeout(on_event, Duration::from_nanos(due.saturating_sub(now_ns())))
+            }
+            None => ws.wait_and_process_once(on_event),
+        };
         match r {
             Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => break,
             Ok(_) => {}
@@ -251,8 +264,14 @@ fn run(cli: &Cli) -> Result<()> {
         health.health.loops += 1;
         let mut got = false;
         loop {
+            while let Some(rule) = active.recv()? {
+                selector.set_rule(rule);
+            }
             while let Some(set) = centres.recv()? {
-                // Several vision instances publish the same frame: the first set counts.
+                selector.offer(set, now_ns(), |s| batch.push(s));
+            }
+            selector.poll(now_ns(), |s| batch.push(s));
+            for set in batch.drain(..) {
                 if set.seq <= last_seq || ended.is_some() {
                     continue;
                 }
@@ -262,6 +281,7 @@ fn run(cli: &Cli) -> Result<()> {
                 }
                 last_seq = set.seq;
                 last_roi = roi;
+                health.health.source = set.instance as u8;
                 let now = now_ns();
                 if let Some(st) = take_over {
                     if set.mode != FrameMode::Roi as u8 || set.t_exposure_ns <= st.t_ns {

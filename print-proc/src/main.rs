@@ -15,8 +15,11 @@ use print_proc::{Action, Journal, Scheduler};
 use servo_runtime::config::Config;
 use servo_runtime::health::{self, Reporter};
 use servo_runtime::ipc::{self, Inlet, Outlet, Svc};
+use servo_runtime::select::Selector;
 use servo_runtime::{now_ns, rt};
-use shm_schema::{process_kind, process_state, service, CentreSet, ControlState, FireCommand, DEFAULT_INSTANCE};
+use shm_schema::{
+    process_kind, process_state, service, CentreSet, ControlState, FireCommand, VisionActive, DEFAULT_INSTANCE,
+};
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
@@ -68,6 +71,8 @@ fn run(cli: &Cli) -> Result<()> {
     let instance = &cli.instance;
     let node = ipc::node(instance, "print-proc")?;
     let centres = Inlet::<CentreSet>::new(&node, instance, service::CENTRES)?;
+    let active = Inlet::<VisionActive>::new(&node, instance, service::VISION_ACTIVE)?;
+    let mut selector = Selector::new((config.vision.failover_us * 1e3) as u64);
     let states = Inlet::<ControlState>::new(&node, instance, service::CONTROL_STATE)?;
     let fires = Outlet::<FireCommand>::new(&node, instance, service::PRINT_FIRE)?;
     let mut health = Reporter::new(&node, instance, process_kind::PRINT, 0, rt.core_i32())?;
@@ -106,11 +111,20 @@ fn run(cli: &Cli) -> Result<()> {
         }
         health.health.loops += 1;
         loop {
-            // The sets first: a state is matched with its frame's set.
-            centres.drain(|s| scheduler.on_centres(&s))?;
+            // The sets first: a state is matched with its frame's set (the active vision
+            // instance's, as control takes them).
+            while let Some(rule) = active.recv()? {
+                selector.set_rule(rule);
+            }
+            while let Some(set) = centres.recv()? {
+                selector.offer(set, now_ns(), |s| scheduler.on_centres(&s));
+            }
+            selector.poll(now_ns(), |s| scheduler.on_centres(&s));
             let mut any = false;
             while let Some(st) = states.recv()? {
                 let now = now_ns();
+                // Control used that frame: a standby set of it held here is taken now.
+                selector.take_through(st.frame_seq, |s| scheduler.on_centres(&s));
                 if !running {
                     running = true;
                     health.set_state(now, process_state::RUNNING);

@@ -145,6 +145,17 @@ pub struct VisionConfig {
     pub deadline_periods: f64,
     /// Centres published later than this after the frame count as late, µs.
     pub late_after_us: f64,
+    /// A standby instance's set is taken for its frame when the active instance's has not
+    /// come within this long of it, µs (`servo_runtime::select`).
+    pub failover_us: f64,
+    /// `servo swap-vision`: frames on which the new instance's sets are compared with the
+    /// active one's before control is switched to it.
+    pub swap_frames: u32,
+    /// ... and the distance between their centres of the same cup that 99 % of the cups
+    /// must be within, px.
+    pub swap_tolerance_px: f64,
+    /// ... and how long the new instances get to start and agree, s.
+    pub swap_timeout_s: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -363,6 +374,19 @@ impl Config {
         }
         if !(1..=4).contains(&self.vision.instances) {
             bail!("vision.instances: {} outside 1..=4", self.vision.instances);
+        }
+        let v = &self.vision;
+        if !(v.failover_us.is_finite() && (0.0..=10_000.0).contains(&v.failover_us)) {
+            bail!("vision.failover_us: {} outside [0, 10000]", v.failover_us);
+        }
+        if !(1..=100_000).contains(&v.swap_frames) {
+            bail!("vision.swap_frames: {} outside 1..=100000", v.swap_frames);
+        }
+        if !(v.swap_tolerance_px.is_finite() && v.swap_tolerance_px > 0.0 && v.swap_tolerance_px <= 10.0) {
+            bail!("vision.swap_tolerance_px: {} outside (0, 10]", v.swap_tolerance_px);
+        }
+        if !(v.swap_timeout_s.is_finite() && v.swap_timeout_s > 0.0 && v.swap_timeout_s <= 600.0) {
+            bail!("vision.swap_timeout_s: {} outside (0, 600]", v.swap_timeout_s);
         }
         let m = &self.sim;
         if !(m.tick_us >= 20.0 && m.tick_us <= 1000.0) {

@@ -57,11 +57,12 @@ pub fn spec(suffix: &str) -> Spec {
         // Two publishers: a restarted camera-proc may overlap its predecessor's node for a
         // moment. Four frames of buffer: vision takes the newest and counts the skipped.
         service::FRAMES => s(2, 8, 4, 0),
-        // Two vision instances plus one being swapped in. Half a second of sets is kept
+        // Up to four vision instances, as many being swapped in, and restarts overlapping
+        // their predecessors' nodes. Half a second of sets is kept
         // as history: a restarted control-proc follows the stage through the frames it
         // missed (from its last checkpoint); the same depth for a subscriber held off
         // the CPU.
-        service::CENTRES => s(4, 8, CENTRES_HISTORY, CENTRES_HISTORY),
+        service::CENTRES => s(10, 8, CENTRES_HISTORY, CENTRES_HISTORY),
         // Every process at ~10 Hz; the supervisor drains every 50 ms.
         service::HEALTH => s(16, 4, 64, 0),
         // At 2 kHz of truth camera-proc reads two or three per frame.
@@ -71,6 +72,13 @@ pub fn spec(suffix: &str) -> Spec {
         // Commands keep the last one as history: a restarted process takes up the mode the
         // supervisor last asked for.
         service::CAMERA_CMD | service::VISION_CMD => s(4, 8, 8, 1),
+        // The same for the active vision instance: a restarted control-proc or print-proc
+        // takes the sets servo last named.
+        service::VISION_ACTIVE => s(2, 8, 8, 1),
+        // Requests from clients (`servo swap-vision`); their replies, which a client
+        // subscribes to before it sends.
+        service::SERVO_REQUEST => s(8, 2, 8, 0),
+        service::SERVO_REPLY => s(2, 8, 16, 0),
         _ => s(4, 8, 16, 0),
     }
 }

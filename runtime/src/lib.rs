@@ -18,6 +18,7 @@ pub mod health;
 pub mod hist;
 pub mod ipc;
 pub mod rt;
+pub mod select;
 pub mod sim_io;
 
 pub use clock::{now_ns, sleep_until_ns};

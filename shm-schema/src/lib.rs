@@ -47,6 +47,13 @@ pub mod service {
     pub const CAMERA_CMD: &str = "camera/cmd";
     /// supervisor → vision-proc(s): [`super::VisionCommand`].
     pub const VISION_CMD: &str = "vision/cmd";
+    /// supervisor → control, print, monitor: [`super::VisionActive`], whose centre sets
+    /// count (the others stand by).
+    pub const VISION_ACTIVE: &str = "vision/active";
+    /// `servo swap-vision` (and other clients) → supervisor: [`super::ServoRequest`].
+    pub const SERVO_REQUEST: &str = "servo/request";
+    /// supervisor → clients: [`super::ServoReply`], the progress of each request.
+    pub const SERVO_REPLY: &str = "servo/reply";
 }
 
 /// `servo/<instance>/<suffix>`.
@@ -501,6 +508,197 @@ pub struct VisionCommand {
 
 const _: () = assert!(size_of::<VisionCommand>() == 16);
 
+/// Which vision instance's centre sets count, on `vision/active` (one sample of history):
+/// frames before `from_frame` take `previous`'s, frames from it on `active`'s. The sets of
+/// any other instance stand by: one is taken for its frame only when the active instance
+/// has not delivered that frame's in time (see `servo_runtime::select`). Before the first
+/// message instance 0 is active.
+///
+/// C layout (24 bytes): `uint64_t seq; uint64_t from_frame; uint32_t active, previous;`
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[type_name("servo.VisionActive.v2")]
+#[repr(C)]
+pub struct VisionActive {
+    pub seq: u64,
+    pub from_frame: u64,
+    pub active: u32,
+    pub previous: u32,
+}
+
+const _: () = assert!(size_of::<VisionActive>() == 24);
+
+impl VisionActive {
+    /// The instance whose set counts for frame `seq`.
+    pub fn for_frame(&self, seq: u64) -> u32 {
+        if seq >= self.from_frame {
+            self.active
+        } else {
+            self.previous
+        }
+    }
+}
+
+/// Bytes of text in [`ServoRequest::binary`] and [`ServoReply::message`] (UTF-8, NUL padded).
+pub const TEXT_LEN: usize = 256;
+
+/// `ServoRequest::kind` codes.
+pub mod request_kind {
+    /// Swap the vision instances for new ones (algorithm, binary).
+    pub const SWAP_VISION: u32 = 1;
+}
+
+/// A request to the running supervisor on `servo/request`.
+///
+/// C layout (288 bytes): `uint64_t id; uint64_t t_sent_ns; uint32_t kind;
+/// uint8_t algorithm, pad[3]; uint32_t frames; float tolerance_px; char binary[256];`
+/// (`algorithm` as in `CentreSet`, 0xff = the configured one; `frames`, `tolerance_px`
+/// 0 = the configured ones (`vision.swap_frames`, `vision.swap_tolerance_px`); `binary`
+/// empty = servo's own vision-proc).
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("servo.ServoRequest.v2")]
+#[repr(C)]
+pub struct ServoRequest {
+    pub id: u64,
+    pub t_sent_ns: u64,
+    pub kind: u32,
+    pub algorithm: u8,
+    pub pad: [u8; 3],
+    pub frames: u32,
+    pub tolerance_px: f32,
+    pub binary: [u8; TEXT_LEN],
+}
+
+const _: () = assert!(size_of::<ServoRequest>() == 288);
+
+impl Default for ServoRequest {
+    fn default() -> Self {
+        Self {
+            id: 0,
+            t_sent_ns: 0,
+            kind: 0,
+            algorithm: 0xff,
+            pad: [0; 3],
+            frames: 0,
+            tolerance_px: 0.0,
+            binary: [0; TEXT_LEN],
+        }
+    }
+}
+
+impl ServoRequest {
+    pub fn binary(&self) -> &str {
+        text_of(&self.binary)
+    }
+
+    /// Sets the binary's path; false (and nothing set) if it does not fit.
+    pub fn set_binary(&mut self, path: &str) -> bool {
+        if path.len() >= TEXT_LEN {
+            return false;
+        }
+        self.binary = [0; TEXT_LEN];
+        self.binary[..path.len()].copy_from_slice(path.as_bytes());
+        true
+    }
+}
+
+/// `ServoReply::state` codes: a request goes through some of the first four and ends on
+/// one of the last three.
+pub mod reply_state {
+    /// Taken up: the new instances are starting.
+    pub const ACCEPTED: u32 = 1;
+    /// The new instances run; their sets are being compared with the active one's.
+    pub const COMPARING: u32 = 2;
+    /// They agree: control takes the new active instance's sets from `from_frame`.
+    pub const SWITCHED: u32 = 3;
+    /// Done: the old instances are stopped.
+    pub const DONE: u32 = 4;
+    /// Not taken up (another swap under way, homing, a bad request): nothing changed.
+    pub const REFUSED: u32 = 5;
+    /// Tried and given up (a new instance did not start, or disagreed): the old instances
+    /// stay active, the new ones are stopped.
+    pub const FAILED: u32 = 6;
+
+    pub fn name(s: u32) -> &'static str {
+        match s {
+            ACCEPTED => "accepted",
+            COMPARING => "comparing",
+            SWITCHED => "switched",
+            DONE => "done",
+            REFUSED => "refused",
+            FAILED => "failed",
+            _ => "unknown",
+        }
+    }
+
+    /// Whether the request is over.
+    pub fn is_final(s: u32) -> bool {
+        matches!(s, DONE | REFUSED | FAILED)
+    }
+}
+
+/// The supervisor's progress on a request, on `servo/reply`.
+///
+/// C layout (304 bytes): `uint64_t request_id; uint64_t t_ns; uint64_t from_frame;
+/// uint32_t state, active, compared, differing; float p99_px, max_px; char message[256];`
+/// (`compared` frames whose sets were compared, `differing` of them with other cups
+/// measured; `p99_px`, `max_px`: the distance between the two instances' centres of the
+/// same cup).
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("servo.ServoReply.v2")]
+#[repr(C)]
+pub struct ServoReply {
+    pub request_id: u64,
+    pub t_ns: u64,
+    pub from_frame: u64,
+    pub state: u32,
+    pub active: u32,
+    pub compared: u32,
+    pub differing: u32,
+    pub p99_px: f32,
+    pub max_px: f32,
+    pub message: [u8; TEXT_LEN],
+}
+
+const _: () = assert!(size_of::<ServoReply>() == 304);
+
+impl Default for ServoReply {
+    fn default() -> Self {
+        Self {
+            request_id: 0,
+            t_ns: 0,
+            from_frame: 0,
+            state: 0,
+            active: 0,
+            compared: 0,
+            differing: 0,
+            p99_px: 0.0,
+            max_px: 0.0,
+            message: [0; TEXT_LEN],
+        }
+    }
+}
+
+impl ServoReply {
+    pub fn message(&self) -> &str {
+        text_of(&self.message)
+    }
+
+    /// Sets the message, cut at a char boundary to fit.
+    pub fn set_message(&mut self, text: &str) {
+        let mut n = text.len().min(TEXT_LEN - 1);
+        while !text.is_char_boundary(n) {
+            n -= 1;
+        }
+        self.message = [0; TEXT_LEN];
+        self.message[..n].copy_from_slice(&text.as_bytes()[..n]);
+    }
+}
+
+fn text_of(bytes: &[u8]) -> &str {
+    let n = bytes.iter().position(|&b| b == 0).unwrap_or(bytes.len());
+    std::str::from_utf8(&bytes[..n]).unwrap_or("")
+}
+
 /// control-proc's mode in [`ControlState::mode`].
 pub mod control_mode {
     /// Not moving the stage (no job, or before the loop is closed).
@@ -756,7 +954,7 @@ pub const ERROR_LEN: usize = 96;
 ///     uint8_t  process;            //  16  process_kind
 ///     uint8_t  state;              //  17  process_state
 ///     uint8_t  mode;               //  18  process-specific (camera: FrameMode; vision: algorithm)
-///     uint8_t  pad;                //  19
+///     uint8_t  source;             //  19  control: the vision instance of its last set
 ///     int32_t  core;               //  20  pinned core, −1 unpinned
 ///     uint64_t loops;              //  24  loop iterations
 ///     uint64_t items, lost, late;  //  32, 40, 48
@@ -779,7 +977,8 @@ pub struct Health {
     pub process: u8,
     pub state: u8,
     pub mode: u8,
-    pub pad: u8,
+    /// control-proc: the vision instance (mod 256) whose centre set it took last.
+    pub source: u8,
     pub core: i32,
     pub loops: u64,
     pub items: u64,
@@ -807,7 +1006,7 @@ impl Default for Health {
             process: 0,
             state: 0,
             mode: 0,
-            pad: 0,
+            source: 0,
             core: -1,
             loops: 0,
             items: 0,
@@ -885,6 +1084,9 @@ mod tests {
                 <MotorCommand as ZeroCopySend>::type_name(),
                 <CameraCommand as ZeroCopySend>::type_name(),
                 <VisionCommand as ZeroCopySend>::type_name(),
+                <VisionActive as ZeroCopySend>::type_name(),
+                <ServoRequest as ZeroCopySend>::type_name(),
+                <ServoReply as ZeroCopySend>::type_name(),
                 <CupCentre as ZeroCopySend>::type_name(),
             ]
         };

@@ -62,6 +62,7 @@ pub fn raw_specs(instance: &str, config: &servo_runtime::config::Config) -> Resu
         kind: None,
         id: 0,
         ready_states: Vec::new(),
+        nice: 0,
     };
     let base = |cmd: &str| -> Vec<String> {
         ["bench", cmd, "--instance", instance]

@@ -65,6 +65,9 @@ pub struct ChildSpec {
     /// Health states that count as started: RUNNING, and for vision also WAITING (its
     /// frames come from camera-proc, which starts after it).
     pub ready_states: Vec<u8>,
+    /// Nice value to start with (0: servo's). A vision instance swapped in starts at a
+    /// low priority so its start-up does not hold the loop's processes off the cores.
+    pub nice: i32,
 }
 
 /// Where a child is in its life.
@@ -185,6 +188,7 @@ pub fn spawn(spec: ChildSpec, mask: BaseMask) -> Result<Supervised> {
     // SAFETY: getpid has no preconditions.
     let parent = unsafe { libc::getpid() };
     let set = mask.0;
+    let nice = spec.nice;
     // SAFETY: the closure runs between fork and exec and only makes async-signal-safe
     // system calls on the calling (child) process.
     unsafe {
@@ -197,6 +201,9 @@ pub fn spawn(spec: ChildSpec, mask: BaseMask) -> Result<Supervised> {
             libc::sched_setaffinity(0, size_of::<libc::cpu_set_t>(), &set);
             let p = libc::sched_param { sched_priority: 0 };
             libc::sched_setscheduler(0, libc::SCHED_OTHER, &p);
+            if nice != 0 {
+                libc::setpriority(libc::PRIO_PROCESS, 0, nice);
+            }
             Ok(())
         });
     }
@@ -230,6 +237,22 @@ pub fn spawn(spec: ChildSpec, mask: BaseMask) -> Result<Supervised> {
         tail,
         threads,
     })
+}
+
+/// Sets the nice value of every thread of `pid`; the OS error of the first refused.
+pub fn renice(pid: u32, nice: i32) -> std::io::Result<()> {
+    let tasks = std::fs::read_dir(format!("/proc/{pid}/task"))?;
+    let mut first_err = None;
+    for t in tasks.flatten() {
+        let Some(tid) = t.file_name().to_str().and_then(|n| n.parse::<libc::id_t>().ok()) else {
+            continue;
+        };
+        // SAFETY: setpriority has no memory preconditions.
+        if unsafe { libc::setpriority(libc::PRIO_PROCESS, tid, nice) } != 0 && first_err.is_none() {
+            first_err = Some(std::io::Error::last_os_error());
+        }
+    }
+    first_err.map_or(Ok(()), Err)
 }
 
 /// `exit 0`, `exit 2`, `signal 9 (SIGKILL)`.

@@ -21,3 +21,4 @@ pub mod run;
 pub mod rundir;
 pub mod status;
 pub mod summary;
+pub mod swap;

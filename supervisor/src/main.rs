@@ -79,6 +79,33 @@ enum Cmd {
         #[arg(long, default_value_t = 120.0)]
         max_s: f64,
     },
+    /// Swap the vision instances of a running `servo run` without stopping motion: new
+    /// instances start with the algorithm (or binary), the new active one's centres are
+    /// compared with the active one's for `--frames` frames, control and print switch to it
+    /// at a frame boundary, and the old instances stop. Prints each step; exits 0 when done,
+    /// 1 when refused or failed (nothing changed then: the old instances stay active).
+    SwapVision {
+        /// bbox, ruler, cog or edgefit (default: the configured one).
+        #[arg(long)]
+        algo: Option<String>,
+        /// Another vision-proc binary (same command line and schema).
+        #[arg(long, value_name = "PATH")]
+        binary: Option<PathBuf>,
+        /// Frames to compare before the switch (default vision.swap_frames).
+        #[arg(long)]
+        frames: Option<u32>,
+        /// 99 % of the cups must be within this of the active one's, px (default
+        /// vision.swap_tolerance_px).
+        #[arg(long)]
+        tolerance_px: Option<f64>,
+        /// Give up waiting for the end after this long, s.
+        #[arg(long, default_value_t = 60.0)]
+        timeout: f64,
+        /// Print the last reply as JSON: {"state", "active", "from_frame", "compared",
+        /// "differing", "p99_px", "max_px", "message"}.
+        #[arg(long)]
+        json: bool,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -253,6 +280,14 @@ fn main() -> ExitCode {
                 }
             }
         }
+        Cmd::SwapVision {
+            algo,
+            binary,
+            frames,
+            tolerance_px,
+            timeout,
+            json,
+        } => swap_vision(&cli.instance, algo, binary, frames, tolerance_px, timeout, json),
         Cmd::Status { json } => match status::command(&cli.instance, json) {
             Ok(code) => ExitCode::from(code),
             Err(e) => {
@@ -284,6 +319,75 @@ fn main() -> ExitCode {
             BenchCmd::RawPub { rate_hz } => child_result(bench::raw_pub(&cli.instance, rate_hz)),
             BenchCmd::RawSub { out, late_after_us } => child_result(bench::raw_sub(&cli.instance, &out, late_after_us)),
         },
+    }
+}
+
+fn swap_vision(
+    instance: &str,
+    algo: Option<String>,
+    binary: Option<PathBuf>,
+    frames: Option<u32>,
+    tolerance_px: Option<f64>,
+    timeout_s: f64,
+    json: bool,
+) -> ExitCode {
+    let algorithm = match algo.as_deref().map(|a| (a, servo_runtime::config::vision_algorithm(a))) {
+        None => None,
+        Some((_, Some(code))) => Some(code),
+        Some((a, None)) => {
+            eprintln!("servo: --algo {a:?}: expected bbox, ruler, cog or edgefit");
+            return ExitCode::from(2);
+        }
+    };
+    if tolerance_px.is_some_and(|t| !(t.is_finite() && t > 0.0)) || frames == Some(0) {
+        eprintln!("servo: --tolerance-px must be > 0 and --frames ≥ 1");
+        return ExitCode::from(2);
+    }
+    let binary = match binary.map(|b| std::fs::canonicalize(&b).map_err(|e| (b, e))) {
+        None => None,
+        Some(Ok(b)) => Some(b.display().to_string()),
+        Some(Err((b, e))) => {
+            eprintln!("servo: --binary {}: {e}", b.display());
+            return ExitCode::from(2);
+        }
+    };
+    let args = supervisor::swap::SwapArgs {
+        algorithm,
+        binary,
+        frames,
+        tolerance_px,
+        timeout_s,
+    };
+    let r = supervisor::swap::request(instance, &args, |r| {
+        if !json {
+            println!("{}: {}", shm_schema::reply_state::name(r.state), r.message());
+        }
+    });
+    match r {
+        Ok(r) => {
+            if json {
+                let v = serde_json::json!({
+                    "state": shm_schema::reply_state::name(r.state),
+                    "active": r.active,
+                    "from_frame": r.from_frame,
+                    "compared": r.compared,
+                    "differing": r.differing,
+                    "p99_px": r.p99_px,
+                    "max_px": r.max_px,
+                    "message": r.message(),
+                });
+                println!("{v}");
+            }
+            if r.state == shm_schema::reply_state::DONE {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::from(1)
+            }
+        }
+        Err(e) => {
+            eprintln!("servo: swap-vision: {e:#}");
+            ExitCode::from(1)
+        }
     }
 }
 

@@ -617,3 +617,175 @@ fn chaos_mode_kills_processes_during_the_job_and_the_summary_counts_the_faults()
     let _ = std::fs::remove_dir_all(&out_dir);
     assert!(pids_of_instance(&name).is_empty());
 }
+
+/// The frames control went without a centre set are the camera's own losses: a vision
+/// instance dying or swapped out cost it none.
+fn no_frame_without_centres_but_the_cameras(s: &serde_json::Value, text: &str) {
+    let without = f64_at(s, &["faults", "frames_without_centres"]);
+    let camera = f64_at(s, &["frames", "lost_at_camera"]);
+    assert!(
+        without <= camera,
+        "{without} frames without centres, {camera} lost at the camera\n{text}"
+    );
+}
+
+#[test]
+fn the_active_vision_proc_killed_mid_job_control_fails_over_without_a_frame() {
+    require_children();
+    let _machine = chain_lock();
+    let name = instance("failover");
+    let summary = TempFile::empty("failover.json");
+    let out_dir = std::env::temp_dir().join(format!("servo-failover-runs-{}", std::process::id()));
+    let cfg = TempFile::new(
+        "failover.toml",
+        &format!(
+            "[run]\nout_dir = \"{}\"\n[job]\nrows = [0, 5]\n[control.home]\nenabled = false\n",
+            out_dir.display()
+        ),
+    );
+    let mut servo = print_run(&name, &cfg, &summary);
+    let vision = wait_for("print-proc printing, or the run's end", WATCHDOG, || {
+        if servo.exited() {
+            return Some(None);
+        }
+        let s = status_json(&name)?;
+        let print = pid_in_status(&s, "print-proc")?;
+        let items = s["processes"].as_array()?.iter().find(|p| p["pid"] == print)?["items"].as_u64()?;
+        (items >= 30)
+            .then(|| pid_in_status(&s, "vision-proc-0"))
+            .flatten()
+            .map(Some)
+    });
+    let Some(vision) = vision else {
+        let out = servo.wait_output(WATCHDOG);
+        panic!(
+            "the run ended before the kill:\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    // Instance 0 is active (servo names it first); instance 1 stands by.
+    kill(vision, libc::SIGKILL);
+    let out = servo.wait_output(WATCHDOG);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(0), "servo run failed:\n{stderr}");
+    let text = std::fs::read_to_string(summary.path()).expect("the summary JSON");
+    let s: serde_json::Value = serde_json::from_str(&text).expect("summary parses");
+    let events = s["events"].as_array().expect("events");
+    let said = |process: &str, what: &str| {
+        events
+            .iter()
+            .any(|e| e["process"] == process && e["what"].as_str().is_some_and(|w| w.contains(what)))
+    };
+    assert!(said("vision-proc-1", "active from frame"), "{text}");
+    assert!(said("control-proc", "centres from vision-proc-1"), "{text}");
+    assert!(said("vision-proc-0", "restarted"), "{text}");
+    no_frame_without_centres_but_the_cameras(&s, &text);
+    every_cup_accounted_for(&s, 120.0, &text);
+    assert!(f64_at(&s, &["placement_um", "max"]) < 10.0, "{text}");
+    let _ = std::fs::remove_dir_all(&out_dir);
+    assert!(pids_of_instance(&name).is_empty());
+}
+
+#[test]
+fn swap_vision_switches_control_to_a_new_algorithm_mid_job_and_a_broken_one_changes_nothing() {
+    require_children();
+    let _machine = chain_lock();
+    let name = instance("swap");
+    let summary = TempFile::empty("swap.json");
+    let out_dir = std::env::temp_dir().join(format!("servo-swap-runs-{}", std::process::id()));
+    let cfg = TempFile::new(
+        "swap.toml",
+        &format!(
+            "[run]\nout_dir = \"{}\"\n[job]\nrows = [0, 31]\n[control.home]\nenabled = false\n",
+            out_dir.display()
+        ),
+    );
+    // Without a run there is nothing to swap.
+    let none = servo_output(&["swap-vision", "--instance", &name, "--algo", "cog"]);
+    assert_eq!(none.status.code(), Some(1), "{none:?}");
+    let mut servo = print_run(&name, &cfg, &summary);
+    let servoing = wait_for("print-proc printing, or the run's end", WATCHDOG, || {
+        if servo.exited() {
+            return Some(false);
+        }
+        let s = status_json(&name)?;
+        let print = pid_in_status(&s, "print-proc")?;
+        let items = s["processes"].as_array()?.iter().find(|p| p["pid"] == print)?["items"].as_u64()?;
+        (items >= 10).then_some(true)
+    });
+    if !servoing {
+        let out = servo.wait_output(WATCHDOG);
+        panic!(
+            "the run ended before the swap:\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let swap = |extra: &[&str]| -> (Option<i32>, serde_json::Value, String) {
+        let mut args = vec!["swap-vision", "--instance", &name, "--json"];
+        args.extend_from_slice(extra);
+        let out = servo_output(&args);
+        let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+        let all = format!("{stdout}{}", String::from_utf8_lossy(&out.stderr));
+        let v = serde_json::from_str(stdout.trim()).unwrap_or_else(|e| panic!("{e}: {all}"));
+        (out.status.code(), v, all)
+    };
+    // A binary that exits at once: the swap fails before its switch, the run goes on.
+    let (code, v, all) = swap(&["--binary", "/bin/false"]);
+    assert_eq!(code, Some(1), "{all}");
+    assert_eq!(v["state"], "failed", "{all}");
+    assert_eq!(v["active"], 0, "{all}");
+    // Another algorithm: compared, switched at a frame boundary, the old ones stopped.
+    let (code, v, all) = swap(&["--algo", "cog", "--frames", "150"]);
+    assert_eq!(code, Some(0), "{all}");
+    assert_eq!(v["state"], "done", "{all}");
+    assert!(v["compared"].as_u64().is_some_and(|n| n >= 150), "{all}");
+    assert!(v["p99_px"].as_f64().is_some_and(|p| p <= 1.0), "{all}");
+    let active = v["active"].as_u64().expect("active");
+    assert!(active >= 2, "{all}");
+    assert!(v["from_frame"].as_u64().is_some_and(|f| f > 0), "{all}");
+    let s = status_json(&name).expect("status while running");
+    for old in ["vision-proc-0", "vision-proc-1"] {
+        let p = s["processes"]
+            .as_array()
+            .and_then(|ps| ps.iter().find(|p| p["name"] == old))
+            .unwrap_or_else(|| panic!("{old} not in {s}"));
+        assert_eq!(p["state"], "stopped", "{s}");
+    }
+    let out = servo.wait_output(WATCHDOG);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(0), "servo run failed:\n{stderr}");
+    let text = std::fs::read_to_string(summary.path()).expect("the summary JSON");
+    let s: serde_json::Value = serde_json::from_str(&text).expect("summary parses");
+    let events = s["events"].as_array().expect("events");
+    let source = format!("centres from vision-proc-{active}");
+    assert!(
+        events
+            .iter()
+            .any(|e| e["process"] == "control-proc" && e["what"].as_str().is_some_and(|w| w == source)),
+        "{text}"
+    );
+    // The old instances stopped cleanly; nothing was restarted.
+    let procs = s["processes"].as_array().expect("processes");
+    for old in ["vision-proc-0", "vision-proc-1"] {
+        assert!(
+            procs.iter().any(|p| p["name"] == old && p["exit"] == "exit 0"),
+            "{old}\n{text}"
+        );
+    }
+    assert!(
+        s["faults"]["restarts"].as_object().is_some_and(|r| r.is_empty()),
+        "{text}"
+    );
+    assert_eq!(s["job"]["control_mode"], "done", "{text}");
+    no_frame_without_centres_but_the_cameras(&s, &text);
+    every_cup_accounted_for(&s, 640.0, &text);
+    assert!(f64_at(&s, &["placement_um", "max"]) < 10.0, "{text}");
+    let _ = std::fs::remove_dir_all(&out_dir);
+    assert!(pids_of_instance(&name).is_empty());
+    servo_runtime::ipc::cleanup_dead_nodes();
+    assert!(
+        servo_runtime::ipc::services_of(&name).is_empty(),
+        "{:?}",
+        servo_runtime::ipc::services_of(&name)
+    );
+}

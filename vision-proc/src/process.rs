@@ -101,6 +101,9 @@ struct Ports {
 #[derive(Debug)]
 struct State {
     id: u32,
+    /// The place among the instances (`id` modulo `vision.instances`): slot 0 measures
+    /// full frames.
+    slot: u32,
     worker: Worker,
     health: Reporter,
     /// The set being built; sent as a copy (336 bytes).
@@ -159,7 +162,13 @@ fn setup(args: &RunArgs) -> Result<(iceoryx2::node::Node<Svc>, Ports, State, Wai
     let rt_config = &config.realtime;
     let report = rt::apply_configured(
         &config,
-        config.cores.vision.get(args.id as usize).copied(),
+        // An instance swapped in (`servo swap-vision`: ids counted on) takes the core of
+        // the one it replaces.
+        config
+            .cores
+            .vision
+            .get((args.id % config.vision.instances.max(1)) as usize)
+            .copied(),
         &format!("vision-proc {}", args.id),
     );
 
@@ -175,6 +184,7 @@ fn setup(args: &RunArgs) -> Result<(iceoryx2::node::Node<Svc>, Ports, State, Wai
     let now = now_ns();
     let mut state = State {
         id: args.id,
+        slot: args.id % config.vision.instances.max(1),
         worker: Worker::new(WorkerConfig::with_algorithm(algorithm)),
         health,
         set: CentreSet::default(),
@@ -401,9 +411,9 @@ impl State {
     fn on_frame(&mut self, ports: &Ports, sample: ipc::FrameSample, t_taken_ns: u64) {
         let prev_published_ns = self.last_frame_published_ns;
         let header = *sample.user_header();
-        if self.id > 0 && header.mode == FrameMode::Vga as u32 {
+        if self.slot > 0 && header.mode == FrameMode::Vga as u32 {
             // Full frames (calibration and homing: 1.5 ms each here, 10 ms apart) are
-            // measured by instance 0 alone: a second measuring them doubles the load on
+            // measured by instance 0 (or the one swapped in for it) alone: a second measuring them doubles the load on
             // the cores homing's timing depends on, and homing bridges a restart of
             // instance 0 (300 ms blind). The standby is for the 1 kHz loop.
             drop(sample);

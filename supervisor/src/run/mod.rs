@@ -24,18 +24,22 @@ use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use servo_runtime::clock::now_ns;
 use servo_runtime::config::Config;
+use servo_runtime::config::VisionConfig;
+use servo_runtime::ipc::Outlet;
 use servo_runtime::ipc::{self, Inlet, Svc};
 use servo_runtime::rt::{self, RtRequest};
 use shm_schema::{
-    control_mode, process_kind, process_state, service, CentreSet, ControlState, DropReport, Health, ViewTruth,
+    control_mode, process_kind, process_state, service, CentreSet, ControlState, DropReport, Health, ServoReply,
+    ServoRequest, ViewTruth, VisionActive,
 };
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, VecDeque};
 use std::os::unix::process::ExitStatusExt;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 mod printing;
 mod report;
+mod swap;
 use printing::PrintCollect;
 use report::{build_summary, leftovers, write_status};
 
@@ -106,6 +110,10 @@ struct Ports {
     truth: Inlet<ViewTruth>,
     landed: Inlet<DropReport>,
     states: Inlet<ControlState>,
+    /// The active vision instance (servo is its only publisher).
+    active: Outlet<VisionActive>,
+    requests: Inlet<ServoRequest>,
+    replies: Outlet<ServoReply>,
 }
 
 /// Everything the loop keeps.
@@ -147,6 +155,21 @@ struct State {
     chaos: Option<ChaosState>,
     /// The last time the children were polled, ns.
     last_poll_ns: u64,
+    /// `[vision]`: the swap's settings.
+    vision: VisionConfig,
+    /// Whose centre sets count (as last published on `vision/active`).
+    active: VisionActive,
+    /// A `servo swap-vision` under way.
+    swap: Option<swap::SwapRun>,
+    /// Request ids answered.
+    answered: VecDeque<u64>,
+    /// The newest frame of any centre set taken, and of control's states.
+    last_set_seq: u64,
+    control_frame_seq: u64,
+    /// The job has finished (its last drops draining).
+    job_over: bool,
+    /// The vision instance of control's last centre set, by its health.
+    control_source: Option<u8>,
 }
 
 /// Chaos mode under way.
@@ -280,6 +303,14 @@ pub fn run(opts: &RunOptions) -> Result<RunResult, Failure> {
             killed: BTreeMap::new(),
         }),
         last_poll_ns: 0,
+        vision: config.vision.clone(),
+        active: VisionActive::default(),
+        swap: None,
+        answered: VecDeque::new(),
+        last_set_seq: 0,
+        control_frame_seq: 0,
+        job_over: false,
+        control_source: None,
     };
     write_status(&mut st, true);
     let (measure_s, raw) = {
@@ -395,6 +426,11 @@ fn open_ports(instance: &str) -> anyhow::Result<Ports> {
     let truth = Inlet::new(&node, instance, service::FRAME_TRUTH)?;
     let landed = Inlet::new(&node, instance, service::SIM_LANDED)?;
     let states = Inlet::new(&node, instance, service::CONTROL_STATE)?;
+    let active = Outlet::new(&node, instance, service::VISION_ACTIVE)?;
+    // Instance 0 first (kept as the service's history for every reader).
+    active.send(VisionActive::default())?;
+    let requests = Inlet::new(&node, instance, service::SERVO_REQUEST)?;
+    let replies = Outlet::new(&node, instance, service::SERVO_REPLY)?;
     Ok(Ports {
         node,
         health,
@@ -402,6 +438,9 @@ fn open_ports(instance: &str) -> anyhow::Result<Ports> {
         truth,
         landed,
         states,
+        active,
+        requests,
+        replies,
     })
 }
 
@@ -430,6 +469,7 @@ fn child_specs(
             kind,
             id,
             ready_states: ready,
+            nice: 0,
         })
     };
     specs.push(spec(
@@ -519,9 +559,15 @@ fn pump(ports: &Ports, st: &mut State) {
     let _ = ports.truth.drain(|t| st.collector.on_truth(t));
     if let Some(p) = st.print.as_mut() {
         let _ = ports.landed.drain(|d| p.on_drop(d));
-        let _ = ports.states.drain(|s| p.on_state(s));
+        let frame = &mut st.control_frame_seq;
+        let _ = ports.states.drain(|s| {
+            *frame = (*frame).max(s.frame_seq);
+            p.on_state(s)
+        });
     }
     for (set, t) in inbox.drain(..) {
+        st.last_set_seq = st.last_set_seq.max(set.seq);
+        swap::offer_set(st, &set);
         st.collector.on_centres(set, t);
     }
     st.inbox = inbox;
@@ -534,6 +580,16 @@ fn take_health(ports: &Ports, st: &mut State) {
     let _ = ports.health.drain(|h| fresh.push(h));
     let now = now_ns();
     for h in fresh {
+        if h.process == process_kind::CONTROL && h.state == process_state::RUNNING && h.items > 0 {
+            // Whose centres control takes (the active vision instance; another only when
+            // the active one's set of a frame came late).
+            if st.control_source != Some(h.source) {
+                if st.control_source.is_some() {
+                    st.event("control-proc", h.pid, format!("centres from vision-proc-{}", h.source));
+                }
+                st.control_source = Some(h.source);
+            }
+        }
         if st.children.iter_mut().any(|c| c.offer(&h, now)) {
             continue;
         }
@@ -552,7 +608,7 @@ fn take_health(ports: &Ports, st: &mut State) {
 /// that crashed after it ran started again after a backoff, within a budget
 /// ([`crate::restart`]; control, print, camera and the stage are not restarted yet: a job
 /// does not survive them, #6).
-fn watch_children(st: &mut State) {
+fn watch_children(ports: &Ports, st: &mut State) {
     let mut died = Vec::new();
     for (i, c) in st.children.iter_mut().enumerate() {
         let starting = c.phase == Phase::Starting;
@@ -578,6 +634,11 @@ fn watch_children(st: &mut State) {
             format!("{how} ({status}); stderr: {tail}")
         };
         ipc::cleanup_dead_nodes();
+        if st.children[i].spec.kind == Some(process_kind::VISION) && swap::on_vision_death(ports, st, i, &what) {
+            // A new instance of a swap not yet switched: the swap fails, nothing restarts.
+            st.event(&name, pid, format!("{what}; the swap fails"));
+            continue;
+        }
         let c = &st.children[i];
         // Every process but the simulated world: vision (the other instance carries on
         // meanwhile), print-proc (it resumes from the journal: nothing fired twice),
@@ -688,7 +749,7 @@ fn note_recoveries(st: &mut State) {
 /// death is seen and its restart spawned within a few ms.
 fn poll_children(ports: &Ports, st: &mut State) {
     take_health(ports, st);
-    watch_children(st);
+    watch_children(ports, st);
     restart_due(st);
     note_recoveries(st);
     st.last_poll_ns = now_ns();
@@ -863,7 +924,7 @@ fn phases(
             }
             pump(ports, st);
             take_health(ports, st);
-            watch_children(st);
+            watch_children(ports, st);
             if st.failure.is_some() {
                 break 'start;
             }
@@ -937,6 +998,8 @@ fn phases(
         loop {
             let w = wait(TICK)?;
             pump(ports, st);
+            swap::take_requests(ports, st);
+            swap::step(ports, st);
             chaos_step(st);
             let now = now_ns();
             if now.saturating_sub(st.last_poll_ns) >= POLL_NS {
@@ -970,6 +1033,7 @@ fn phases(
                 break;
             }
             if st.print.is_some() && job_finished(st) {
+                st.job_over = true;
                 // The last drops land within a tick of the sim after their fire.
                 let end = now_ns() + DRAIN.as_nanos() as u64;
                 while now_ns() < end {
@@ -985,10 +1049,13 @@ fn phases(
         }
     }
     let measured_s = now_ns().saturating_sub(t_measure) as f64 / 1e9;
+    swap::abandon(ports, st);
 
-    // Stop in the reverse order of the start, the last frames' centres drained after the
-    // camera.
-    for i in (0..st.children.len()).rev() {
+    // Stop in the reverse order of the start, the camera first (vision instances swapped
+    // in came after it), the last frames' centres drained after it.
+    let mut order: Vec<usize> = (0..st.children.len()).rev().collect();
+    order.sort_by_key(|&i| st.children[i].spec.kind != Some(process_kind::CAMERA));
+    for i in order {
         stop_child(ports, st, i);
         if st.children[i].spec.kind == Some(process_kind::CAMERA) {
             let end = now_ns() + DRAIN.as_nanos() as u64;

@@ -26,7 +26,7 @@ use crate::kalman::{Estimator, FilterConfig, State};
 use crate::trajectory::{PlanError, Purpose, Reference, Trajectory};
 use serde::{Deserialize, Serialize};
 use shm_schema::{control_mode, purpose, CameraCommand, CentreSet, ControlState, FrameMode, MotorCommand};
-use std::collections::HashMap;
+use std::collections::{BTreeSet, HashMap};
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -292,6 +292,10 @@ pub struct Controller {
     /// Each re-lock check so far: the exposure, the prediction and the first reading's
     /// distance from it, µm.
     relock_checks: Vec<(u64, [f64; 2], [f64; 2])>,
+    /// Rows print-proc reported with cups the stage passed before it could plan them, and
+    /// those passed over again at the end of the job (each once).
+    requeued: BTreeSet<i32>,
+    repassed: BTreeSet<i32>,
 }
 
 /// A recovery under way: the rest of the job, since when, measured frames in a row.
@@ -363,6 +367,8 @@ impl Controller {
             taking_over: false,
             brake_at_ns: None,
             relock_checks: Vec::new(),
+            requeued: BTreeSet::new(),
+            repassed: BTreeSet::new(),
         })
     }
 
@@ -501,6 +507,52 @@ impl Controller {
     }
 
     /// Times the job resumed after a stop for lost centres.
+    /// Rows print-proc reports with cups the stage passed before it could plan them (it
+    /// was down): each is passed over once more at the end of the job, where print-proc
+    /// prints the cups still open.
+    pub fn requeue(&mut self, rows: &[i32]) {
+        let job = self.job.rows;
+        self.requeued
+            .extend(rows.iter().copied().filter(|r| (job[0]..=job[1]).contains(r)));
+    }
+
+    /// The rows passed over again so far.
+    pub fn repassed(&self) -> &BTreeSet<i32> {
+        &self.repassed
+    }
+
+    /// At the end of the trajectory: the requeued rows not yet passed over again, planned
+    /// from where the stage is; false when there are none (the job is done).
+    fn repass(&mut self, now_ns: u64) -> bool {
+        let rows: BTreeSet<i32> = self.requeued.difference(&self.repassed).copied().collect();
+        if rows.is_empty() {
+            return false;
+        }
+        self.repassed.extend(&rows);
+        let passes: Vec<(i32, Vec<i32>)> = self
+            .job
+            .passes()
+            .into_iter()
+            .filter(|(r, _)| rows.contains(r))
+            .collect();
+        if passes.is_empty() {
+            return false;
+        }
+        let start = self.geometry.substrate_of(self.est.posterior().pos_um);
+        match Trajectory::plan_passes(&self.job, &self.geometry, start, accel_limits(&self.cfg), passes) {
+            Ok(t) => {
+                self.traj = t;
+                self.t_traj_ns = now_ns + (self.cfg.start_hold_ms * 1e6) as u64;
+                self.last_good_segment = 0;
+                self.settled_segment = None;
+                self.settle_count = 0;
+                self.held_ns = 0;
+                true
+            }
+            Err(_) => false,
+        }
+    }
+
     pub fn recoveries(&self) -> u32 {
         self.recoveries
     }
@@ -1056,12 +1108,13 @@ impl Controller {
                 self.begin_stop(now_ns, Some(Stop::Tracking));
             }
         }
-        // End of the trajectory: hold, then done.
+        // End of the trajectory: hold, then the rows to pass over again, or done.
         let end_s = self.traj.duration_s();
         if started
             && self.stop_ramp.is_none()
             && self.home.is_none()
             && t_act > self.t_traj_ns + (end_s * 1e9) as u64 + 20_000_000
+            && !(self.mode == control_mode::SERVO && self.repass(now_ns))
         {
             self.mode = control_mode::DONE;
         }

@@ -23,7 +23,7 @@ use servo_runtime::select::Selector;
 use servo_runtime::{now_ns, rt};
 use shm_schema::{
     control_mode, process_kind, process_state, service, CameraCommand, CentreSet, ControlState, FrameMode,
-    MotorCommand, VisionActive, DEFAULT_INSTANCE,
+    MotorCommand, PrintRequeue, VisionActive, DEFAULT_INSTANCE,
 };
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -155,6 +155,7 @@ fn run(cli: &Cli) -> Result<()> {
     let node = ipc::node(instance, "control-proc")?;
     let centres = Inlet::<CentreSet>::new(&node, instance, service::CENTRES)?;
     let active = Inlet::<VisionActive>::new(&node, instance, service::VISION_ACTIVE)?;
+    let requeue = Inlet::<PrintRequeue>::new(&node, instance, service::PRINT_REQUEUE)?;
     let commands = Outlet::<MotorCommand>::new(&node, instance, service::MOTOR_COMMAND)?;
     let states = Outlet::<ControlState>::new(&node, instance, service::CONTROL_STATE)?;
     let camera = Outlet::<CameraCommand>::new(&node, instance, service::CAMERA_CMD)?;
@@ -200,6 +201,8 @@ fn run(cli: &Cli) -> Result<()> {
     let mut last_roi = take_over.is_some();
     // When this process last commanded the drive (its watchdog brakes after a gap).
     let last_command_ns = std::cell::Cell::new(0u64);
+    // Rows passed over again so far (reported as they grow).
+    let repassed = std::cell::Cell::new(0usize);
     let send = |out: control_proc::Output,
                 control: &Controller,
                 health: &mut Reporter,
@@ -232,6 +235,13 @@ fn run(cli: &Cli) -> Result<()> {
                     h.time_s, h.moves, h.aborted, h.roi_offset[0], h.roi_offset[1], h.roi_margin_px, h.origin_shift_um[0], h.origin_shift_um[1]
                 );
             }
+        }
+        if control.repassed().len() != repassed.get() {
+            repassed.set(control.repassed().len());
+            eprintln!(
+                "control-proc: passing over rows {:?} again: cups print-proc could not plan (it was down)",
+                control.repassed()
+            );
         }
         health.health.mode = state.mode;
         health.health.last_command_seq = out.command.seq;
@@ -266,6 +276,9 @@ fn run(cli: &Cli) -> Result<()> {
         loop {
             while let Some(rule) = active.recv()? {
                 selector.set_rule(rule);
+            }
+            while let Some(r) = requeue.recv()? {
+                control.requeue(&r.row_list());
             }
             while let Some(set) = centres.recv()? {
                 selector.offer(set, now_ns(), |s| batch.push(s));

@@ -52,6 +52,42 @@ pub enum CupRecord {
 /// Every cup's last state on record.
 pub type Records = HashMap<(i32, i32), CupRecord>;
 
+/// Every cup's last state after `entries`, in the order they were written.
+pub fn records_of(entries: impl IntoIterator<Item = Entry>) -> Records {
+    let mut out = HashMap::new();
+    for e in entries {
+        match e {
+            Entry::Scheduled { fire_id, row, col, .. } => {
+                if !matches!(out.get(&(row, col)), Some(CupRecord::Fired { .. })) {
+                    out.insert((row, col), CupRecord::Uncertain { fire_id });
+                }
+            }
+            Entry::Cancelled { row, col, .. } => {
+                if matches!(out.get(&(row, col)), Some(CupRecord::Uncertain { .. })) {
+                    out.remove(&(row, col));
+                }
+            }
+            Entry::Fired {
+                fire_id,
+                row,
+                col,
+                t_fire_ns,
+            } => {
+                out.insert((row, col), CupRecord::Fired { fire_id, t_fire_ns });
+            }
+            Entry::Skipped { row, col, reason } => {
+                if !matches!(
+                    out.get(&(row, col)),
+                    Some(CupRecord::Fired { .. } | CupRecord::Uncertain { .. })
+                ) {
+                    out.insert((row, col), CupRecord::Skipped { reason });
+                }
+            }
+        }
+    }
+    out
+}
+
 #[derive(Debug)]
 pub struct Journal {
     path: PathBuf,
@@ -79,42 +115,13 @@ impl Journal {
     /// Every cup's last state in the file at `path`. A torn last line (a crash while
     /// writing) is ignored.
     pub fn read(path: &Path) -> std::io::Result<Records> {
-        let mut out = HashMap::new();
+        let mut entries = Vec::new();
         for line in BufReader::new(File::open(path)?).lines() {
-            let line = line?;
-            let Ok(e) = serde_json::from_str::<Entry>(&line) else {
-                continue;
-            };
-            match e {
-                Entry::Scheduled { fire_id, row, col, .. } => {
-                    if !matches!(out.get(&(row, col)), Some(CupRecord::Fired { .. })) {
-                        out.insert((row, col), CupRecord::Uncertain { fire_id });
-                    }
-                }
-                Entry::Cancelled { row, col, .. } => {
-                    if matches!(out.get(&(row, col)), Some(CupRecord::Uncertain { .. })) {
-                        out.remove(&(row, col));
-                    }
-                }
-                Entry::Fired {
-                    fire_id,
-                    row,
-                    col,
-                    t_fire_ns,
-                } => {
-                    out.insert((row, col), CupRecord::Fired { fire_id, t_fire_ns });
-                }
-                Entry::Skipped { row, col, reason } => {
-                    if !matches!(
-                        out.get(&(row, col)),
-                        Some(CupRecord::Fired { .. } | CupRecord::Uncertain { .. })
-                    ) {
-                        out.insert((row, col), CupRecord::Skipped { reason });
-                    }
-                }
+            if let Ok(e) = serde_json::from_str::<Entry>(&line?) {
+                entries.push(e);
             }
         }
-        Ok(out)
+        Ok(records_of(entries))
     }
 
     /// Appends `entry` and flushes it to the file before returning.

@@ -18,7 +18,8 @@ use servo_runtime::ipc::{self, Inlet, Outlet, Svc};
 use servo_runtime::select::Selector;
 use servo_runtime::{now_ns, rt};
 use shm_schema::{
-    process_kind, process_state, service, CentreSet, ControlState, FireCommand, VisionActive, DEFAULT_INSTANCE,
+    process_kind, process_state, service, CentreSet, ControlState, FireCommand, PrintRequeue, VisionActive,
+    DEFAULT_INSTANCE,
 };
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -75,6 +76,9 @@ fn run(cli: &Cli) -> Result<()> {
     let mut selector = Selector::new((config.vision.failover_us * 1e3) as u64);
     let states = Inlet::<ControlState>::new(&node, instance, service::CONTROL_STATE)?;
     let fires = Outlet::<FireCommand>::new(&node, instance, service::PRINT_FIRE)?;
+    // Kept as history: a restarted control-proc learns the rows to pass over again.
+    let requeue = Outlet::<PrintRequeue>::new(&node, instance, service::PRINT_REQUEUE)?;
+    let mut requeue_seq = 0u64;
     let mut health = Reporter::new(&node, instance, process_kind::PRINT, 0, rt.core_i32())?;
     health.set_state(now_ns(), process_state::WAITING);
 
@@ -132,6 +136,10 @@ fn run(cli: &Cli) -> Result<()> {
                 health.latency.record_between(st.t_published_ns, now);
                 scheduler.on_state(&st, now, &mut actions);
                 apply(&mut actions, &mut health)?;
+                if let Some(rows) = scheduler.requeue_rows() {
+                    requeue_seq += 1;
+                    requeue.send(PrintRequeue::of(requeue_seq, now, &rows))?;
+                }
                 health.processing.record_between(now, now_ns());
                 any = true;
             }

@@ -212,6 +212,8 @@ pub struct Scheduler {
     sets: VecDeque<CentreSet>,
     /// First cup (in job order) not yet resolved.
     first_open: usize,
+    /// A cup was passed before any check since [`Self::requeue_rows`] last looked.
+    requeue_changed: bool,
     current_pass: usize,
     /// The farthest pass control has been on.
     reached_pass: usize,
@@ -280,6 +282,7 @@ impl Scheduler {
             pass_of_row,
             sets: VecDeque::with_capacity(16),
             first_open: 0,
+            requeue_changed: false,
             current_pass: 0,
             reached_pass: 0,
             finished: false,
@@ -449,7 +452,26 @@ impl Scheduler {
         if !c.tried {
             c.tried = true;
             c.last_reason = Reason::Passed;
+            self.requeue_changed = true;
         }
+    }
+
+    /// The rows with cups the stage passed before any check (print-proc was down, or not
+    /// yet running), when they have changed since the last call: control passes over them
+    /// again at the end of the job.
+    pub fn requeue_rows(&mut self) -> Option<Vec<i32>> {
+        if !std::mem::take(&mut self.requeue_changed) {
+            return None;
+        }
+        let mut rows: Vec<i32> = self.cups[self.first_open..]
+            .iter()
+            .filter(|c| c.status == Status::Pending && c.last_reason == Reason::Passed)
+            .map(|c| c.row)
+            .collect();
+        rows.dedup();
+        rows.sort_unstable();
+        rows.dedup();
+        Some(rows)
     }
 
     fn skip(&mut self, i: usize, reason: Reason, out: &mut Vec<Action>) {

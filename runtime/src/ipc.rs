@@ -75,6 +75,8 @@ pub fn spec(suffix: &str) -> Spec {
         // The same for the active vision instance: a restarted control-proc or print-proc
         // takes the sets servo last named.
         service::VISION_ACTIVE => s(2, 8, 8, 1),
+        // A restarted control-proc takes the rows to pass over again.
+        service::PRINT_REQUEUE => s(2, 4, 8, 1),
         // Requests from clients (`servo swap-vision`); their replies, which a client
         // subscribes to before it sends.
         service::SERVO_REQUEST => s(8, 2, 8, 0),

@@ -50,6 +50,8 @@ pub mod service {
     /// supervisor → control, print, monitor: [`super::VisionActive`], whose centre sets
     /// count (the others stand by).
     pub const VISION_ACTIVE: &str = "vision/active";
+    /// print-proc → control: [`super::PrintRequeue`], the rows to pass over again.
+    pub const PRINT_REQUEUE: &str = "print/requeue";
     /// `servo swap-vision` (and other clients) → supervisor: [`super::ServoRequest`].
     pub const SERVO_REQUEST: &str = "servo/request";
     /// supervisor → clients: [`super::ServoReply`], the progress of each request.
@@ -535,6 +537,59 @@ impl VisionActive {
         } else {
             self.previous
         }
+    }
+}
+
+/// Rows of a [`PrintRequeue`] from its `first_row` on.
+pub const REQUEUE_ROWS: usize = 256;
+
+/// print-proc → control on `print/requeue` (one sample of history): the job's rows with
+/// cups the stage passed while print-proc could not plan them (it was down, or not yet
+/// running). Control passes over each such row once more at the end of the job, and
+/// print-proc prints the cups still open there (never one fired).
+///
+/// C layout (56 bytes): `uint64_t seq; uint64_t t_ns; int32_t first_row; uint32_t count;
+/// uint64_t rows[4];` (bit k of `rows`: row `first_row + k`; `count` rows set; rows
+/// beyond `first_row + 255` are not carried and stay skipped).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[type_name("servo.PrintRequeue.v2")]
+#[repr(C)]
+pub struct PrintRequeue {
+    pub seq: u64,
+    pub t_ns: u64,
+    pub first_row: i32,
+    pub count: u32,
+    pub rows: [u64; REQUEUE_ROWS / 64],
+}
+
+const _: () = assert!(size_of::<PrintRequeue>() == 56);
+
+impl PrintRequeue {
+    /// The message of `rows` (sorted or not); the rows that do not fit are left out.
+    pub fn of(seq: u64, t_ns: u64, rows: &[i32]) -> Self {
+        let first_row = rows.iter().copied().min().unwrap_or(0);
+        let mut m = Self {
+            seq,
+            t_ns,
+            first_row,
+            ..Self::default()
+        };
+        for &r in rows {
+            let k = (r - first_row) as usize;
+            if k < REQUEUE_ROWS && m.rows[k / 64] & (1 << (k % 64)) == 0 {
+                m.rows[k / 64] |= 1 << (k % 64);
+                m.count += 1;
+            }
+        }
+        m
+    }
+
+    /// Its rows, ascending.
+    pub fn row_list(&self) -> Vec<i32> {
+        (0..REQUEUE_ROWS)
+            .filter(|k| self.rows[k / 64] & (1 << (k % 64)) != 0)
+            .map(|k| self.first_row + k as i32)
+            .collect()
     }
 }
 
@@ -1085,6 +1140,7 @@ mod tests {
                 <CameraCommand as ZeroCopySend>::type_name(),
                 <VisionCommand as ZeroCopySend>::type_name(),
                 <VisionActive as ZeroCopySend>::type_name(),
+                <PrintRequeue as ZeroCopySend>::type_name(),
                 <ServoRequest as ZeroCopySend>::type_name(),
                 <ServoReply as ZeroCopySend>::type_name(),
                 <CupCentre as ZeroCopySend>::type_name(),
@@ -1096,6 +1152,14 @@ mod tests {
                 "{n}"
             );
         }
+    }
+
+    #[test]
+    fn a_requeue_carries_its_rows_once_each() {
+        let m = PrintRequeue::of(1, 2, &[7, 3, 3, 300, 258]);
+        assert_eq!(m.row_list(), vec![3, 7, 258]);
+        assert_eq!(m.count, 3);
+        assert!(PrintRequeue::of(1, 2, &[]).row_list().is_empty());
     }
 
     #[test]

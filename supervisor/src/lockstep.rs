@@ -62,6 +62,8 @@ pub struct Outcome {
     pub cups_total: usize,
     pub skipped: HashMap<String, usize>,
     pub printed: usize,
+    /// Rows passed over again at the end for cups print passed unplanned.
+    pub repassed: Vec<i32>,
 }
 
 /// sim-proc's part: the drive, the truth it publishes on its tick grid (to the renderer,
@@ -101,6 +103,18 @@ impl World {
 
 /// Runs the job of `config` to its end (or `max_s` of simulated time).
 pub fn run(config: &Config, lat: Latencies, lose: Option<DropFrame>, max_s: f64) -> Result<Outcome> {
+    run_with(config, lat, lose, None, max_s)
+}
+
+/// [`run`] with print-proc down from frame `print_down.0` to frame `print_down.1`: it sees
+/// nothing meanwhile (the fires it had sent go off), and starts again from its journal.
+pub fn run_with(
+    config: &Config,
+    lat: Latencies,
+    lose: Option<DropFrame>,
+    print_down: Option<(u64, u64)>,
+    max_s: f64,
+) -> Result<Outcome> {
     let ccfg = control_config_of(&config.control).map_err(|e| anyhow!(e))?;
     let job = job_config_of(&config.job).map_err(|e| anyhow!(e))?;
     let pcfg = print_config_of(&config.print).map_err(|e| anyhow!(e))?;
@@ -202,8 +216,27 @@ pub fn run(config: &Config, lat: Latencies, lose: Option<DropFrame>, max_s: f64)
             control.start(t_centres);
             started = true;
         }
+        let print_up = print_down.is_none_or(|(a, b)| k < a || k >= b);
+        if print_down.is_some_and(|(_, b)| k == b) {
+            // Restarted: what it knows is its journal.
+            actions.clear();
+            print = Scheduler::new(
+                pcfg,
+                geometry,
+                &job,
+                &print_proc::journal::records_of(journal.iter().cloned()),
+                &mut actions,
+            );
+            print.set_frame_size(config.camera.roi_size[0], config.camera.roi_size[1]);
+            journal.extend(actions.drain(..).filter_map(|a| match a {
+                Action::Journal(e) => Some(e),
+                Action::Fire(_) => None,
+            }));
+        }
         let out = if got {
-            print.on_centres(&set);
+            if print_up {
+                print.on_centres(&set);
+            }
             control.on_centres(&set, t_centres)
         } else {
             control.on_missed(t_centres)
@@ -224,7 +257,14 @@ pub fn run(config: &Config, lat: Latencies, lose: Option<DropFrame>, max_s: f64)
         // print-proc runs after control's state.
         let t_print = t_centres + 10_000;
         actions.clear();
-        print.on_state(&out.state, t_print, &mut actions);
+        if print_up {
+            print.on_state(&out.state, t_print, &mut actions);
+        }
+        // Rows with cups passed before print could plan them: control passes over them
+        // again at the end (print-proc → print/requeue → control-proc).
+        if let Some(rows) = print.requeue_rows() {
+            control.requeue(&rows);
+        }
         for a in actions.drain(..) {
             match a {
                 Action::Journal(e) => journal.push(e),
@@ -261,6 +301,7 @@ pub fn run(config: &Config, lat: Latencies, lose: Option<DropFrame>, max_s: f64)
         cups_total: tally.total,
         skipped: tally.skipped,
         printed: tally.printed,
+        repassed: control.repassed().iter().copied().collect(),
     })
 }
 

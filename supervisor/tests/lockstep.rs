@@ -192,3 +192,37 @@ fn a_nozzle_beside_the_camera_prints_where_the_cups_are() {
     let (rms, _, max) = lockstep::placement(&o.landings, false);
     assert!(max < 10.0 && rms < 2.0, "aim error rms {rms} max {max} µm");
 }
+
+#[test]
+fn cups_passed_while_print_was_down_are_printed_on_a_pass_over_their_rows_at_the_end() {
+    // print-proc down for 200 ms in the middle of the job (about 15 cups pass meanwhile),
+    // then started again from its journal.
+    let o = lockstep::run_with(&config(""), Latencies::default(), None, Some((900, 1100)), 60.0).expect("run");
+    assert_eq!(o.final_mode, shm_schema::control_mode::DONE, "{:?}", o.stop_reason);
+    assert!(
+        !o.repassed.is_empty(),
+        "no row passed over again; skipped {:?}",
+        o.skipped
+    );
+    assert!(
+        !o.skipped.contains_key("passed unplanned"),
+        "rows passed again {:?}, skipped {:?}",
+        o.repassed,
+        o.skipped
+    );
+    let skipped: usize = o.skipped.values().sum();
+    assert_eq!(o.printed + skipped, 200, "{:?}", o.skipped);
+    assert!(o.printed >= 190, "{} printed, skipped {:?}", o.printed, o.skipped);
+    let mut cups: Vec<_> = o.landings.iter().map(|l| (l.drop.fire.row, l.drop.fire.col)).collect();
+    cups.sort();
+    let n = cups.len();
+    cups.dedup();
+    assert_eq!(cups.len(), n, "a cup fired twice");
+    assert!(o.landings.iter().all(|l| !l.drop.double));
+    let (_, _, max) = lockstep::placement(&o.landings, false);
+    eprintln!(
+        "printed {}, skipped {:?}, rows passed again {:?}, aim max {max:.2} µm",
+        o.printed, o.skipped, o.repassed
+    );
+    assert!(max < 10.0, "aim error max {max} µm");
+}

@@ -332,6 +332,14 @@ fn print_run(name: &str, cfg: &TempFile, summary: &TempFile) -> Guard {
 /// Every one of the job's `total` cups printed or skipped with a reason, more than half
 /// printed, none fired twice; returns the cups printed.
 fn every_cup_accounted_for(s: &serde_json::Value, total: f64, text: &str) -> f64 {
+    let printed = every_cup_reported(s, total, text);
+    assert!(printed > 0.5 * total, "{text}");
+    printed
+}
+
+/// Every one of the job's `total` cups printed or skipped with a reason (a job stopped on
+/// a fault skips the rest), none fired twice; returns the cups printed.
+fn every_cup_reported(s: &serde_json::Value, total: f64, text: &str) -> f64 {
     let printed = f64_at(s, &["cups", "printed"]);
     let skipped: f64 = s["cups"]["skipped"]
         .as_object()
@@ -341,9 +349,88 @@ fn every_cup_accounted_for(s: &serde_json::Value, total: f64, text: &str) -> f64
         .sum();
     assert_eq!(f64_at(s, &["cups", "total"]), total, "{text}");
     assert_eq!(printed + skipped, total, "{text}");
-    assert!(printed > 0.5 * total, "{text}");
     assert_eq!(f64_at(s, &["cups", "double_fired"]), 0.0, "{text}");
     printed
+}
+
+/// A print job of rows 0 to `last_row` (20 cups each) that starts at the homed position
+/// (no homing: what a test does falls in the job), with its instance, configuration,
+/// summary and run folder (left behind by a failed test, for its post-mortem).
+struct Job {
+    name: String,
+    cfg: TempFile,
+    summary: TempFile,
+    out_dir: std::path::PathBuf,
+}
+
+impl Job {
+    fn at_home(tag: &str, last_row: u32) -> Self {
+        let out_dir = std::env::temp_dir().join(format!("servo-{tag}-runs-{}", std::process::id()));
+        let cfg = TempFile::new(
+            &format!("{tag}.toml"),
+            &format!(
+                "[run]\nout_dir = \"{}\"\n[job]\nrows = [0, {last_row}]\n[control.home]\nenabled = false\n",
+                out_dir.display()
+            ),
+        );
+        Self {
+            name: instance(tag),
+            cfg,
+            summary: TempFile::empty(&format!("{tag}.json")),
+            out_dir,
+        }
+    }
+
+    /// `servo run` of the job, with `extra` arguments.
+    fn start(&self, extra: &[&str]) -> Guard {
+        let mut args = vec![
+            "run",
+            "--instance",
+            &self.name,
+            "--config",
+            self.cfg.str(),
+            "--summary-json",
+            self.summary.str(),
+        ];
+        args.extend_from_slice(extra);
+        Guard::servo(&self.name, &args)
+    }
+
+    /// print-proc has printed `n` cups: the pid of `process` then (None: the run ended
+    /// first).
+    fn pid_once_printed(&self, servo: &mut Guard, n: u64, process: &str) -> Option<u32> {
+        wait_for("the cups printed, or the run's end", WATCHDOG, || {
+            if servo.exited() {
+                return Some(None);
+            }
+            let s = status_json(&self.name)?;
+            let print = pid_in_status(&s, "print-proc")?;
+            let items = s["processes"].as_array()?.iter().find(|p| p["pid"] == print)?["items"].as_u64()?;
+            (items >= n).then(|| pid_in_status(&s, process)).flatten().map(Some)
+        })
+    }
+
+    /// Waits for the run's end (a success); its summary, the summary's text and stderr.
+    fn end(&self, servo: &mut Guard) -> (serde_json::Value, String, String) {
+        let out = servo.wait_output(WATCHDOG);
+        let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+        assert_eq!(out.status.code(), Some(0), "servo run failed:\n{stderr}");
+        let text = std::fs::read_to_string(self.summary.path()).expect("the summary JSON");
+        let s: serde_json::Value = serde_json::from_str(&text).expect("summary parses");
+        (s, text, stderr)
+    }
+
+    /// Passed: the run folder goes, and no process of the instance is left.
+    fn clean(self) {
+        let _ = std::fs::remove_dir_all(&self.out_dir);
+        assert!(pids_of_instance(&self.name).is_empty());
+    }
+}
+
+/// The run ended before the test could do its part: its output.
+fn ended_early(servo: &mut Guard, what: &str) -> ! {
+    let out = servo.wait_output(WATCHDOG);
+    panic!("the run ended before {what}:\n{}", String::from_utf8_lossy(&out.stderr));
 }
 
 #[test]
@@ -412,42 +499,19 @@ fn a_print_run_does_the_job_and_accounts_for_every_cup() {
 fn a_print_proc_killed_mid_job_is_restarted_and_resumes_from_its_journal() {
     require_children();
     let _machine = chain_lock();
-    let name = instance("printkill");
-    let summary = TempFile::empty("printkill.json");
-    let out_dir = std::env::temp_dir().join(format!("servo-printkill-runs-{}", std::process::id()));
-    let cfg = TempFile::new(
-        "printkill.toml",
-        &format!(
-            "[run]\nout_dir = \"{}\"\n[job]\nrows = [0, 5]\n[control.home]\nenabled = false\n",
-            out_dir.display()
-        ),
-    );
-    let mut servo = print_run(&name, &cfg, &summary);
-    // Killed once it has fired some cups (a run that ends before is a failure, with its
-    // output).
-    let print = wait_for("print-proc printing, or the run's end", WATCHDOG, || {
-        if servo.exited() {
-            return Some(None);
-        }
-        let s = status_json(&name)?;
-        let pid = pid_in_status(&s, "print-proc")?;
-        let items = s["processes"].as_array()?.iter().find(|p| p["pid"] == pid)?["items"].as_u64()?;
-        (items >= 20).then_some(Some(pid))
-    });
-    let Some(print) = print else {
-        let out = servo.wait_output(WATCHDOG);
-        panic!(
-            "the run ended before print-proc printed 20 cups:\n{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+    let job = Job::at_home("printkill", 5);
+    let mut servo = job.start(&[]);
+    // Killed once it has fired some cups.
+    let Some(print) = job.pid_once_printed(&mut servo, 20, "print-proc") else {
+        ended_early(&mut servo, "print-proc printed 20 cups");
     };
     kill(print, libc::SIGKILL);
-    let out = servo.wait_output(WATCHDOG);
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(0), "servo run failed:\n{stderr}");
-    let text = std::fs::read_to_string(summary.path()).expect("the summary JSON");
-    let s: serde_json::Value = serde_json::from_str(&text).expect("summary parses");
+    let (s, text, stderr) = job.end(&mut servo);
     assert_eq!(s["job"]["control_mode"], "done", "{text}");
+    // The cups that passed while it was down (its restart takes 100 ms or more: 8 cups
+    // at 20 mm/s) were printed on a pass over their rows at the end.
+    assert!(stderr.contains("control-proc: passing over rows"), "{stderr}");
+    assert!(s["cups"]["skipped"].get("passed unplanned").is_none(), "{text}");
     let events = s["events"].as_array().expect("events");
     assert!(
         events
@@ -458,54 +522,26 @@ fn a_print_proc_killed_mid_job_is_restarted_and_resumes_from_its_journal() {
     // Every cup accounted for, none fired twice, no drop outside 10 µm.
     every_cup_accounted_for(&s, 120.0, &text);
     assert!(f64_at(&s, &["placement_um", "max"]) < 10.0, "{text}");
-    let _ = std::fs::remove_dir_all(&out_dir);
-    assert!(pids_of_instance(&name).is_empty());
+    job.clean();
 }
 
 #[test]
 fn control_camera_and_vision_killed_one_after_another_no_cup_is_misprinted_doubled_or_lost() {
     require_children();
     let _machine = chain_lock();
-    let name = instance("killall");
-    let summary = TempFile::empty("killall.json");
-    let out_dir = std::env::temp_dir().join(format!("servo-killall-runs-{}", std::process::id()));
-    // Started at the homed position (no homing): the kills fall in the job.
-    let cfg = TempFile::new(
-        "killall.toml",
-        &format!(
-            "[run]\nout_dir = \"{}\"\n[job]\nrows = [0, 5]\n[control.home]\nenabled = false\n",
-            out_dir.display()
-        ),
-    );
-    let mut servo = print_run(&name, &cfg, &summary);
+    let job = Job::at_home("killall", 5);
+    let mut servo = job.start(&[]);
     // Each killed with SIGKILL once print-proc has printed this many cups.
     for (victim, after) in [("control-proc", 15), ("camera-proc", 45), ("vision-proc-0", 75)] {
-        let pid = wait_for(
-            "the cups printed before the next kill, or the run's end",
-            WATCHDOG,
-            || {
-                if servo.exited() {
-                    return Some(None);
-                }
-                let s = status_json(&name)?;
-                let print = pid_in_status(&s, "print-proc")?;
-                let items = s["processes"].as_array()?.iter().find(|p| p["pid"] == print)?["items"].as_u64()?;
-                (items >= after).then(|| pid_in_status(&s, victim)).flatten().map(Some)
-            },
-        );
         // A job that ended early (a recovery it could not trust stops it on a fault) gets
         // no more kills; what it did is checked below all the same.
-        let Some(pid) = pid else {
+        let Some(pid) = job.pid_once_printed(&mut servo, after, victim) else {
             assert_ne!(victim, "control-proc", "the run ended before the first kill");
             break;
         };
         kill(pid, libc::SIGKILL);
     }
-    let out = servo.wait_output(WATCHDOG);
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(0), "servo run failed:\n{stderr}");
-    let text = std::fs::read_to_string(summary.path()).expect("the summary JSON");
-    let s: serde_json::Value = serde_json::from_str(&text).expect("summary parses");
+    let (s, text, stderr) = job.end(&mut servo);
     let events = s["events"].as_array().expect("events");
     // Each one killed was restarted once; control-proc took over from its checkpoint.
     let killed = events
@@ -531,57 +567,18 @@ fn control_camera_and_vision_killed_one_after_another_no_cup_is_misprinted_doubl
     } else {
         assert_eq!(mode, "fault", "{text}");
     }
-    let printed = f64_at(&s, &["cups", "printed"]);
-    let skipped: f64 = s["cups"]["skipped"]
-        .as_object()
-        .expect("skipped by reason")
-        .values()
-        .map(|v| v.as_f64().expect("a count"))
-        .sum();
-    assert_eq!(printed + skipped, 120.0, "{text}");
-    assert_eq!(f64_at(&s, &["cups", "double_fired"]), 0.0, "{text}");
+    every_cup_reported(&s, 120.0, &text);
     assert!(f64_at(&s, &["placement_um", "max"]) < 10.0, "{text}");
-    let _ = std::fs::remove_dir_all(&out_dir);
-    assert!(pids_of_instance(&name).is_empty());
+    job.clean();
 }
 
 #[test]
 fn chaos_mode_kills_processes_during_the_job_and_the_summary_counts_the_faults() {
     require_children();
     let _machine = chain_lock();
-    let name = instance("chaos");
-    let summary = TempFile::empty("chaos.json");
-    let out_dir = std::env::temp_dir().join(format!("servo-chaos-runs-{}", std::process::id()));
-    let cfg = TempFile::new(
-        "chaos.toml",
-        &format!(
-            "[run]\nout_dir = \"{}\"\n[job]\nrows = [0, 5]\n[control.home]\nenabled = false\n",
-            out_dir.display()
-        ),
-    );
-    let mut servo = Guard::servo(
-        &name,
-        &[
-            "run",
-            "--instance",
-            &name,
-            "--config",
-            cfg.str(),
-            "--summary-json",
-            summary.str(),
-            "--chaos",
-            "5",
-            "--chaos-kills",
-            "4",
-            "--chaos-interval-ms",
-            "300",
-        ],
-    );
-    let out = servo.wait_output(WATCHDOG);
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(0), "servo run failed:\n{stderr}");
-    let text = std::fs::read_to_string(summary.path()).expect("the summary JSON");
-    let s: serde_json::Value = serde_json::from_str(&text).expect("summary parses");
+    let job = Job::at_home("chaos", 5);
+    let mut servo = job.start(&["--chaos", "5", "--chaos-kills", "4", "--chaos-interval-ms", "300"]);
+    let (s, text, _) = job.end(&mut servo);
     let events = s["events"].as_array().expect("events");
     let kills = events
         .iter()
@@ -602,20 +599,11 @@ fn chaos_mode_kills_processes_during_the_job_and_the_summary_counts_the_faults()
     // one); either way every cup printed or reported, none twice, no drop outside 10 µm.
     let mode = s["job"]["control_mode"].as_str().unwrap_or_default();
     assert!(mode == "done" || mode == "fault", "{text}");
-    let printed = f64_at(&s, &["cups", "printed"]);
-    let skipped: f64 = s["cups"]["skipped"]
-        .as_object()
-        .expect("skipped by reason")
-        .values()
-        .map(|v| v.as_f64().expect("a count"))
-        .sum();
-    assert_eq!(printed + skipped, 120.0, "{text}");
-    assert_eq!(f64_at(&s, &["cups", "double_fired"]), 0.0, "{text}");
+    let printed = every_cup_reported(&s, 120.0, &text);
     if printed > 0.0 {
         assert!(f64_at(&s, &["placement_um", "max"]) < 10.0, "{text}");
     }
-    let _ = std::fs::remove_dir_all(&out_dir);
-    assert!(pids_of_instance(&name).is_empty());
+    job.clean();
 }
 
 /// The frames control went without a centre set are the camera's own losses: a vision
@@ -633,43 +621,14 @@ fn no_frame_without_centres_but_the_cameras(s: &serde_json::Value, text: &str) {
 fn the_active_vision_proc_killed_mid_job_control_fails_over_without_a_frame() {
     require_children();
     let _machine = chain_lock();
-    let name = instance("failover");
-    let summary = TempFile::empty("failover.json");
-    let out_dir = std::env::temp_dir().join(format!("servo-failover-runs-{}", std::process::id()));
-    let cfg = TempFile::new(
-        "failover.toml",
-        &format!(
-            "[run]\nout_dir = \"{}\"\n[job]\nrows = [0, 5]\n[control.home]\nenabled = false\n",
-            out_dir.display()
-        ),
-    );
-    let mut servo = print_run(&name, &cfg, &summary);
-    let vision = wait_for("print-proc printing, or the run's end", WATCHDOG, || {
-        if servo.exited() {
-            return Some(None);
-        }
-        let s = status_json(&name)?;
-        let print = pid_in_status(&s, "print-proc")?;
-        let items = s["processes"].as_array()?.iter().find(|p| p["pid"] == print)?["items"].as_u64()?;
-        (items >= 30)
-            .then(|| pid_in_status(&s, "vision-proc-0"))
-            .flatten()
-            .map(Some)
-    });
-    let Some(vision) = vision else {
-        let out = servo.wait_output(WATCHDOG);
-        panic!(
-            "the run ended before the kill:\n{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+    let job = Job::at_home("failover", 5);
+    let mut servo = job.start(&[]);
+    let Some(vision) = job.pid_once_printed(&mut servo, 30, "vision-proc-0") else {
+        ended_early(&mut servo, "the kill");
     };
     // Instance 0 is active (servo names it first); instance 1 stands by.
     kill(vision, libc::SIGKILL);
-    let out = servo.wait_output(WATCHDOG);
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(0), "servo run failed:\n{stderr}");
-    let text = std::fs::read_to_string(summary.path()).expect("the summary JSON");
-    let s: serde_json::Value = serde_json::from_str(&text).expect("summary parses");
+    let (s, text, _) = job.end(&mut servo);
     let events = s["events"].as_array().expect("events");
     let said = |process: &str, what: &str| {
         events
@@ -682,43 +641,21 @@ fn the_active_vision_proc_killed_mid_job_control_fails_over_without_a_frame() {
     no_frame_without_centres_but_the_cameras(&s, &text);
     every_cup_accounted_for(&s, 120.0, &text);
     assert!(f64_at(&s, &["placement_um", "max"]) < 10.0, "{text}");
-    let _ = std::fs::remove_dir_all(&out_dir);
-    assert!(pids_of_instance(&name).is_empty());
+    job.clean();
 }
 
 #[test]
 fn swap_vision_switches_control_to_a_new_algorithm_mid_job_and_a_broken_one_changes_nothing() {
     require_children();
     let _machine = chain_lock();
-    let name = instance("swap");
-    let summary = TempFile::empty("swap.json");
-    let out_dir = std::env::temp_dir().join(format!("servo-swap-runs-{}", std::process::id()));
-    let cfg = TempFile::new(
-        "swap.toml",
-        &format!(
-            "[run]\nout_dir = \"{}\"\n[job]\nrows = [0, 31]\n[control.home]\nenabled = false\n",
-            out_dir.display()
-        ),
-    );
+    let job = Job::at_home("swap", 31);
+    let name = job.name.clone();
     // Without a run there is nothing to swap.
     let none = servo_output(&["swap-vision", "--instance", &name, "--algo", "cog"]);
     assert_eq!(none.status.code(), Some(1), "{none:?}");
-    let mut servo = print_run(&name, &cfg, &summary);
-    let servoing = wait_for("print-proc printing, or the run's end", WATCHDOG, || {
-        if servo.exited() {
-            return Some(false);
-        }
-        let s = status_json(&name)?;
-        let print = pid_in_status(&s, "print-proc")?;
-        let items = s["processes"].as_array()?.iter().find(|p| p["pid"] == print)?["items"].as_u64()?;
-        (items >= 10).then_some(true)
-    });
-    if !servoing {
-        let out = servo.wait_output(WATCHDOG);
-        panic!(
-            "the run ended before the swap:\n{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+    let mut servo = job.start(&[]);
+    if job.pid_once_printed(&mut servo, 10, "print-proc").is_none() {
+        ended_early(&mut servo, "the swap");
     }
     let swap = |extra: &[&str]| -> (Option<i32>, serde_json::Value, String) {
         let mut args = vec!["swap-vision", "--instance", &name, "--json"];
@@ -751,11 +688,7 @@ fn swap_vision_switches_control_to_a_new_algorithm_mid_job_and_a_broken_one_chan
             .unwrap_or_else(|| panic!("{old} not in {s}"));
         assert_eq!(p["state"], "stopped", "{s}");
     }
-    let out = servo.wait_output(WATCHDOG);
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(0), "servo run failed:\n{stderr}");
-    let text = std::fs::read_to_string(summary.path()).expect("the summary JSON");
-    let s: serde_json::Value = serde_json::from_str(&text).expect("summary parses");
+    let (s, text, _) = job.end(&mut servo);
     let events = s["events"].as_array().expect("events");
     let source = format!("centres from vision-proc-{active}");
     assert!(
@@ -780,8 +713,7 @@ fn swap_vision_switches_control_to_a_new_algorithm_mid_job_and_a_broken_one_chan
     no_frame_without_centres_but_the_cameras(&s, &text);
     every_cup_accounted_for(&s, 640.0, &text);
     assert!(f64_at(&s, &["placement_um", "max"]) < 10.0, "{text}");
-    let _ = std::fs::remove_dir_all(&out_dir);
-    assert!(pids_of_instance(&name).is_empty());
+    job.clean();
     servo_runtime::ipc::cleanup_dead_nodes();
     assert!(
         servo_runtime::ipc::services_of(&name).is_empty(),

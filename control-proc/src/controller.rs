@@ -1128,15 +1128,22 @@ impl Controller {
                 self.stopped_for = Some(Stop::Blind);
             }
         }
-        if let Some(ramp) = &self.stop_ramp {
-            if t_act as f64 > ramp.t0_ns as f64 + ramp.dur_s * 1e9 + 20e6 {
-                self.mode = if self.recover.is_some() {
-                    control_mode::RECOVER
-                } else if self.stopped_for.is_some() {
-                    control_mode::FAULT
-                } else {
-                    control_mode::DONE
-                };
+        let ramp_over = self
+            .stop_ramp
+            .as_ref()
+            .is_some_and(|ramp| t_act as f64 > ramp.t0_ns as f64 + ramp.dur_s * 1e9 + 20e6);
+        if ramp_over {
+            self.mode = if self.recover.is_some() {
+                control_mode::RECOVER
+            } else if self.stopped_for.is_some() {
+                control_mode::FAULT
+            } else if self.mode != control_mode::DONE && self.repass(now_ns) {
+                // Stopped on the way to the end (nothing of the job left to resume): the
+                // requeued rows are still to pass over.
+                self.stop_ramp = None;
+                control_mode::SERVO
+            } else {
+                control_mode::DONE
             }
         }
         let mut force = [0.0; 2];

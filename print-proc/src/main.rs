@@ -79,6 +79,7 @@ fn run(cli: &Cli) -> Result<()> {
     // Kept as history: a restarted control-proc learns the rows to pass over again.
     let requeue = Outlet::<PrintRequeue>::new(&node, instance, service::PRINT_REQUEUE)?;
     let mut requeue_seq = 0u64;
+    let mut next_connect_ns = 0u64;
     let mut health = Reporter::new(&node, instance, process_kind::PRINT, 0, rt.core_i32())?;
     health.set_state(now_ns(), process_state::WAITING);
 
@@ -147,6 +148,13 @@ fn run(cli: &Cli) -> Result<()> {
             if !any && !states.has_samples() {
                 break;
             }
+        }
+        // The requeue is kept as history; a control-proc started since gets it when the
+        // publisher next looks for subscribers.
+        let now = now_ns();
+        if now >= next_connect_ns {
+            requeue.update_connections()?;
+            next_connect_ns = now + 20_000_000;
         }
         let tally = scheduler.tally();
         health.health.items = tally.printed as u64;

@@ -808,6 +808,9 @@ fn chaos_step(st: &mut State) {
 
 fn housekeeping(ports: &Ports, st: &mut State) {
     poll_children(ports, st);
+    // The active vision instance is kept as history: a process started since (a restarted
+    // control-proc or print-proc) gets it when the publisher next looks for subscribers.
+    let _ = ports.active.update_connections();
     let now = now_ns();
     // Centres that stop while the camera runs.
     let camera_running = st

@@ -251,6 +251,8 @@ fn run(cli: &Cli) -> Result<()> {
     let mut selector = Selector::new((config.vision.failover_us * 1e3) as u64);
     selector.skip_to(last_seq);
     let mut batch: Vec<CentreSet> = Vec::with_capacity(64);
+    // Rows print-proc asked to pass over again (kept: a take-over replaces the controller).
+    let mut requeued: Vec<i32> = Vec::new();
     loop {
         let mut missed = false;
         let on_event = |id: WaitSetAttachmentId<Svc>| {
@@ -278,7 +280,10 @@ fn run(cli: &Cli) -> Result<()> {
                 selector.set_rule(rule);
             }
             while let Some(r) = requeue.recv()? {
-                control.requeue(&r.row_list());
+                requeued.extend(r.row_list());
+                requeued.sort_unstable();
+                requeued.dedup();
+                control.requeue(&requeued);
             }
             while let Some(set) = centres.recv()? {
                 selector.offer(set, now_ns(), |s| batch.push(s));
@@ -303,6 +308,7 @@ fn run(cli: &Cli) -> Result<()> {
                     let roi = [f64::from(set.offset_x), f64::from(set.offset_y)];
                     control = Controller::take_over(ccfg, Geometry::default(), &job, period_ns, &st, roi)
                         .map_err(|e| anyhow!("job: {e}"))?;
+                    control.requeue(&requeued);
                     take_over = None;
                     started = true;
                     health.set_state(now, process_state::RUNNING);

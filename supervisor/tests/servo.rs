@@ -505,11 +505,14 @@ fn a_print_proc_killed_mid_job_is_restarted_and_resumes_from_its_journal() {
     let Some(print) = job.pid_once_printed(&mut servo, 20, "print-proc") else {
         ended_early(&mut servo, "print-proc printed 20 cups");
     };
+    // Held off the CPU for 200 ms first (15 cups pass at 20 mm/s: a restart alone can
+    // take 50 ms, and no cup pass), then killed.
+    kill(print, libc::SIGSTOP);
+    std::thread::sleep(Duration::from_millis(200));
     kill(print, libc::SIGKILL);
     let (s, text, stderr) = job.end(&mut servo);
     assert_eq!(s["job"]["control_mode"], "done", "{text}");
-    // The cups that passed while it was down (its restart takes 100 ms or more: 8 cups
-    // at 20 mm/s) were printed on a pass over their rows at the end.
+    // The cups that passed meanwhile were printed on a pass over their rows at the end.
     assert!(stderr.contains("control-proc: passing over rows"), "{stderr}");
     assert!(s["cups"]["skipped"].get("passed unplanned").is_none(), "{text}");
     let events = s["events"].as_array().expect("events");

@@ -20,8 +20,10 @@ const STOP_NS: u64 = 2_000_000_000;
 
 /// Nice value of a vision instance while it starts: its start-up (40–55 ms of CPU here,
 /// page faults and zeroed memory) at nice 0 held control off for over 5 ms on this 2-core
-/// machine, and the drive's watchdog braked the stage.
-const START_NICE: i32 = 10;
+/// machine, and the drive's watchdog braked the stage; at nice 10 a drop landed 10.4 µm
+/// off while the new standby started (control's loop held off); at 19 it takes the CPU
+/// the loop leaves.
+const START_NICE: i32 = 19;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Step {
@@ -247,9 +249,61 @@ fn settle(st: &mut State, i: usize) {
     }
 }
 
-/// Stops an old instance: lowest priority first (its exit frees memory), then SIGTERM;
-/// no restart.
-fn retire(st: &mut State, i: usize) {
+/// Instance `i` is going (it died, or is stopped): if it is the active one, another that
+/// runs is named active from the next frame: one like the swap's candidate (or like `i`
+/// without a swap), not of the generation a swap replaces, where there is the choice.
+fn fail_over(ports: &Ports, st: &mut State, i: usize, why: &str) {
+    let gone = st.children[i].spec.id;
+    let next = st.last_set_seq + 1;
+    if st.active.for_frame(next) != gone {
+        return;
+    }
+    let like = st
+        .swap
+        .as_ref()
+        .filter(|s| !s.before_switch())
+        .map_or(i, |s| s.candidate);
+    let same = |k: usize| {
+        let (a, b) = (&st.children[k].spec, &st.children[like].spec);
+        a.path == b.path && algo_arg(&a.args) == algo_arg(&b.args)
+    };
+    let old = |k: usize| {
+        st.swap
+            .as_ref()
+            .is_some_and(|s| !s.before_switch() && (s.old_active.contains(&k) || s.old_standby.contains(&k)))
+    };
+    let mut standby: Vec<usize> = st
+        .children
+        .iter()
+        .enumerate()
+        .filter(|(k, c)| {
+            *k != i
+                && c.spec.kind == Some(process_kind::VISION)
+                && c.phase == Phase::Running
+                && !st.swap.as_ref().is_some_and(|s| s.before_switch() && s.candidate == *k)
+        })
+        .map(|(k, _)| k)
+        .collect();
+    standby.sort_by_key(|&k| (!same(k), old(k)));
+    if let Some(&k) = standby.first() {
+        let (id, name, pid) = (
+            st.children[k].spec.id,
+            st.children[k].spec.name.clone(),
+            st.children[k].pid,
+        );
+        publish_active(ports, st, id, next);
+        st.event(
+            &name,
+            pid,
+            format!("active from frame {next} (vision-proc-{gone} {why})"),
+        );
+    }
+}
+
+/// Stops an old instance: another named active first if it is the active one, lowest
+/// priority (its exit frees memory), then SIGTERM; no restart.
+fn retire(ports: &Ports, st: &mut State, i: usize) {
+    fail_over(ports, st, i, "stopped");
     let _ = children::renice(st.children[i].pid, 19);
     st.children[i].terminate();
     st.pending_restarts.retain(|(k, _)| *k != i);
@@ -343,7 +397,7 @@ fn give_up(ports: &Ports, st: &mut State, why: &str) {
         return;
     };
     for i in s.new_ones() {
-        retire(st, i);
+        retire(ports, st, i);
     }
     let f = s.agreement.figures();
     st.event("servo", std::process::id(), format!("swap failed: {why}"));
@@ -376,42 +430,7 @@ pub(super) fn on_vision_death(ports: &Ports, st: &mut State, i: usize, what: &st
         give_up(ports, st, &format!("{name} {what} before the switch"));
         return true;
     }
-    let dead = st.children[i].spec.id;
-    let next = st.last_set_seq + 1;
-    if st.active.for_frame(next) != dead {
-        return false;
-    }
-    // Prefer an instance running the dead one's algorithm (and binary).
-    let same = |k: usize| {
-        let (a, b) = (&st.children[k].spec, &st.children[i].spec);
-        a.path == b.path && algo_arg(&a.args) == algo_arg(&b.args)
-    };
-    let mut standby: Vec<usize> = st
-        .children
-        .iter()
-        .enumerate()
-        .filter(|(k, c)| {
-            *k != i
-                && c.spec.kind == Some(process_kind::VISION)
-                && c.phase == Phase::Running
-                && !st.swap.as_ref().is_some_and(|s| s.before_switch() && s.candidate == *k)
-        })
-        .map(|(k, _)| k)
-        .collect();
-    standby.sort_by_key(|&k| !same(k));
-    if let Some(&k) = standby.first() {
-        let (id, name, pid) = (
-            st.children[k].spec.id,
-            st.children[k].spec.name.clone(),
-            st.children[k].pid,
-        );
-        publish_active(ports, st, id, next);
-        st.event(
-            &name,
-            pid,
-            format!("active from frame {next} (vision-proc-{dead} died)"),
-        );
-    }
+    fail_over(ports, st, i, "died");
     false
 }
 
@@ -493,7 +512,7 @@ pub(super) fn step(ports: &Ports, st: &mut State) {
             let (old_active, n, algorithm, binary) =
                 (s.old_active.clone(), s.old_standby.len(), s.algorithm, s.binary.clone());
             for i in old_active {
-                retire(st, i);
+                retire(ports, st, i);
             }
             let mut new_standby = Vec::new();
             let mut failed = Vec::new();
@@ -529,7 +548,7 @@ pub(super) fn step(ports: &Ports, st: &mut State) {
                 }
             }
             for i in old {
-                retire(st, i);
+                retire(ports, st, i);
             }
             if let Some(s) = st.swap.as_mut() {
                 s.step = Step::Stopping {

@@ -512,9 +512,13 @@ fn a_print_proc_killed_mid_job_is_restarted_and_resumes_from_its_journal() {
     kill(print, libc::SIGKILL);
     let (s, text, stderr) = job.end(&mut servo);
     assert_eq!(s["job"]["control_mode"], "done", "{text}");
-    // The cups that passed meanwhile were printed on a pass over their rows at the end.
-    assert!(stderr.contains("control-proc: passing over rows"), "{stderr}");
+    // The cups that passed meanwhile were printed: on a pass over their rows at the end,
+    // or on the pass resumed after a stop (its restart's start-up can hold control off
+    // long enough for the drive's watchdog to brake the stage).
     assert!(s["cups"]["skipped"].get("passed unplanned").is_none(), "{text}");
+    if f64_at(&s, &["faults", "job_resumed"]) == 0.0 {
+        assert!(stderr.contains("control-proc: passing over rows"), "{stderr}");
+    }
     let events = s["events"].as_array().expect("events");
     assert!(
         events

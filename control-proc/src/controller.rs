@@ -516,6 +516,11 @@ impl Controller {
             .extend(rows.iter().copied().filter(|r| (job[0]..=job[1]).contains(r)));
     }
 
+    /// The rows requeued so far (a controller taking over is given them).
+    pub fn requeued(&self) -> &BTreeSet<i32> {
+        &self.requeued
+    }
+
     /// The rows passed over again so far.
     pub fn repassed(&self) -> &BTreeSet<i32> {
         &self.repassed

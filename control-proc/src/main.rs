@@ -251,8 +251,6 @@ fn run(cli: &Cli) -> Result<()> {
     let mut selector = Selector::new((config.vision.failover_us * 1e3) as u64);
     selector.skip_to(last_seq);
     let mut batch: Vec<CentreSet> = Vec::with_capacity(64);
-    // Rows print-proc asked to pass over again (kept: a take-over replaces the controller).
-    let mut requeued: Vec<i32> = Vec::new();
     loop {
         let mut missed = false;
         let on_event = |id: WaitSetAttachmentId<Svc>| {
@@ -280,10 +278,7 @@ fn run(cli: &Cli) -> Result<()> {
                 selector.set_rule(rule);
             }
             while let Some(r) = requeue.recv()? {
-                requeued.extend(r.row_list());
-                requeued.sort_unstable();
-                requeued.dedup();
-                control.requeue(&requeued);
+                control.requeue(&r.row_list());
             }
             while let Some(set) = centres.recv()? {
                 selector.offer(set, now_ns(), |s| batch.push(s));
@@ -306,6 +301,8 @@ fn run(cli: &Cli) -> Result<()> {
                         continue;
                     }
                     let roi = [f64::from(set.offset_x), f64::from(set.offset_y)];
+                    // The rows to pass over again came to the controller it replaces.
+                    let requeued: Vec<i32> = control.requeued().iter().copied().collect();
                     control = Controller::take_over(ccfg, Geometry::default(), &job, period_ns, &st, roi)
                         .map_err(|e| anyhow!("job: {e}"))?;
                     control.requeue(&requeued);

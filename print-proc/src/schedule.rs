@@ -468,7 +468,6 @@ impl Scheduler {
             .filter(|c| c.status == Status::Pending && c.last_reason == Reason::Passed)
             .map(|c| c.row)
             .collect();
-        rows.dedup();
         rows.sort_unstable();
         rows.dedup();
         Some(rows)

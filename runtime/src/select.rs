@@ -77,13 +77,7 @@ impl Selector {
         }
         if set.instance == self.rule.for_frame(set.seq) {
             // Earlier frames the active instance skipped: their standby sets first.
-            while let Some((h, _)) = self.held.front() {
-                if h.seq >= set.seq {
-                    break;
-                }
-                let (h, _) = self.held.pop_front().unwrap_or((set, now_ns));
-                self.take_standby(h, &mut take);
-            }
+            self.take_through(set.seq - 1, &mut take);
             self.held.retain(|(h, _)| h.seq != set.seq);
             self.last_taken = set.seq;
             self.active_algorithm = Some(set.algorithm);

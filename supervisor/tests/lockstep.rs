@@ -26,11 +26,9 @@ fn the_same_seed_gives_the_same_print_twice() {
     assert_ne!(a.landings, d.landings);
 }
 
-#[test]
-fn the_default_job_is_printed_or_accounted_for_and_no_cup_twice() {
-    let o = lockstep::run(&config(""), Latencies::default(), None, 60.0).expect("run");
-    assert_eq!(o.final_mode, shm_schema::control_mode::DONE, "{:?}", o.stop_reason);
-    assert_eq!(o.cups_total, 200);
+/// The default job's 200 cups printed or skipped with a reason, at least 190 printed, no
+/// cup fired twice, no drop doubled.
+fn the_default_job_printed_once_each(o: &lockstep::Outcome) {
     let skipped: usize = o.skipped.values().sum();
     assert_eq!(o.printed + skipped, 200, "{:?}", o.skipped);
     assert!(o.printed >= 190, "{} printed, skipped {:?}", o.printed, o.skipped);
@@ -39,7 +37,16 @@ fn the_default_job_is_printed_or_accounted_for_and_no_cup_twice() {
     let n = cups.len();
     cups.dedup();
     assert_eq!(cups.len(), n, "a cup fired twice");
-    assert!(o.landings.iter().all(|l| !l.drop.double && !l.drop.fire.late));
+    assert!(o.landings.iter().all(|l| !l.drop.double));
+}
+
+#[test]
+fn the_default_job_is_printed_or_accounted_for_and_no_cup_twice() {
+    let o = lockstep::run(&config(""), Latencies::default(), None, 60.0).expect("run");
+    assert_eq!(o.final_mode, shm_schema::control_mode::DONE, "{:?}", o.stop_reason);
+    assert_eq!(o.cups_total, 200);
+    the_default_job_printed_once_each(&o);
+    assert!(o.landings.iter().all(|l| !l.drop.fire.late));
     // Every drop inside the 10 µm that makes a good display.
     let (rms, _, max) = lockstep::placement(&o.landings, false);
     assert!(max < 10.0 && rms < 2.0, "aim error rms {rms} max {max} µm");
@@ -210,15 +217,7 @@ fn cups_passed_while_print_was_down_are_printed_on_a_pass_over_their_rows_at_the
         o.repassed,
         o.skipped
     );
-    let skipped: usize = o.skipped.values().sum();
-    assert_eq!(o.printed + skipped, 200, "{:?}", o.skipped);
-    assert!(o.printed >= 190, "{} printed, skipped {:?}", o.printed, o.skipped);
-    let mut cups: Vec<_> = o.landings.iter().map(|l| (l.drop.fire.row, l.drop.fire.col)).collect();
-    cups.sort();
-    let n = cups.len();
-    cups.dedup();
-    assert_eq!(cups.len(), n, "a cup fired twice");
-    assert!(o.landings.iter().all(|l| !l.drop.double));
+    the_default_job_printed_once_each(&o);
     let (_, _, max) = lockstep::placement(&o.landings, false);
     eprintln!(
         "printed {}, skipped {:?}, rows passed again {:?}, aim max {max:.2} µm",

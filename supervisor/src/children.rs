@@ -99,8 +99,8 @@ pub struct Supervised {
     pub cpu_ns: u64,
     /// Killed with SIGKILL after the stop timeout.
     pub killed: bool,
-    /// It reported one of its ready states at some point.
-    pub was_ready: bool,
+    /// When it first reported one of its ready states, ns.
+    pub ready_ns: Option<u64>,
     tail: Arc<Mutex<VecDeque<String>>>,
     threads: Vec<JoinHandle<()>>,
 }
@@ -233,7 +233,7 @@ pub fn spawn(spec: ChildSpec, mask: BaseMask) -> Result<Supervised> {
         health: None,
         cpu_ns: 0,
         killed: false,
-        was_ready: phase == Phase::Running,
+        ready_ns: (phase == Phase::Running).then(now_ns),
         tail,
         threads,
     })
@@ -311,7 +311,7 @@ impl Supervised {
         self.health = Some((*h, received_ns));
         if self.phase == Phase::Starting && self.ready() {
             self.phase = Phase::Running;
-            self.was_ready = true;
+            self.ready_ns.get_or_insert(received_ns);
         }
         true
     }

@@ -4,8 +4,14 @@
 //! A child that dies before it was ever ready (a bad configuration, a missing device, a
 //! binary that cannot start) is not restarted: starting it again would fail the same way.
 //! One that dies after it ran is restarted after a backoff that doubles with each restart
-//! in a row (from `backoff_ms`, capped at `backoff_max_ms`; a child that then runs for
-//! `stable_s` starts the doubling over), and at most `budget` times within `window_s`.
+//! in a row (from `backoff_ms`, capped at `backoff_max_ms`; a child that ran for `stable_s`
+//! after it got ready starts the doubling over), and at most `budget` times within
+//! `window_s`.
+//!
+//! Stability is counted from ready, not from the spawn: a crash loop is a process that dies
+//! on its first frames, and one that did its work for a while and was then killed is not one
+//! (under `--chaos`, with kills a few hundred ms apart, counting from the spawn over a
+//! second doubled one vision-proc's backoff to 640 ms and its recovery to 720 ms).
 
 use std::collections::VecDeque;
 
@@ -21,15 +27,15 @@ pub struct RestartPolicy {
 impl Default for RestartPolicy {
     fn default() -> Self {
         // The first restart comes quickly (the job is waiting: control's blind limit is
-        // 50 ms); a process that keeps dying soon after its start waits longer each time,
-        // and ten within a minute is a fault, not bad luck. One second of running is a
-        // stable run: a crash then is a new one.
+        // 50 ms); a process that keeps dying soon after it got ready waits longer each
+        // time, and ten within a minute is a fault, not bad luck. A quarter of a second of
+        // work (250 frames) is a stable run: a crash then is a new one.
         Self {
             backoff_ms: 10.0,
             backoff_max_ms: 1_000.0,
             budget: 10,
             window_s: 60.0,
-            stable_s: 1.0,
+            stable_s: 0.25,
         }
     }
 }
@@ -54,15 +60,15 @@ pub struct Restarts {
 }
 
 impl Restarts {
-    /// The child, started at `started_ns`, exited at `now_ns`; `was_ready`: it reported
-    /// ready at some point.
-    pub fn on_exit(&mut self, p: &RestartPolicy, now_ns: u64, started_ns: u64, was_ready: bool) -> Decision {
-        if !was_ready {
+    /// The child exited at `now_ns`; `ready_ns`: when it first reported ready, `None` if it
+    /// never did.
+    pub fn on_exit(&mut self, p: &RestartPolicy, now_ns: u64, ready_ns: Option<u64>) -> Decision {
+        let Some(ready_ns) = ready_ns else {
             return Decision::GiveUp(
                 "it exited before it was ready: a configuration or start-up error, not retried".into(),
             );
-        }
-        if now_ns.saturating_sub(started_ns) as f64 >= p.stable_s * 1e9 {
+        };
+        if now_ns.saturating_sub(ready_ns) as f64 >= p.stable_s * 1e9 {
             self.in_a_row = 0;
         }
         let window_ns = (p.window_s * 1e9) as u64;
@@ -116,7 +122,7 @@ mod tests {
         let mut t = 100 * S;
         let mut delays = Vec::new();
         for _ in 0..4 {
-            match r.on_exit(&p, t, t - S, true) {
+            match r.on_exit(&p, t, Some(t - S)) {
                 Decision::RestartAt { t_ns, .. } => delays.push((t_ns - t) / MS),
                 d => panic!("{d:?}"),
             }
@@ -126,7 +132,7 @@ mod tests {
         // A run of 10 s: the doubling starts over.
         t += 30 * S;
         assert_eq!(
-            r.on_exit(&p, t, t - 11 * S, true),
+            r.on_exit(&p, t, Some(t - 11 * S)),
             Decision::RestartAt {
                 t_ns: t + 20 * MS,
                 n: 5
@@ -137,11 +143,40 @@ mod tests {
         let p = RestartPolicy { budget: 100, ..p };
         let mut last = 0;
         for k in 0..12 {
-            if let Decision::RestartAt { t_ns, .. } = r.on_exit(&p, k * S, k * S, true) {
+            if let Decision::RestartAt { t_ns, .. } = r.on_exit(&p, k * S, Some(k * S)) {
                 last = t_ns - k * S;
             }
         }
         assert_eq!(last, 2_000 * MS);
+    }
+
+    #[test]
+    fn stability_counts_from_ready_not_from_the_spawn() {
+        let p = RestartPolicy {
+            stable_s: 0.25,
+            budget: 100,
+            ..policy()
+        };
+        let mut r = Restarts::default();
+        let mut delays = Vec::new();
+        // Killed 0.3 s after ready each time (the spawn 0.5 s before that): no doubling.
+        for k in 1..=4 {
+            let t = k * S;
+            if let Decision::RestartAt { t_ns, .. } = r.on_exit(&p, t, Some(t - 300 * MS)) {
+                delays.push((t_ns - t) / MS);
+            }
+        }
+        assert_eq!(delays, [20, 20, 20, 20]);
+        // Dying 50 ms after ready, again and again, is a crash loop (the restart before the
+        // first of them counts: it did not give a stable run).
+        delays.clear();
+        for k in 5..=8 {
+            let t = k * S;
+            if let Decision::RestartAt { t_ns, .. } = r.on_exit(&p, t, Some(t - 50 * MS)) {
+                delays.push((t_ns - t) / MS);
+            }
+        }
+        assert_eq!(delays, [40, 80, 160, 320]);
     }
 
     #[test]
@@ -150,18 +185,18 @@ mod tests {
         let mut r = Restarts::default();
         for k in 0..5 {
             assert!(matches!(
-                r.on_exit(&p, (k + 1) * S, k * S, true),
+                r.on_exit(&p, (k + 1) * S, Some(k * S)),
                 Decision::RestartAt { .. }
             ));
         }
-        assert!(matches!(r.on_exit(&p, 6 * S, 5 * S, true), Decision::GiveUp(_)));
+        assert!(matches!(r.on_exit(&p, 6 * S, Some(5 * S)), Decision::GiveUp(_)));
         // A minute after the first restarts the budget is back.
         assert!(matches!(
-            r.on_exit(&p, 62 * S, 61 * S, true),
+            r.on_exit(&p, 62 * S, Some(61 * S)),
             Decision::RestartAt { .. }
         ));
         let mut r = Restarts::default();
-        match r.on_exit(&p, S, 0, false) {
+        match r.on_exit(&p, S, None) {
             Decision::GiveUp(why) => assert!(why.contains("before it was ready"), "{why}"),
             d => panic!("{d:?}"),
         }

@@ -658,7 +658,7 @@ fn watch_children(ports: &Ports, st: &mut State) {
             st.restarts
                 .entry(name.clone())
                 .or_default()
-                .on_exit(&policy, now_ns(), c.started_ns, c.was_ready)
+                .on_exit(&policy, now_ns(), c.ready_ns)
         });
         match decision {
             Some(Decision::RestartAt { t_ns, n }) => {
@@ -1115,7 +1115,7 @@ fn stop_child(ports: &Ports, st: &mut State, i: usize) {
     }
     let c = &st.children[i];
     let (name, pid, status, killed) = (c.spec.name.clone(), c.pid, c.exit_text(), c.killed);
-    let term_before_ready = !c.was_ready && c.exit.as_ref().and_then(|x| x.signal()) == Some(libc::SIGTERM);
+    let term_before_ready = c.ready_ns.is_none() && c.exit.as_ref().and_then(|x| x.signal()) == Some(libc::SIGTERM);
     if term_before_ready {
         // Stopped (a Ctrl-C during the start) before it had set up its signal handling:
         // the default action of SIGTERM is what it got, not a failure of the child.

@@ -407,7 +407,12 @@ impl Detector {
             self.tile_split[t] = otsu(&self.hist[t]).filter(|s| s.separability > 0.5);
         }
         // A tile without two populations (all bank, all cup, a defect) takes the frame's
-        // split; so does one whose populations are much closer than the typical tile's.
+        // split; so does one whose populations are much closer than the frame's
+        // best-separated tile's. (Against the median tile instead, a frame with one
+        // column of cups beside bare bank, where a stop beyond the array's first column
+        // parks the stage, had six tiles of bank noise set the measure: each kept its own
+        // split of the noise, whose blobs joined the cups at the tile's edge into one
+        // blob cut by the frame, and the frame gave no cup.)
         let spread = &mut self.spread;
         spread.clear();
         spread.extend(
@@ -417,10 +422,10 @@ impl Detector {
                 .map(|s| (s.mean_high - s.mean_low) as f32),
         );
         let n_valid = spread.len();
-        let typical = median_or(spread, 0.0) as f64;
+        let best = spread.iter().copied().fold(0.0f32, f32::max) as f64;
         let mut any_invalid = n_valid < tiles;
         for s in &mut self.tile_split[..tiles] {
-            if s.is_some_and(|s| s.mean_high - s.mean_low <= 0.4 * typical) {
+            if s.is_some_and(|s| s.mean_high - s.mean_low <= 0.4 * best) {
                 *s = None;
                 any_invalid = true;
             }

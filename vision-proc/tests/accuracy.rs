@@ -516,3 +516,77 @@ fn cups_cut_by_the_frame_are_never_measured() {
     edgefit.assert_ok("edgefit scan");
     assert!(edgefit.n > 200, "edgefit measured {} cups", edgefit.n);
 }
+
+/// A view beyond the array's first column (where a stop in a turn parks the stage): one
+/// column of cups beside bare bank fills two thirds of the frame. Every method measures
+/// the whole cups there (at low contrast, at least one of them). (The tiles of bank noise
+/// used to set the threshold test, their noise blobs joined the cups into one blob cut by
+/// the frame: before that was changed, 17 of these 144 frames and methods gave no cup at
+/// all, clean and dark ones among them.)
+#[test]
+fn one_column_of_cups_beside_bare_bank_is_measured() {
+    let mut renderer = Renderer::new();
+    let mut checked = 0;
+    let mut missed = Vec::new();
+    for seed in 1..=12u64 {
+        for preset in [Preset::Clean, Preset::Dark, Preset::LowContrast] {
+            let (scene, mut view) = sim::scenario(preset, seed);
+            let g = scene.substrate.config.geometry;
+            // The view centre 0.75–0.95 pitch left of column 0, on row 2.
+            let beyond = 0.75 + 0.2 * (seed as f64 / 12.0);
+            view.centre_um = [-beyond * g.pitch_x_um, 2.0 * g.pitch_y_um];
+            view.at_px = None;
+            let f = sim::render_scene(&mut renderer, &scene, &view, 132, 45, seed);
+            let whole: Vec<&CupTruth> = f
+                .truth
+                .cups
+                .iter()
+                .filter(|c| c.margin_px >= 1.0 && c.defect.is_none())
+                .collect();
+            assert!(
+                !whole.is_empty() && whole.iter().all(|c| c.col == 0),
+                "{preset:?} seed {seed}: the view should hold column 0 only: {:?}",
+                f.truth
+                    .cups
+                    .iter()
+                    .map(|c| (c.row, c.col, c.margin_px))
+                    .collect::<Vec<_>>()
+            );
+            for algorithm in [Algorithm::EdgeFit, Algorithm::Ruler, Algorithm::BBox, Algorithm::Cog] {
+                let mut d = detector(algorithm);
+                let det = d.detect(&f.pixels, 132, 45).expect("detect");
+                let mut measured = 0;
+                for t in &whole {
+                    let got = det
+                        .cups
+                        .iter()
+                        .filter(|c| c.status == CupStatus::Measured)
+                        .map(|c| (c.x - t.x).hypot(c.y - t.y))
+                        .fold(f64::INFINITY, f64::min);
+                    let tol = if matches!(algorithm, Algorithm::EdgeFit | Algorithm::Ruler) {
+                        0.6
+                    } else {
+                        2.0
+                    };
+                    if got < tol {
+                        measured += 1;
+                    } else if preset != Preset::LowContrast {
+                        missed.push(format!(
+                            "{preset:?} seed {seed} {algorithm:?}: cup ({}, {}) at ({:.1}, {:.1}) not measured (nearest {got:.2} px)",
+                            t.row, t.col, t.x, t.y
+                        ));
+                    }
+                }
+                // At low contrast a whole cup is refused now and then (an edge off its
+                // line in the noise), as everywhere: the frame still gives a reading.
+                if measured == 0 {
+                    missed.push(format!("{preset:?} seed {seed} {algorithm:?}: no cup measured"));
+                }
+                checked += 1;
+            }
+        }
+    }
+    assert_eq!(checked, 12 * 3 * 4);
+    eprintln!("{}", missed.join("\n"));
+    assert!(missed.is_empty());
+}

@@ -464,9 +464,26 @@ impl Controller {
     /// watchdog: it braked meanwhile. The estimate brakes with it, and the job stops and
     /// recovers (the stage is off its path).
     pub fn drive_held(&mut self, last_command_ns: u64, now_ns: u64) {
+        self.drive_held_measured(last_command_ns, now_ns, &[]);
+    }
+
+    /// [`drive_held`](Self::drive_held) with the sets measured while this controller was
+    /// held off (`meanwhile`, oldest first): the estimate follows the braked stage through
+    /// them, each correcting it as on a take-over, and brakes on from the last to `now_ns`.
+    /// Braked on the model over the whole hold instead, a brake from a move at 75 mm/s
+    /// left the prior far enough off for the frame after it to count its cups from the
+    /// neighbour (every drop of the pass after it one pitch off, `--chaos 4`).
+    pub fn drive_held_measured(&mut self, last_command_ns: u64, now_ns: u64, meanwhile: &[CentreSet]) {
         let trip_ns = last_command_ns + (self.cfg.drive_watchdog_ms * 1e6) as u64;
         if now_ns <= trip_ns || !self.est.started() {
             return;
+        }
+        if self.home.is_none() && !self.taking_over {
+            let before = self.brake_at_ns.replace(trip_ns);
+            for set in meanwhile.iter().filter(|s| s.t_exposure_ns < now_ns) {
+                self.catch_up(set);
+            }
+            self.brake_at_ns = before;
         }
         self.est.brake(trip_ns, now_ns, self.brake_decel());
         self.drive_trips += 1;

@@ -89,18 +89,27 @@ fn report_relock(control: &Controller, before: usize, how: &str) {
     }
 }
 
-fn drive_check(control: &mut Controller, health: &mut Reporter, last_command_ns: u64, now: u64) {
+fn drive_check(
+    control: &mut Controller,
+    health: &mut Reporter,
+    last_command_ns: u64,
+    now: u64,
+    meanwhile: &[CentreSet],
+) {
     if last_command_ns == 0 {
         return;
     }
     let trips = control.drive_trips();
-    control.drive_held(last_command_ns, now);
+    control.drive_held_measured(last_command_ns, now, meanwhile);
     if control.drive_trips() > trips {
         let gap_ms = now.saturating_sub(last_command_ns) as f64 / 1e6;
-        health.error(
-            now,
-            &format!("no command for {gap_ms:.1} ms: the drive braked; stopping to re-lock"),
+        let msg = format!(
+            "no command for {gap_ms:.1} ms: the drive braked; {} set(s) measured meanwhile; stopping to re-lock",
+            meanwhile.len()
         );
+        // Rare, and worth a line: the stage was braked under the job.
+        eprintln!("control-proc: {msg}");
+        health.error(now, &msg);
     }
 }
 
@@ -251,6 +260,8 @@ fn run(cli: &Cli) -> Result<()> {
     let mut selector = Selector::new((config.vision.failover_us * 1e3) as u64);
     selector.skip_to(last_seq);
     let mut batch: Vec<CentreSet> = Vec::with_capacity(64);
+    let mut meanwhile: Vec<CentreSet> = Vec::with_capacity(64);
+    let watchdog_ns = (ccfg.drive_watchdog_ms * 1e6) as u64;
     loop {
         let mut missed = false;
         let on_event = |id: WaitSetAttachmentId<Svc>| {
@@ -284,6 +295,26 @@ fn run(cli: &Cli) -> Result<()> {
                 selector.offer(set, now_ns(), |s| batch.push(s));
             }
             selector.poll(now_ns(), |s| batch.push(s));
+            // Held off past the drive's watchdog: the sets measured meanwhile follow the
+            // braked stage before the stop is planned from it.
+            let now = now_ns();
+            let last_command = last_command_ns.get();
+            if started
+                && take_over.is_none()
+                && !control.taking_over()
+                && !control.homing()
+                && !batch.is_empty()
+                && last_command > 0
+                && now.saturating_sub(last_command) > watchdog_ns
+            {
+                meanwhile.clear();
+                meanwhile.extend(
+                    batch
+                        .iter()
+                        .filter(|s| s.seq > last_seq && s.mode == FrameMode::Roi as u8),
+                );
+                drive_check(&mut control, &mut health, last_command, now, &meanwhile);
+            }
             for set in batch.drain(..) {
                 if set.seq <= last_seq || ended.is_some() {
                     continue;
@@ -334,7 +365,7 @@ fn run(cli: &Cli) -> Result<()> {
                     continue;
                 }
                 health.latency.record_between(set.t_exposure_ns, now);
-                drive_check(&mut control, &mut health, last_command_ns.get(), now);
+                drive_check(&mut control, &mut health, last_command_ns.get(), now, &[]);
                 let checks = control.relock_checks().len();
                 let out = control.on_centres(&set, now);
                 report_relock(&control, checks, "");
@@ -354,7 +385,7 @@ fn run(cli: &Cli) -> Result<()> {
             if !control.homing() {
                 health.health.late += 1;
             }
-            drive_check(&mut control, &mut health, last_command_ns.get(), now);
+            drive_check(&mut control, &mut health, last_command_ns.get(), now, &[]);
             let out = control.on_missed(now);
             send(out, &control, &mut health, &mut checkpoint, now)?;
         }

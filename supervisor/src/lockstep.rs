@@ -57,6 +57,9 @@ pub struct Outcome {
     pub journal: Vec<Entry>,
     /// Per frame while servoing: (t_ns, control's tracking error µm, estimate − truth µm).
     pub tracking: Vec<(u64, [f64; 2], [f64; 2])>,
+    /// Per frame control computed on, in any mode: (t_ns, mode, estimate − truth µm at the
+    /// estimate's exposure).
+    pub estimates: Vec<(u64, u8, [f64; 2])>,
     pub final_mode: u8,
     pub stop_reason: Option<String>,
     pub cups_total: usize,
@@ -83,6 +86,11 @@ impl World {
     fn advance(&mut self, t: u64) {
         while self.next_tick <= t {
             self.drive.advance(self.next_tick);
+            // As sim-proc: the drive's fault output disables the printhead while its
+            // watchdog holds the stage (the fires waiting are dropped).
+            if self.drive.watchdog_trip_ns().is_some() {
+                self.world.head.disable();
+            }
             let d = self.drive.truth();
             let s = StageTruth {
                 t_ns: d.t_ns,
@@ -101,20 +109,36 @@ impl World {
     }
 }
 
-/// Runs the job of `config` to its end (or `max_s` of simulated time).
-pub fn run(config: &Config, lat: Latencies, lose: Option<DropFrame>, max_s: f64) -> Result<Outcome> {
-    run_with(config, lat, lose, None, max_s)
+/// Processes held or down for a while, by frame number `[from, to)`.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Outages {
+    /// print-proc down: it sees nothing meanwhile (the fires it had sent go off), and
+    /// starts again from its journal.
+    pub print_down: Option<(u64, u64)>,
+    /// control-proc held off the CPU: no command reaches the drive (its watchdog brakes
+    /// the stage), and at `to` control takes the sets measured meanwhile, as control-proc
+    /// takes its subscriber's backlog, before the frame of `to`.
+    pub control_held: Option<(u64, u64)>,
+    /// With `control_held`: the backlog is not given to the drive's brake (control brakes
+    /// on its model over the whole hold, as before the backlog was taken): to check that
+    /// the test can fail.
+    pub held_blind: bool,
 }
 
-/// [`run`] with print-proc down from frame `print_down.0` to frame `print_down.1`: it sees
-/// nothing meanwhile (the fires it had sent go off), and starts again from its journal.
+/// Runs the job of `config` to its end (or `max_s` of simulated time).
+pub fn run(config: &Config, lat: Latencies, lose: Option<DropFrame>, max_s: f64) -> Result<Outcome> {
+    run_with(config, lat, lose, Outages::default(), max_s)
+}
+
+/// [`run`] with processes held or down (`outages`).
 pub fn run_with(
     config: &Config,
     lat: Latencies,
     lose: Option<DropFrame>,
-    print_down: Option<(u64, u64)>,
+    outages: Outages,
     max_s: f64,
 ) -> Result<Outcome> {
+    let print_down = outages.print_down;
     let ccfg = control_config_of(&config.control).map_err(|e| anyhow!(e))?;
     let job = job_config_of(&config.job).map_err(|e| anyhow!(e))?;
     let pcfg = print_config_of(&config.print).map_err(|e| anyhow!(e))?;
@@ -176,6 +200,9 @@ pub fn run_with(
     let mut started = false;
     let mut frames = 0u64;
     let mut last_state = ControlState::default();
+    let mut backlog: Vec<CentreSet> = Vec::new();
+    let mut estimates = Vec::new();
+    let mut last_command_ns = 0u64;
     let end_ns = t0 + (max_s * 1e9) as u64;
 
     let mut k = 1u64;
@@ -233,18 +260,51 @@ pub fn run_with(
                 Action::Fire(_) => None,
             }));
         }
-        let out = if got {
-            if print_up {
-                print.on_centres(&set);
+        if got && print_up {
+            print.on_centres(&set);
+        }
+        let held = outages.control_held.is_some_and(|(a, b)| k >= a && k < b);
+        if held {
+            // Held off the CPU: the set waits in control's subscriber; nothing is commanded.
+            if got {
+                backlog.push(set);
             }
+            k += 1;
+            frames += 1;
+            continue;
+        }
+        if !backlog.is_empty() {
+            // Back on the CPU: the drive braked meanwhile (control-proc's `drive_check`),
+            // then each waiting set, then this frame's.
+            if outages.held_blind {
+                control.drive_held(last_command_ns, t_centres);
+            } else {
+                control.drive_held_measured(last_command_ns, t_centres, &backlog);
+            }
+            for b in backlog.drain(..) {
+                let out = control.on_centres(&b, t_centres);
+                sim.drive.command(t_centres + command_delay_ns, out.command.force_n);
+            }
+        }
+        let out = if got {
             control.on_centres(&set, t_centres)
         } else {
             control.on_missed(t_centres)
         };
         sim.drive.command(t_centres + command_delay_ns, out.command.force_n);
+        last_command_ns = t_centres + command_delay_ns;
         frames += 1;
         last_state = out.state;
         // Diagnostics: the estimate against the truth at the same exposure.
+        if out.state.t_ns > 0 {
+            if let Some(p) = sim.exact.position_at(out.state.t_ns) {
+                estimates.push((
+                    out.state.t_ns,
+                    out.state.mode,
+                    [out.state.pos_um[0] - p[0], out.state.pos_um[1] - p[1]],
+                ));
+            }
+        }
         if out.state.mode == control_mode::SERVO && out.state.t_ns == exposure.t_mid_ns {
             if let Some(p) = sim.exact.position_at(out.state.t_ns) {
                 tracking.push((
@@ -296,6 +356,7 @@ pub fn run_with(
         landings: sim.landings,
         journal,
         tracking,
+        estimates,
         final_mode: last_state.mode,
         stop_reason: control.stopped_for().map(|s| s.reason()),
         cups_total: tally.total,

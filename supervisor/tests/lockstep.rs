@@ -204,7 +204,17 @@ fn a_nozzle_beside_the_camera_prints_where_the_cups_are() {
 fn cups_passed_while_print_was_down_are_printed_on_a_pass_over_their_rows_at_the_end() {
     // print-proc down for 200 ms in the middle of the job (about 15 cups pass meanwhile),
     // then started again from its journal.
-    let o = lockstep::run_with(&config(""), Latencies::default(), None, Some((900, 1100)), 60.0).expect("run");
+    let o = lockstep::run_with(
+        &config(""),
+        Latencies::default(),
+        None,
+        lockstep::Outages {
+            print_down: Some((900, 1100)),
+            ..Default::default()
+        },
+        60.0,
+    )
+    .expect("run");
     assert_eq!(o.final_mode, shm_schema::control_mode::DONE, "{:?}", o.stop_reason);
     assert!(
         !o.repassed.is_empty(),
@@ -224,4 +234,80 @@ fn cups_passed_while_print_was_down_are_printed_on_a_pass_over_their_rows_at_the
         o.printed, o.skipped, o.repassed
     );
     assert!(max < 10.0, "aim error max {max} µm");
+}
+
+/// The way back to the pass after a stop (lost frames 400–519; from frame 562, up to
+/// 150 mm/s), with control held off the CPU for `len` frames from `from`: the drive's
+/// watchdog brakes the stage meanwhile.
+fn held_on_the_way_back(from: u64, len: u64, blind: bool) -> (lockstep::Outcome, f64) {
+    fn lose(k: u64) -> bool {
+        (400..520).contains(&k)
+    }
+    let o = lockstep::run_with(
+        &config("[job]\nrows = [0, 3]\n"),
+        Latencies::default(),
+        Some(lose),
+        lockstep::Outages {
+            control_held: Some((from, from + len)),
+            held_blind: blind,
+            ..Default::default()
+        },
+        30.0,
+    )
+    .expect("run");
+    // The estimate against the truth from just before control is back to 20 ms after.
+    let t_back = 1_000_000_000 + (from + len) * 1_000_000;
+    let worst = o
+        .estimates
+        .iter()
+        .filter(|r| r.0 + 3_000_000 >= t_back && r.0 < t_back + 20_000_000)
+        .map(|r| r.2[0].hypot(r.2[1]))
+        .fold(0.0, f64::max);
+    (o, worst)
+}
+
+#[test]
+fn control_held_off_past_the_drive_watchdog_follows_the_brake_through_the_sets_measured_meanwhile() {
+    // Braked on the model over the whole hold, these holds left the estimate 17–35 µm
+    // off (a quarter pitch is 66 µm; in a chaos run one such stop counted the cups from
+    // the neighbour); through the sets, within a micrometre.
+    let mut blind_worst: f64 = 0.0;
+    for (from, len) in [(580, 20), (600, 15), (581, 12)] {
+        let (o, worst) = held_on_the_way_back(from, len, false);
+        assert_eq!(o.final_mode, shm_schema::control_mode::DONE, "{:?}", o.stop_reason);
+        assert!(
+            worst < 3.0,
+            "hold {from}+{len}: estimate − truth {worst:.1} µm after it"
+        );
+        let skipped: usize = o.skipped.values().sum();
+        assert_eq!(o.printed + skipped, 80, "{:?}", o.skipped);
+        let (_, _, max) = lockstep::placement(&o.landings, false);
+        assert!(max < 10.0, "hold {from}+{len}: aim error max {max} µm");
+        blind_worst = blind_worst.max(held_on_the_way_back(from, len, true).1);
+    }
+    // The holds do brake the stage where the model is off (else this test proves nothing).
+    assert!(blind_worst > 10.0, "braked on the model: {blind_worst:.1} µm");
+}
+
+#[test]
+fn a_stage_stopped_beyond_the_first_column_locks_on_the_one_column_in_view() {
+    // Where a turn beyond column 0 parks the stage (x = −232 µm, a chaos run's stop): two
+    // thirds of the frame are bare bank. Vision gave no cup there, and the job ended on
+    // `blind too long`.
+    for x in [-250.0, -232.0, -200.0] {
+        let o = lockstep::run(
+            &config(&format!("[control]\nstart_um = [{x}, 540.0]\n[job]\nrows = [6, 7]\n")),
+            Latencies::default(),
+            None,
+            10.0,
+        )
+        .expect("run");
+        assert_eq!(
+            o.final_mode,
+            shm_schema::control_mode::DONE,
+            "x {x}: {:?}",
+            o.stop_reason
+        );
+        assert_eq!(o.printed, 40, "x {x}: skipped {:?}", o.skipped);
+    }
 }

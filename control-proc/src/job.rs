@@ -28,6 +28,10 @@ pub struct JobConfig {
     pub substrate_cups: [i32; 2],
     /// Acceleration limit of the planned moves, m/s².
     pub accel_m_s2: f64,
+    /// Speed limit of the approach to the first pass (also the way back to a pass after a
+    /// stop), mm/s: a stop there for lost centres is driven on the prediction, whose error
+    /// grows with the speed the stop starts from.
+    pub approach_mm_s: f64,
     /// Time the stage has on a row before its first cup after a turnaround, ms.
     pub settle_ms: f64,
     /// Point to point: time at each cup, ms (settle, then the fire one frame ahead).
@@ -44,6 +48,7 @@ impl Default for JobConfig {
             skip: Vec::new(),
             substrate_cups: [64, 32],
             accel_m_s2: 15.0,
+            approach_mm_s: 40.0,
             settle_ms: 15.0,
             dwell_ms: 12.0,
         }
@@ -92,6 +97,11 @@ impl JobConfig {
                 "{:?} is not an inclusive range inside the substrate's {sc} cols",
                 self.cols
             ),
+        )?;
+        check(
+            self.approach_mm_s.is_finite() && self.approach_mm_s > 0.0 && self.approach_mm_s <= 500.0,
+            "approach_mm_s",
+            format!("{} outside (0, 500]", self.approach_mm_s),
         )?;
         check(
             self.accel_m_s2.is_finite() && self.accel_m_s2 > 0.0 && self.accel_m_s2 <= 50.0,

@@ -257,7 +257,14 @@ impl Trajectory {
                         // covers v·d/2.
                         let d_acc = (1.875 * v / a_max[0]).max(1e-3);
                         let x0 = xa - dir * v * d_acc * 0.5;
-                        let d = quintic_duration(at, [(x0, 0.0), (y, 0.0)], a_max.map(|a| 0.5 * a), 2e-3);
+                        let mut d = quintic_duration(at, [(x0, 0.0), (y, 0.0)], a_max.map(|a| 0.5 * a), 2e-3);
+                        // The speed limit (a rest-to-rest quintic peaks at 1.875 × the
+                        // mean): unlimited, the way back after a stop ran at up to
+                        // 150 mm/s, and a stop from there for lost centres, driven on the
+                        // prediction, ended half a pitch off (the cups ambiguous: `lock
+                        // lost`, chaos seed 4).
+                        let dist = (x0 - at[0].0).hypot(y - at[1].0);
+                        d = d.max(1.875 * dist / (job.approach_mm_s * 1e3));
                         let axes = [
                             Piece::quintic(at[0].0, 0.0, x0, 0.0, d),
                             Piece::quintic(at[1].0, 0.0, y, 0.0, d),

@@ -236,15 +236,15 @@ fn cups_passed_while_print_was_down_are_printed_on_a_pass_over_their_rows_at_the
     assert!(max < 10.0, "aim error max {max} µm");
 }
 
-/// The way back to the pass after a stop (lost frames 400–519; from frame 562, up to
-/// 150 mm/s), with control held off the CPU for `len` frames from `from`: the drive's
-/// watchdog brakes the stage meanwhile.
+/// The way back to the pass after a stop (lost frames 400–519; from frame 562, with the
+/// approach's speed limit at 150 mm/s), with control held off the CPU for `len` frames
+/// from `from`: the drive's watchdog brakes the stage meanwhile.
 fn held_on_the_way_back(from: u64, len: u64, blind: bool) -> (lockstep::Outcome, f64) {
     fn lose(k: u64) -> bool {
         (400..520).contains(&k)
     }
     let o = lockstep::run_with(
-        &config("[job]\nrows = [0, 3]\n"),
+        &config("[job]\nrows = [0, 3]\napproach_mm_s = 150.0\n"),
         Latencies::default(),
         Some(lose),
         lockstep::Outages {

@@ -30,6 +30,10 @@ pub enum Entry {
     },
     /// The cup will not be printed.
     Skipped { row: i32, col: i32, reason: String },
+    /// Its fire (on record as fired) was due after the drive's watchdog tripped: the
+    /// drive's fault output disables the printhead, so it never went off; the cup is open
+    /// again.
+    Dropped { fire_id: u64, row: i32, col: i32 },
 }
 
 /// What the journal says about a cup.
@@ -74,6 +78,11 @@ pub fn records_of(entries: impl IntoIterator<Item = Entry>) -> Records {
                 t_fire_ns,
             } => {
                 out.insert((row, col), CupRecord::Fired { fire_id, t_fire_ns });
+            }
+            Entry::Dropped { row, col, .. } => {
+                if matches!(out.get(&(row, col)), Some(CupRecord::Fired { .. })) {
+                    out.remove(&(row, col));
+                }
             }
             Entry::Skipped { row, col, reason } => {
                 if !matches!(
@@ -195,5 +204,38 @@ mod tests {
         assert_eq!(after.get(&(0, 2)), None, "cancelled: free to print");
         assert!(matches!(after.get(&(0, 3)), Some(CupRecord::Skipped { .. })));
         let _ = std::fs::remove_file(&path);
+    }
+
+    #[test]
+    fn a_fire_dropped_by_the_drive_frees_its_cup_and_a_second_fire_is_on_record() {
+        let fired = |t| Entry::Fired {
+            fire_id: 7,
+            row: 1,
+            col: 2,
+            t_fire_ns: t,
+        };
+        let dropped = Entry::Dropped {
+            fire_id: 7,
+            row: 1,
+            col: 2,
+        };
+        assert_eq!(records_of([fired(5), dropped.clone()]).get(&(1, 2)), None);
+        assert_eq!(
+            records_of([fired(5), dropped.clone(), fired(9)]).get(&(1, 2)),
+            Some(&CupRecord::Fired {
+                fire_id: 7,
+                t_fire_ns: 9
+            })
+        );
+        // A drop for a cup not on record as fired changes nothing.
+        let skipped = Entry::Skipped {
+            row: 1,
+            col: 2,
+            reason: "defective".into(),
+        };
+        assert!(matches!(
+            records_of([skipped, dropped]).get(&(1, 2)),
+            Some(CupRecord::Skipped { .. })
+        ));
     }
 }

@@ -68,6 +68,7 @@ fn run(cli: &Cli) -> Result<()> {
     };
     let mut scheduler = Scheduler::new(pcfg, geometry, &job, &records, &mut actions);
     scheduler.set_frame_size(config.camera.roi_size[0], config.camera.roi_size[1]);
+    scheduler.set_drive_watchdog(((ccfg.drive_watchdog_ms * 1e3 + ccfg.command_delay_us) * 1e3) as u64);
     let rt = rt::apply_configured(&config, None, "print-proc");
     let instance = &cli.instance;
     let node = ipc::node(instance, "print-proc")?;
@@ -135,7 +136,15 @@ fn run(cli: &Cli) -> Result<()> {
                     health.set_state(now, process_state::RUNNING);
                 }
                 health.latency.record_between(st.t_published_ns, now);
+                let dropped = scheduler.dropped_fires();
                 scheduler.on_state(&st, now, &mut actions);
+                if scheduler.dropped_fires() > dropped {
+                    // Rare, and worth a line: cups open again after a drive trip.
+                    eprintln!(
+                        "print-proc: {} fire(s) due after the drive's watchdog tripped never went off: their cups are open again",
+                        scheduler.dropped_fires() - dropped
+                    );
+                }
                 apply(&mut actions, &mut health)?;
                 if let Some(rows) = scheduler.requeue_rows() {
                     requeue_seq += 1;

@@ -220,6 +220,13 @@ pub struct Scheduler {
     finished: bool,
     /// The ROI's size, px (the frames the centres come from).
     frame_px: [u32; 2],
+    /// The drive's watchdog plus control's command delay, ns (0: not known, no fire is
+    /// ever taken as dropped); see [`Self::set_drive_watchdog`].
+    watchdog_ns: u64,
+    /// Control's last state's publication time, ns.
+    last_published_ns: u64,
+    /// Fires found dropped by the drive's fault (for the report).
+    dropped_fires: usize,
 }
 
 impl Scheduler {
@@ -287,6 +294,9 @@ impl Scheduler {
             reached_pass: 0,
             finished: false,
             frame_px: [132, 45],
+            watchdog_ns: 0,
+            last_published_ns: 0,
+            dropped_fires: 0,
         };
         s.advance_first_open();
         s
@@ -300,6 +310,62 @@ impl Scheduler {
             )
         {
             self.first_open += 1;
+        }
+    }
+
+    /// The drive brakes when no motor command comes for `watchdog_ns` (its watchdog, plus
+    /// control's command delay: each control state goes out with a command), and its fault
+    /// output disables the printhead until the next: the fires due after the trip never go
+    /// off. Known, a gap that long between two control states makes those cups open again
+    /// (their rows are passed again), instead of lost as `fired, no drop landed`.
+    pub fn set_drive_watchdog(&mut self, watchdog_ns: u64) {
+        self.watchdog_ns = watchdog_ns;
+    }
+
+    /// Fires found dropped by the drive's fault so far.
+    pub fn dropped_fires(&self) -> usize {
+        self.dropped_fires
+    }
+
+    /// Control's state `st` came after a gap in its commands longer than the drive's
+    /// watchdog: the drive tripped at the last command plus the watchdog, and every fire
+    /// due after that (the trip time plus a margin for the command's transport) was
+    /// dropped by the disabled printhead. Fired cups among them are open again (on
+    /// record), scheduled ones cancelled (the printhead's queue is empty anyway).
+    fn fires_dropped_by_the_drive(&mut self, st: &ControlState, now_ns: u64, out: &mut Vec<Action>) {
+        // Half a millisecond: the command's stamp against the state's, the transport.
+        const MARGIN_NS: u64 = 500_000;
+        let last = self.last_published_ns;
+        self.last_published_ns = last.max(st.t_published_ns);
+        if self.watchdog_ns == 0 || last == 0 || st.t_published_ns <= last + self.watchdog_ns + MARGIN_NS {
+            return;
+        }
+        let trip_ns = last + self.watchdog_ns + MARGIN_NS;
+        let mut first = None;
+        for i in 0..self.cups.len() {
+            let c = &mut self.cups[i];
+            match c.status {
+                Status::Fired { t_fire_ns } if t_fire_ns > trip_ns => {
+                    c.status = Status::Pending;
+                    c.tried = false;
+                    c.last_reason = Reason::NotMeasured;
+                    out.push(Action::Journal(Entry::Dropped {
+                        fire_id: fire_id(c.row, c.col),
+                        row: c.row,
+                        col: c.col,
+                    }));
+                }
+                Status::Scheduled { t_fire_ns, .. } if t_fire_ns > trip_ns => {
+                    self.cancel(i, now_ns, Reason::NotMeasured, out);
+                    self.cups[i].tried = false;
+                }
+                _ => continue,
+            }
+            self.dropped_fires += 1;
+            first.get_or_insert(i);
+        }
+        if let Some(i) = first {
+            self.first_open = self.first_open.min(i);
         }
     }
 
@@ -386,6 +452,7 @@ impl Scheduler {
             self.sets.drain(..=pos);
         }
         self.commit(now_ns, out);
+        self.fires_dropped_by_the_drive(st, now_ns, out);
         // Where control is in the job.
         match st.purpose {
             // Control's pass, also when it goes back to one (resumed after a stop).

@@ -171,6 +171,7 @@ pub fn run_with(
         tick_ns,
     };
     let command_delay_ns = (ccfg.command_delay_us * 1e3) as u64;
+    let watchdog_ns = (ccfg.drive_watchdog_ms * 1e6) as u64 + command_delay_ns;
 
     // The machine.
     let algorithm = servo_runtime::config::vision_algorithm(&config.vision.algorithm)
@@ -185,6 +186,7 @@ pub fn run_with(
     let mut actions = Vec::new();
     let mut print = Scheduler::new(pcfg, geometry, &job, &HashMap::new(), &mut actions);
     print.set_frame_size(config.camera.roi_size[0], config.camera.roi_size[1]);
+    print.set_drive_watchdog(watchdog_ns);
     let mut journal: Vec<Entry> = Vec::new();
 
     let window = Window {
@@ -255,6 +257,7 @@ pub fn run_with(
                 &mut actions,
             );
             print.set_frame_size(config.camera.roi_size[0], config.camera.roi_size[1]);
+            print.set_drive_watchdog(watchdog_ns);
             journal.extend(actions.drain(..).filter_map(|a| match a {
                 Action::Journal(e) => Some(e),
                 Action::Fire(_) => None,

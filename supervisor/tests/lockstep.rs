@@ -311,3 +311,41 @@ fn a_stage_stopped_beyond_the_first_column_locks_on_the_one_column_in_view() {
         assert_eq!(o.printed, 40, "x {x}: skipped {:?}", o.skipped);
     }
 }
+
+#[test]
+fn fires_the_drives_watchdog_dropped_are_printed_on_a_later_pass() {
+    use print_proc::journal::{records_of, CupRecord};
+    use print_proc::Entry;
+    // control-proc held off the CPU for 12 ms on passes: the drive brakes after 5 ms and
+    // its fault output disables the printhead, which drops the fires waiting.
+    let mut dropped = 0;
+    for from in [1000u64, 1500, 2300] {
+        let o = lockstep::run_with(
+            &config(""),
+            Latencies::default(),
+            None,
+            lockstep::Outages {
+                control_held: Some((from, from + 12)),
+                ..Default::default()
+            },
+            60.0,
+        )
+        .expect("run");
+        assert_eq!(o.final_mode, shm_schema::control_mode::DONE, "{:?}", o.stop_reason);
+        dropped += o.journal.iter().filter(|e| matches!(e, Entry::Dropped { .. })).count();
+        // Every cup on record as fired has its drop: none is lost as `fired, no drop landed`.
+        let landed: std::collections::BTreeSet<(i32, i32)> =
+            o.landings.iter().map(|l| (l.drop.fire.row, l.drop.fire.col)).collect();
+        let records = records_of(o.journal.iter().cloned());
+        let lost: Vec<_> = records
+            .iter()
+            .filter(|(cup, r)| matches!(r, CupRecord::Fired { .. }) && !landed.contains(cup))
+            .map(|(cup, _)| *cup)
+            .collect();
+        assert!(lost.is_empty(), "hold at {from}: fired, no drop landed: {lost:?}");
+        the_default_job_printed_once_each(&o);
+        let (_, _, max) = lockstep::placement(&o.landings, false);
+        assert!(max < 10.0, "hold at {from}: aim error max {max} µm");
+    }
+    assert!(dropped > 0, "no fire was waiting at a trip: the test shows nothing");
+}

@@ -493,7 +493,7 @@ impl Controller {
             return;
         }
         if !matches!(self.mode, control_mode::DONE | control_mode::FAULT)
-            && matches!(self.stopped_for, None | Some(Stop::Blind))
+            && matches!(self.stopped_for, None | Some(Stop::Blind | Stop::Tracking))
         {
             // A stop from where the braked stage is (one under way planned from where it
             // was is void).
@@ -997,8 +997,10 @@ impl Controller {
         self.stopped_for = why;
         self.mode = control_mode::STOPPING;
         // Lost centres while servoing the job: the rest of the job from where the blind
-        // stretch began waits for the lock to come back.
-        if why == Some(Stop::Blind)
+        // stretch began waits for the lock to come back. So does a tracking error (the
+        // stage off its path while measured, the count intact: a stall of this VM held
+        // the loop off; ending the job there lost its rest).
+        if matches!(why, Some(Stop::Blind | Stop::Tracking))
             && self.home.is_none()
             && self.recover.is_none()
             && self.recoveries < self.cfg.max_recoveries

@@ -388,11 +388,26 @@ impl Trajectory {
         // 20 µm inside what the ROI allows: room for the tracking error of a turnaround.
         let [lo, hi] = g.view_margin_um().map(|s| s.map(|m| (m - 20.0).max(0.0)));
         let max = g.cup_um(job.substrate_cups[0] - 1, job.substrate_cups[1] - 1);
+        // The approach starts where the stage is, which may be beyond the limit already (a
+        // stop's overshoot beyond a turnaround, re-locked there): from there it moves in,
+        // and may go as far out as it starts. (Refused, the job ended on `the job does not
+        // fit the substrate` after such a stop.)
+        let p0 = self.substrate_reference(0.0).1.pos_um;
+        let out_lo = [(-lo[0] - p0[0]).max(0.0), (-lo[1] - p0[1]).max(0.0)];
+        let out_hi = [(p0[0] - max[0] - hi[0]).max(0.0), (p0[1] - max[1] - hi[1]).max(0.0)];
         let mut t = 0.0;
         while t <= self.duration_s() {
             let (seg, r) = self.substrate_reference(t);
             let p = r.pos_um;
-            if p[0] < -lo[0] || p[1] < -lo[1] || p[0] > max[0] + hi[0] || p[1] > max[1] + hi[1] {
+            let (slo, shi) = match seg.purpose {
+                Purpose::Approach => (out_lo, out_hi),
+                _ => ([0.0; 2], [0.0; 2]),
+            };
+            if p[0] < -lo[0] - slo[0]
+                || p[1] < -lo[1] - slo[1]
+                || p[0] > max[0] + hi[0] + shi[0]
+                || p[1] > max[1] + hi[1] + shi[1]
+            {
                 let what = match seg.purpose {
                     Purpose::Approach => "the approach",
                     Purpose::Pass { .. } => "a pass",

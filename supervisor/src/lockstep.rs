@@ -67,6 +67,8 @@ pub struct Outcome {
     pub printed: usize,
     /// Rows passed over again at the end for cups print passed unplanned.
     pub repassed: Vec<i32>,
+    /// Times the job resumed after a stop (lost centres, a tracking error, a drive trip).
+    pub resumed: u32,
 }
 
 /// sim-proc's part: the drive, the truth it publishes on its tick grid (to the renderer,
@@ -366,6 +368,7 @@ pub fn run_with(
         skipped: tally.skipped,
         printed: tally.printed,
         repassed: control.repassed().iter().copied().collect(),
+        resumed: control.recoveries(),
     })
 }
 

@@ -349,3 +349,23 @@ fn fires_the_drives_watchdog_dropped_are_printed_on_a_later_pass() {
     }
     assert!(dropped > 0, "no fire was waiting at a trip: the test shows nothing");
 }
+
+#[test]
+fn a_tracking_error_stops_the_stage_and_the_job_resumes_from_where_it_stopped() {
+    // A machine 30 % heavier than the model and a tracking limit of 10 µm: the first
+    // turnarounds go beyond it. The job stopped there on the fault; now it stops, re-locks
+    // and resumes (a stop's overshoot beyond the turn, where the resumed plan starts, used
+    // to fail the plan's substrate check too: `the job does not fit the substrate`).
+    let o = lockstep::run(
+        &config("[control]\nmax_tracking_um = 10.0\n[sim]\nmass_scale = 1.3\n"),
+        Latencies::default(),
+        None,
+        60.0,
+    )
+    .expect("run");
+    assert_eq!(o.final_mode, shm_schema::control_mode::DONE, "{:?}", o.stop_reason);
+    assert!(o.resumed > 0, "no stop: the test shows nothing");
+    the_default_job_printed_once_each(&o);
+    let (_, _, max) = lockstep::placement(&o.landings, false);
+    assert!(max < 10.0, "aim error max {max} µm");
+}

@@ -299,6 +299,7 @@ fn run(cli: &Cli) -> Result<()> {
             // braked stage before the stop is planned from it.
             let now = now_ns();
             let last_command = last_command_ns.get();
+            let mut trip_checked = false;
             if started
                 && take_over.is_none()
                 && !control.taking_over()
@@ -314,6 +315,7 @@ fn run(cli: &Cli) -> Result<()> {
                         .filter(|s| s.seq > last_seq && s.mode == FrameMode::Roi as u8),
                 );
                 drive_check(&mut control, &mut health, last_command, now, &meanwhile);
+                trip_checked = true;
             }
             for set in batch.drain(..) {
                 if set.seq <= last_seq || ended.is_some() {
@@ -365,7 +367,10 @@ fn run(cli: &Cli) -> Result<()> {
                     continue;
                 }
                 health.latency.record_between(set.t_exposure_ns, now);
-                drive_check(&mut control, &mut health, last_command_ns.get(), now, &[]);
+                // (Once per hold: taken above with the sets measured meanwhile.)
+                if !trip_checked {
+                    drive_check(&mut control, &mut health, last_command_ns.get(), now, &[]);
+                }
                 let checks = control.relock_checks().len();
                 let out = control.on_centres(&set, now);
                 report_relock(&control, checks, "");

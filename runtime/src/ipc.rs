@@ -68,7 +68,9 @@ pub fn spec(suffix: &str) -> Spec {
         // At 2 kHz of truth camera-proc reads two or three per frame.
         service::SIM_TRUTH => s(2, 8, 64, 0),
         service::FRAME_TRUTH => s(2, 4, 256, 0),
-        service::MOTOR_COMMAND => s(2, 4, 4, 0),
+        // 64 ms of commands: a drive (sim-proc) held off the CPU applies each at its time
+        // when it runs again (with 4, a hold over 4 ms lost commands and braked the stage).
+        service::MOTOR_COMMAND => s(2, 4, 64, 0),
         // Commands keep the last one as history: a restarted process takes up the mode the
         // supervisor last asked for.
         service::CAMERA_CMD | service::VISION_CMD => s(4, 8, 8, 1),

@@ -1122,8 +1122,13 @@ pub struct Drive {
     tick_ns: u64,
     /// The substep starting at `tick_ns`, once decided.
     latched: Option<Tick>,
-    /// The latest command or profile not yet applied, with its time.
-    pending: Option<(u64, Event)>,
+    /// Commands and profiles not yet applied, with their times, in the order received.
+    /// Each takes effect at the first substep starting at or after its time (of several
+    /// before one substep, the last). Kept as a queue: a sim-proc held off the CPU drains
+    /// the commands of the hold at once, and with one slot only the last of them acted
+    /// (the force of the others never applied, and a gap over the watchdog braked the
+    /// stage under a controller whose commands had all come in time).
+    pending: std::collections::VecDeque<(u64, Event)>,
     mode: DriveMode,
     force_cmd_n: [f64; 2],
     last_command_ns: u64,
@@ -1157,7 +1162,7 @@ impl Drive {
             t0_ns: t_ns,
             tick_ns: t_ns,
             latched: None,
-            pending: None,
+            pending: std::collections::VecDeque::new(),
             mode: DriveMode::External,
             force_cmd_n: [0.0; 2],
             last_command_ns: t_ns,
@@ -1193,7 +1198,7 @@ impl Drive {
     /// external-command mode. A later command replaces one not yet applied. A non-finite
     /// component is applied as 0 N and flagged ([`flags::BAD_COMMAND`]).
     pub fn command(&mut self, t_ns: u64, force_n: [f64; 2]) {
-        self.pending = Some((t_ns, Event::Force(force_n)));
+        self.pending.push_back((t_ns, Event::Force(force_n)));
     }
 
     /// Follow `motion` with the internal servo, its time zero at `t_ns` (applied like a
@@ -1201,7 +1206,7 @@ impl Drive {
     /// stage at [`Motion::initial_um`] for a smooth start.
     pub fn follow(&mut self, t_ns: u64, motion: Motion) -> Result<(), StageConfigError> {
         motion.validate()?;
-        self.pending = Some((t_ns, Event::Follow(motion)));
+        self.pending.push_back((t_ns, Event::Follow(motion)));
         Ok(())
     }
 
@@ -1238,9 +1243,9 @@ impl Drive {
         }
         let t = self.tick_ns;
         let h_s = self.substep_ns as f64 * 1e-9;
-        if let Some((te, ev)) = self.pending {
-            if te <= t {
-                self.pending = None;
+        // Every event due by this substep's start, in order (the last force wins).
+        while let Some(i) = self.pending.iter().position(|(te, _)| *te <= t) {
+            if let Some((te, ev)) = self.pending.remove(i) {
                 self.watchdog = false;
                 match ev {
                     Event::Force(f) => {
@@ -1551,6 +1556,40 @@ mod tests {
         }
         assert_eq!(d.truth().flags, flags::END_STOP_X);
         assert_eq!(d.truth().position_um[X], 40_000.0);
+    }
+
+    #[test]
+    fn commands_taken_in_one_batch_each_act_at_their_own_time() {
+        // A sim-proc held off the CPU for 12 ms drains that many commands at once: each
+        // must act at its time, as on a drive that got them one by one (with one slot only
+        // the last acted, and the gap braked the stage on its watchdog).
+        let cfg = StageConfig {
+            cogging_n: [0.0; 2],
+            ripple_fraction: 0.0,
+            ..StageConfig::default()
+        };
+        let mut one_by_one = Drive::new(cfg, 1, T0, [0.0; 2]).expect("config");
+        let mut batched = Drive::new(cfg, 1, T0, [0.0; 2]).expect("config");
+        let force = |ms: u64| [20.0 + ms as f64, -30.0];
+        for ms in 0..3 {
+            for d in [&mut one_by_one, &mut batched] {
+                d.command(T0 + ms * MS, force(ms));
+                d.advance(T0 + (ms + 1) * MS);
+            }
+        }
+        for ms in 3..15 {
+            one_by_one.command(T0 + ms * MS, force(ms));
+            one_by_one.advance(T0 + (ms + 1) * MS);
+            batched.command(T0 + ms * MS, force(ms));
+        }
+        batched.advance(T0 + 15 * MS);
+        let (a, b) = (one_by_one.truth(), batched.truth());
+        assert_eq!(b.flags & flags::WATCHDOG, 0, "a batch of commands tripped the watchdog");
+        assert_eq!(batched.watchdog_trips(), 0);
+        for i in 0..2 {
+            assert!((a.position_um[i] - b.position_um[i]).abs() < 1e-6, "{a:?} vs {b:?}");
+            assert!((a.velocity_um_s[i] - b.velocity_um_s[i]).abs() < 1e-6);
+        }
     }
 
     #[test]

@@ -260,8 +260,6 @@ fn run(cli: &Cli) -> Result<()> {
     let mut selector = Selector::new((config.vision.failover_us * 1e3) as u64);
     selector.skip_to(last_seq);
     let mut batch: Vec<CentreSet> = Vec::with_capacity(64);
-    let mut meanwhile: Vec<CentreSet> = Vec::with_capacity(64);
-    let watchdog_ns = (ccfg.drive_watchdog_ms * 1e6) as u64;
     loop {
         let mut missed = false;
         let on_event = |id: WaitSetAttachmentId<Svc>| {
@@ -295,28 +293,15 @@ fn run(cli: &Cli) -> Result<()> {
                 selector.offer(set, now_ns(), |s| batch.push(s));
             }
             selector.poll(now_ns(), |s| batch.push(s));
-            // Held off past the drive's watchdog: the sets measured meanwhile follow the
-            // braked stage before the stop is planned from it.
-            let now = now_ns();
-            let last_command = last_command_ns.get();
-            let mut trip_checked = false;
-            if started
-                && take_over.is_none()
-                && !control.taking_over()
-                && !control.homing()
-                && !batch.is_empty()
-                && last_command > 0
-                && now.saturating_sub(last_command) > watchdog_ns
-            {
-                meanwhile.clear();
-                meanwhile.extend(
-                    batch
-                        .iter()
-                        .filter(|s| s.seq > last_seq && s.mode == FrameMode::Roi as u8),
-                );
-                drive_check(&mut control, &mut health, last_command, now, &meanwhile);
-                trip_checked = true;
+            // Held off past the drive's watchdog: the sets measured meanwhile (this batch)
+            // follow the braked stage before the stop is planned from it (the controller
+            // tells whether the drive tripped). Not while a take-over catches up: braked to
+            // now first, its catch-up would pass over every set of the batch.
+            let trips = control.drive_trips();
+            if !batch.is_empty() && !control.taking_over() {
+                drive_check(&mut control, &mut health, last_command_ns.get(), now_ns(), &batch);
             }
+            let trip_checked = control.drive_trips() > trips;
             for set in batch.drain(..) {
                 if set.seq <= last_seq || ended.is_some() {
                     continue;

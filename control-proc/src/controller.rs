@@ -18,6 +18,8 @@
 //! Lock lost, or the estimate beyond the reference's limit: the stage decelerates to a stop
 //! and the job ends.
 
+use crate::count::{self, CupMap, Verdict};
+use crate::drift::{Drift, DriftConfig};
 use crate::encoder::{self, EncoderConfig, NoReading, Reading};
 use crate::geometry::Geometry;
 use crate::home::{HomeConfig, HomeEvent, HomeFailure, HomeRun};
@@ -26,7 +28,7 @@ use crate::kalman::{Estimator, FilterConfig, State};
 use crate::trajectory::{PlanError, Purpose, Reference, Trajectory};
 use serde::{Deserialize, Serialize};
 use shm_schema::{control_mode, purpose, CameraCommand, CentreSet, ControlState, FrameMode, MotorCommand};
-use std::collections::{BTreeSet, HashMap};
+use std::collections::BTreeSet;
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -91,6 +93,9 @@ pub struct ControlConfig {
     pub drive_brake_m_s2: f64,
     pub filter: FilterConfig,
     pub encoder: EncoderConfig,
+    /// How far the prediction can drift without readings: whether a count can be trusted
+    /// after a stretch without them.
+    pub drift: DriftConfig,
     /// Calibration and homing before the job.
     pub home: HomeConfig,
 }
@@ -124,6 +129,7 @@ impl Default for ControlConfig {
             drive_brake_m_s2: 5.0,
             filter: FilterConfig::default(),
             encoder: EncoderConfig::default(),
+            drift: DriftConfig::default(),
             home: HomeConfig::default(),
         }
     }
@@ -144,6 +150,7 @@ impl ControlConfig {
         if !(pos(self.recover_timeout_s) && self.recover_frames > 0) {
             return Err("control.recover_timeout_s / recover_frames: must be > 0".into());
         }
+        self.drift.validate()?;
         if !(pos(self.drive_watchdog_ms) && pos(self.drive_brake_m_s2)) {
             return Err("control.drive_watchdog_ms / drive_brake_m_s2: must be > 0".into());
         }
@@ -158,6 +165,30 @@ impl ControlConfig {
     }
 }
 
+/// A re-lock check (after a stop for lost centres or a take-over): the first reading's
+/// exposure, the prediction, the reading's distance from it (µm, on the count taken) and
+/// what the cups said of the count.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RelockCheck {
+    pub t_ns: u64,
+    pub predicted_um: [f64; 2],
+    pub read_um: [f64; 2],
+    /// How far the prediction could have gone (`drift`), µm.
+    pub bound_um: [f64; 2],
+    pub verdict: Verdict,
+}
+
+/// The counts a re-lock check allows are those within this many times the drift's bound
+/// (measured over sweeps of outages on the lockstep machine, the prediction's true error
+/// came to at most 0.96 of the bound, 1.07 on a stage 15 % heavier than its model) ...
+const COUNT_MARGIN: f64 = 1.5;
+/// ... and this much beyond (the measurement, the grid's rotation between stage and
+/// substrate axes), µm.
+const COUNT_SLACK_UM: f64 = 5.0;
+
+/// Blind, the stage stops once the prediction can have gone this fraction of a pitch.
+const STOP_DRIFT: f64 = 0.15;
+
 /// Why the job ended early.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Stop {
@@ -168,9 +199,9 @@ pub enum Stop {
     Home(HomeFailure),
     /// The job could not be planned from where homing ended.
     Plan,
-    /// After a stop, the first reading was this far from the prediction (µm): the cups
-    /// may be counted from the wrong one.
-    Relock([f64; 2]),
+    /// After a stretch without readings, the first was this far from the prediction, which
+    /// can have gone this far (µm): more than one count fits, and the cups cannot tell.
+    Relock([f64; 2], [f64; 2]),
 }
 
 impl Stop {
@@ -181,9 +212,9 @@ impl Stop {
             Stop::Tracking => "tracking error beyond the limit".into(),
             Stop::Home(f) => f.to_string(),
             Stop::Plan => "the job does not fit the substrate from where homing ended".into(),
-            Stop::Relock(e) => format!(
-                "re-lock uncertain: the first frame after the stop was ({:.0}, {:.0}) µm from the prediction",
-                e[0], e[1]
+            Stop::Relock(e, b) => format!(
+                "re-lock uncertain: the first frame read ({:.0}, {:.0}) µm from a prediction that can have gone ({:.0}, {:.0}), and the cups cannot tell the count",
+                e[0], e[1], b[0], b[1]
             ),
         }
     }
@@ -253,6 +284,8 @@ pub struct Controller {
     command_seq: u64,
     frame_seq: u64,
     last_force: [f64; 2],
+    /// How far the prediction can have gone since the last reading.
+    drift: Drift,
     /// Axes parked while blind (no force, the estimate pinned).
     blind_parked: [bool; 2],
     /// The reference was crawling or at rest on each axis at the last step.
@@ -262,8 +295,9 @@ pub struct Controller {
     /// Measured grid angles seen so far (for the start), and whether the angle is known.
     angle_samples: u32,
     /// Each cup's measured place against the estimate (p̂ − the position its view says),
-    /// summed over the frames that measured it, stage axes.
-    cup_offsets: HashMap<(i32, i32), ([f64; 2], u32)>,
+    /// over the frames that measured it, stage axes: where the path follows the cups, and
+    /// what the count is checked on after a stretch without readings.
+    cup_map: CupMap,
     /// Point to point: the dwell segment settled on, the measured frames in a row within
     /// `settle_um`, the time held so far, and the last step's time.
     settled_segment: Option<usize>,
@@ -289,9 +323,8 @@ pub struct Controller {
     taking_over: bool,
     /// Taking over: when the predecessor's watchdog trips (the drive brakes from there).
     brake_at_ns: Option<u64>,
-    /// Each re-lock check so far: the exposure, the prediction and the first reading's
-    /// distance from it, µm.
-    relock_checks: Vec<(u64, [f64; 2], [f64; 2])>,
+    /// Each re-lock check so far.
+    relock_checks: Vec<RelockCheck>,
     /// Rows print-proc reported with cups the stage passed before it could plan them, and
     /// those passed over again at the end of the job (each once).
     requeued: BTreeSet<i32>,
@@ -345,12 +378,13 @@ impl Controller {
             command_seq: 0,
             frame_seq: 0,
             last_force: [0.0; 2],
+            drift: Drift::new(cfg.drift, cfg.model_mass_kg, cfg.model_coulomb_n),
             blind_parked: [false; 2],
             ref_crawling: [false; 2],
             last_reading: None,
             scratch: Vec::with_capacity(16),
             angle_samples: 0,
-            cup_offsets: HashMap::new(),
+            cup_map: CupMap::default(),
             settled_segment: None,
             settle_count: 0,
             held_ns: 0,
@@ -402,6 +436,11 @@ impl Controller {
         c.est.reset(last.t_ns, last.pos_um, last.vel_um_s);
         let net: [f64; 2] = std::array::from_fn(|i| c.cfg.model_mass_kg[i] * 1e-6 * last.acc_um_s2[i]);
         c.est.apply(last.t_ns, net);
+        // The disturbance's recent range is not in the state: a turn's friction reversal
+        // stands for it (twice the sliding friction).
+        let reversal: [f64; 2] = std::array::from_fn(|i| 2.0 * c.cfg.model_coulomb_n[i]);
+        c.drift.restart(last.t_ns, net, reversal);
+        c.last_force = net;
         c.brake_at_ns = Some(trip_ns);
         c.last_measured_ns = last.t_ns;
         c.frame_seq = last.frame_seq;
@@ -434,10 +473,14 @@ impl Controller {
         Ok(c)
     }
 
-    /// Each re-lock check so far (after a stop for lost centres or a take-over): the
-    /// exposure, the prediction, and the first reading's distance from it, µm.
-    pub fn relock_checks(&self) -> &[(u64, [f64; 2], [f64; 2])] {
+    /// Each re-lock check so far (after a stop for lost centres or a take-over).
+    pub fn relock_checks(&self) -> &[RelockCheck] {
         &self.relock_checks
+    }
+
+    /// How far the prediction can have gone from the stage since the last reading.
+    pub fn drift(&self) -> &Drift {
+        &self.drift
     }
 
     /// Still catching up on the sets measured before this controller took over.
@@ -454,6 +497,7 @@ impl Controller {
         // Past the predecessor's watchdog the drive brakes, to rest: the estimate brakes
         // with it up to each set (to a nanosecond before, so that the set then corrects it).
         if let Some(trip_ns) = self.brake_at_ns.filter(|t| set.t_exposure_ns > *t + 1) {
+            self.drift_braked(trip_ns, set.t_exposure_ns - 1);
             self.est.brake(trip_ns, set.t_exposure_ns - 1, self.brake_decel());
         }
         self.track_angle(set);
@@ -485,6 +529,7 @@ impl Controller {
             }
             self.brake_at_ns = before;
         }
+        self.drift_braked(trip_ns, now_ns);
         self.est.brake(trip_ns, now_ns, self.brake_decel());
         self.drive_trips += 1;
         // Homing: the move under way is abandoned where the braked stage is.
@@ -516,6 +561,14 @@ impl Controller {
         std::array::from_fn(|i| {
             self.cfg.drive_brake_m_s2 * 1e6 + self.cfg.model_coulomb_n[i] / self.cfg.model_mass_kg[i] * 1e6
         })
+    }
+
+    /// The drift's bound through the drive's braking from `trip_ns` to `t_ns` (before the
+    /// estimate brakes: from its speed at the trip).
+    fn drift_braked(&mut self, trip_ns: u64, t_ns: u64) {
+        self.drift.advance(trip_ns, self.last_force, self.blind_parked);
+        let speed = self.est.predict(trip_ns.max(self.est.time_ns())).vel_um_s;
+        self.drift.braked(t_ns, self.brake_decel(), speed.map(f64::abs));
     }
 
     /// Times the drive's watchdog braked the stage under this controller.
@@ -636,6 +689,7 @@ impl Controller {
             return;
         }
         self.est.reset(t_ns, self.cfg.start_um, [0.0; 2]);
+        self.drift.restart(t_ns, [0.0; 2], [0.0; 2]);
         self.t_traj_ns = t_ns + (self.cfg.start_hold_ms * 1e6) as u64;
         self.last_measured_ns = t_ns;
         self.locked = true;
@@ -690,10 +744,7 @@ impl Controller {
     }
 
     fn offset_of(&self, cell: (i32, i32)) -> Option<[f64; 2]> {
-        self.cup_offsets
-            .get(&cell)
-            .filter(|(_, n)| *n > 0)
-            .map(|(s, n)| [s[0] / f64::from(*n), s[1] / f64::from(*n)])
+        self.cup_map.mean(cell)
     }
 
     /// The reference's offset from the nominal path: on a pass, across the row through the
@@ -752,10 +803,7 @@ impl Controller {
                 for &(cell, p, _) in &self.scratch {
                     let e = [post[0] - p[0], post[1] - p[1]];
                     if e[0].abs() <= self.cfg.encoder.outlier_um && e[1].abs() <= self.cfg.encoder.outlier_um {
-                        let entry = self.cup_offsets.entry(cell).or_insert(([0.0; 2], 0));
-                        entry.0[0] += e[0];
-                        entry.0[1] += e[1];
-                        entry.1 += 1;
+                        self.cup_map.add(cell, e);
                     }
                 }
             }
@@ -813,38 +861,89 @@ impl Controller {
     /// The encoder's reading of `set` corrects the estimate; false if it gave none.
     fn measure(&mut self, set: &CentreSet) -> bool {
         let predicted = self.est.predict(set.t_exposure_ns);
+        self.drift
+            .advance(set.t_exposure_ns, self.last_force, self.blind_parked);
+        let bound = self.drift.bound_um();
+        let g = self.geometry;
+        // The count is checked wherever the prediction can have gone a tenth of a pitch
+        // since the last reading (a blind stretch, a stop, a take-over); the frame is then
+        // read however far it is from the prediction, and the check says which count it
+        // is. Within a tenth, the nearest cups are the right ones.
+        if matches!(self.stopped_for, Some(Stop::Relock(..))) {
+            // The count is lost: nothing more is read on it.
+            return false;
+        }
+        let checking = self.home.is_none() && (bound[0] > 0.1 * g.pitch_um[0] || bound[1] > 0.1 * g.pitch_um[1]);
         // Homing, parked: nothing is commanded on the count, and each settled frame is
         // counted from its own upper-left cup; the frame is read however far it is from
         // the prediction (the nearest cups), so that a stage coming to rest after an
         // abandoned move is followed there.
         let mut encoder = self.cfg.encoder;
-        if self.home.as_ref().is_some_and(|h| h.parked(set.t_exposure_ns)) {
+        if checking || self.home.as_ref().is_some_and(|h| h.parked(set.t_exposure_ns)) {
             encoder.ambiguity = 0.0;
         }
         match encoder::read(&self.geometry, &encoder, set, predicted.pos_um, &mut self.scratch) {
-            Ok(reading) => {
-                // The first reading since a stop for lost centres (or since the
-                // predecessor's last state) says how far the prediction had gone: more
-                // than a quarter pitch and the cups may be counted from the wrong one (a
-                // prediction off by over 0.65 pitch reads as the neighbour, within 0.35):
-                // nothing is printed on that count.
-                if let Some(r) = self.recover.as_mut() {
-                    if !r.checked {
+            Ok(mut reading) => {
+                // Off by over half a pitch, the prediction counts the cups from a
+                // neighbour, and that reading is as self-consistent as the right one. The
+                // counts the prediction allows are those within the drift's bound of it
+                // (`count::candidates`); if several, the cups' own scatter tells which
+                // (`count::check`); if it cannot, no count is taken and the stage stops:
+                // nothing is printed on a count that may be wrong.
+                if checking {
+                    if let Some(r) = self.recover.as_mut() {
                         r.checked = true;
-                        let g = &self.geometry;
-                        let e = [
-                            reading.pos_um[0] - predicted.pos_um[0],
-                            reading.pos_um[1] - predicted.pos_um[1],
-                        ];
-                        self.relock_checks.push((set.t_exposure_ns, predicted.pos_um, e));
-                        if e[0].abs() > 0.25 * g.pitch_um[0] || e[1].abs() > 0.25 * g.pitch_um[1] {
-                            self.recover = None;
-                            self.stopped_for = Some(Stop::Relock(e));
-                            return false;
+                    }
+                    let outlier = self.cfg.encoder.outlier_um;
+                    let cups: Vec<((i32, i32), [f64; 2])> = self
+                        .scratch
+                        .iter()
+                        .map(|&(cell, p, _)| (cell, [reading.pos_um[0] - p[0], reading.pos_um[1] - p[1]]))
+                        .filter(|(_, e)| e[0].abs() <= outlier && e[1].abs() <= outlier)
+                        .collect();
+                    let read = [
+                        reading.pos_um[0] - predicted.pos_um[0],
+                        reading.pos_um[1] - predicted.pos_um[1],
+                    ];
+                    let wide = [COUNT_MARGIN * bound[0], COUNT_MARGIN * bound[1]];
+                    let shifts = count::candidates(read, wide, g.pitch_um, COUNT_SLACK_UM);
+                    let verdict = count::check(&self.cup_map, &cups, &shifts, &count::CheckConfig::default());
+                    if let Some((dr, dc)) = verdict.shift().filter(|s| *s != (0, 0)) {
+                        // Counted from the neighbour: every cup is the one the shift
+                        // names.
+                        let d = g.stage_of([f64::from(dc) * g.pitch_um[0], f64::from(dr) * g.pitch_um[1]]);
+                        reading.pos_um[0] += d[0];
+                        reading.pos_um[1] += d[1];
+                        reading.centre_cup = (reading.centre_cup.0 + dr, reading.centre_cup.1 + dc);
+                        for c in self.scratch.iter_mut() {
+                            c.0 = (c.0 .0 + dr, c.0 .1 + dc);
+                            c.1 = [c.1[0] + d[0], c.1[1] + d[1]];
                         }
+                    }
+                    let e = [
+                        reading.pos_um[0] - predicted.pos_um[0],
+                        reading.pos_um[1] - predicted.pos_um[1],
+                    ];
+                    self.relock_checks.push(RelockCheck {
+                        t_ns: set.t_exposure_ns,
+                        predicted_um: predicted.pos_um,
+                        read_um: e,
+                        bound_um: bound,
+                        verdict,
+                    });
+                    if verdict.shift().is_none() {
+                        self.recover = None;
+                        if self.stop_ramp.is_none() {
+                            self.begin_stop(set.t_exposure_ns, Some(Stop::Relock(read, bound)));
+                        }
+                        self.stopped_for = Some(Stop::Relock(read, bound));
+                        return false;
                     }
                 }
                 self.est.correct(set.t_exposure_ns, reading.pos_um);
+                let post = self.est.posterior();
+                self.drift
+                    .measured(set.t_exposure_ns, post.disturbance_n, self.last_force);
                 self.last_reading = Some(reading);
                 self.last_measured_ns = set.t_exposure_ns;
                 self.frame_seq = set.seq;
@@ -952,6 +1051,7 @@ impl Controller {
         let post = self.est.posterior();
         self.est = Estimator::new(self.cfg.model_mass_kg, self.period_ns as f64 * 1e-9, &self.cfg.filter);
         self.est.reset(post.t_ns, post.pos_um, [0.0; 2]);
+        self.drift.restart(post.t_ns, [0.0; 2], [0.0; 2]);
         self.geometry.roi_offset_px = [r.roi_offset[0] as f64, r.roi_offset[1] as f64];
         // From where the stage rests (static friction holds it a little short of the
         // target), which is where the ROI was placed.
@@ -1050,8 +1150,23 @@ impl Controller {
         }
     }
 
+    /// Blind, and the prediction can have gone over `STOP_DRIFT` of a pitch: the stage
+    /// stops at once, before the count is lost (the bound grows with the square of the
+    /// time and faster: a stop later can leave several counts within it).
+    fn drifting_wide(&self) -> bool {
+        if self.blind_frames < 2 || self.home.is_some() || self.stop_ramp.is_some() {
+            return false;
+        }
+        let b = self.drift.bound_um();
+        let p = self.geometry.pitch_um;
+        b[0] > STOP_DRIFT * p[0] || b[1] > STOP_DRIFT * p[1]
+    }
+
     fn step(&mut self, now_ns: u64) -> Output {
         let started = self.est.started();
+        if started && !self.taking_over {
+            self.drift.advance(now_ns, self.last_force, self.blind_parked);
+        }
         // Keep the posterior recent while blind (bounded input history).
         if started && now_ns > self.est.time_ns() + 50 * self.period_ns {
             self.est.coast(now_ns - 10 * self.period_ns);
@@ -1067,7 +1182,8 @@ impl Controller {
             if self.refused_frames >= self.cfg.encoder.unlock_frames {
                 self.locked = false;
                 self.begin_stop(now_ns, Some(Stop::LockLost));
-            } else if blind_ns as f64 > blind_limit_ms * 1e6 || self.accelerating_blind(now_ns) {
+            } else if blind_ns as f64 > blind_limit_ms * 1e6 || self.accelerating_blind(now_ns) || self.drifting_wide()
+            {
                 self.begin_stop(now_ns, Some(Stop::Blind));
             }
             if self.stop_ramp.is_none() {
@@ -1213,8 +1329,18 @@ impl Controller {
                 // (the model's sliding friction takes over). Kept, it doubled the friction
                 // through the turn, 1.8 N on y: blind, the turn ended 45 µm (half a row)
                 // off; seen, the filter corrects it within frames either way.
+                // Blind, the posterior first coasts to now: the inputs since it (−d̂ on
+                // a parked axis, which held the prediction in place) stay as they acted.
+                // Cleared at an older posterior instead, those inputs pushed the whole
+                // blind stretch again: the way to the job's end, driven blind from a
+                // parked y, jumped the prediction by 487 µm (five rows).
                 if self.ref_crawling[i] && !crawling && self.home.is_none() {
+                    if self.blind_frames > 0 {
+                        self.est.coast(now_ns.max(self.est.time_ns()));
+                    }
                     self.est.clear_disturbance(i);
+                    // Static friction's reaction against sliding friction (20 % above it).
+                    self.drift.forget(i, t_act, 0.25 * self.cfg.model_coulomb_n[i]);
                 }
                 self.ref_crawling[i] = crawling;
                 // (Homing runs between full frames far apart on the prediction, slowly:

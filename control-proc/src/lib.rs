@@ -5,6 +5,8 @@
 //! No I/O, no clocks: time and inputs are arguments.
 
 pub mod controller;
+pub mod count;
+pub mod drift;
 pub mod encoder;
 pub mod geometry;
 pub mod home;

@@ -11,6 +11,7 @@
 use anyhow::{anyhow, Result};
 use clap::Parser;
 use control_proc::controller::config_of;
+use control_proc::count::Verdict;
 use control_proc::job::config_of as job_config_of;
 use control_proc::{Controller, Geometry};
 use iceoryx2::prelude::*;
@@ -75,20 +76,34 @@ fn main() -> ExitCode {
     }
 }
 
-/// Before a step: if this process's commands stopped for longer than the drive's watchdog
-/// (since `last_command_ns`, 0 before the first), the controller folds the braking in; the
-/// trip goes to health.
 /// A re-lock check made since there were `before` of them: one line (rare: once per
 /// recovery or take-over).
 fn report_relock(control: &Controller, before: usize, how: &str) {
-    if let Some((t, p, e)) = control.relock_checks().get(before) {
+    if let Some(c) = control.relock_checks().get(before) {
+        let (p, e) = (c.predicted_um, c.read_um);
+        let cups = match c.verdict {
+            Verdict::Only(_) => "one count within it".to_string(),
+            Verdict::Fits { best, next } => format!(
+                "the cups fit the count shifted by {:?} (rows, cols): {:.2} µm RMS, the next {:?} {:.2} µm",
+                best.shift, best.rms_um, next.shift, next.rms_um
+            ),
+            Verdict::Unknown { best, .. } => format!(
+                "several counts within it, and the cups cannot tell (best {})",
+                best.map_or("none".into(), |b| format!("{:?} {:.2} µm", b.shift, b.rms_um))
+            ),
+            Verdict::Beyond => "no count within it".to_string(),
+        };
+        let b = c.bound_um;
         eprintln!(
-            "control-proc: re-lock check{how} at {t}: predicted ({:.1}, {:.1}), read ({:+.1}, {:+.1}) µm from it",
-            p[0], p[1], e[0], e[1]
+            "control-proc: re-lock check{how} at {}: predicted ({:.1}, {:.1}), read ({:+.1}, {:+.1}) µm from it, which can have gone ({:.0}, {:.0}); {cups}",
+            c.t_ns, p[0], p[1], e[0], e[1], b[0], b[1]
         );
     }
 }
 
+/// Before a step: if this process's commands stopped for longer than the drive's watchdog
+/// (since `last_command_ns`, 0 before the first), the controller folds the braking in; the
+/// trip goes to health.
 fn drive_check(
     control: &mut Controller,
     health: &mut Reporter,

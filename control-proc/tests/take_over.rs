@@ -117,11 +117,13 @@ fn a_successor_taking_over_in_a_turn_reads_its_first_frame_where_it_predicted() 
     }
     let checks = successor.relock_checks();
     assert!(!checks.is_empty(), "no reading");
-    let (_, _, e) = checks[0];
+    let e = checks[0].read_um;
     assert!(
         e[0].abs() < 5.0 && e[1].abs() < 5.0,
         "first reading {e:?} µm from the prediction"
     );
+    // The count taken: the prediction could not have gone a pitch.
+    assert_eq!(checks[0].verdict.shift(), Some((0, 0)), "{:?}", checks[0]);
     // And it follows the stage to rest: the estimate where the stage is.
     let (p, t) = truth.expect("sets");
     let post = successor.estimator().posterior();

@@ -11,6 +11,9 @@
 //! ended, and its command takes effect `command_delay_us` later (as the live drive applies
 //! a command on arrival); print-proc schedules from control's state; the printhead fires
 //! at the scheduled times and judges each drop at the stage's true position.
+//!
+//! `LOCKSTEP_TRACE=FROM,TO` prints, for frames FROM..TO, control's prediction against the
+//! truth with the drift's bound (stderr): what a re-lock check was judged on.
 
 use crate::summary::ErrorUm;
 use anyhow::{anyhow, Context, Result};
@@ -69,6 +72,9 @@ pub struct Outcome {
     pub repassed: Vec<i32>,
     /// Times the job resumed after a stop (lost centres, a tracking error, a drive trip).
     pub resumed: u32,
+    /// The re-lock checks of the controllers (the last one's, after a take-over), each
+    /// with how far the prediction truly was from the stage (truth − prediction, µm).
+    pub relocks: Vec<(control_proc::controller::RelockCheck, [f64; 2])>,
 }
 
 /// sim-proc's part: the drive, the truth it publishes on its tick grid (to the renderer,
@@ -81,6 +87,8 @@ struct World {
     landings: Vec<Landing>,
     next_tick: u64,
     tick_ns: u64,
+    /// Every tick's position (t_ns, µm): the truth a re-lock check is judged against.
+    track: Vec<(u64, [f64; 2])>,
 }
 
 impl World {
@@ -102,6 +110,7 @@ impl World {
             };
             self.source.truth.push(s);
             self.exact.push(s);
+            self.track.push((d.t_ns, d.position_um));
             let exact = &self.exact;
             self.world
                 .land(self.next_tick, |tl| exact.position_at(tl), &mut self.landings);
@@ -125,6 +134,11 @@ pub struct Outages {
     /// on its model over the whole hold, as before the backlog was taken): to check that
     /// the test can fail.
     pub held_blind: bool,
+    /// control-proc killed: no command meanwhile (the drive's watchdog brakes the stage),
+    /// and at `to` a new controller takes the job over from the last state published
+    /// before `from` (`Controller::take_over`), catching up on the sets measured since
+    /// (vision's history), as a restarted control-proc does.
+    pub control_killed: Option<(u64, u64)>,
 }
 
 /// Runs the job of `config` to its end (or `max_s` of simulated time).
@@ -171,6 +185,7 @@ pub fn run_with(
         landings: Vec::new(),
         next_tick: t0,
         tick_ns,
+        track: Vec::new(),
     };
     let command_delay_ns = (ccfg.command_delay_us * 1e3) as u64;
     let watchdog_ns = (ccfg.drive_watchdog_ms * 1e6) as u64 + command_delay_ns;
@@ -207,7 +222,13 @@ pub fn run_with(
     let mut backlog: Vec<CentreSet> = Vec::new();
     let mut estimates = Vec::new();
     let mut last_command_ns = 0u64;
+    let mut relocks = Vec::new();
+    let mut relocks_seen = 0usize;
     let end_ns = t0 + (max_s * 1e9) as u64;
+    let trace_frames: Option<(u64, u64)> = std::env::var("LOCKSTEP_TRACE").ok().and_then(|v| {
+        let (a, b) = v.split_once(',')?;
+        Some((a.parse().ok()?, b.parse().ok()?))
+    });
 
     let mut k = 1u64;
     loop {
@@ -268,7 +289,23 @@ pub fn run_with(
         if got && print_up {
             print.on_centres(&set);
         }
-        let held = outages.control_held.is_some_and(|(a, b)| k >= a && k < b);
+        let killed = outages.control_killed.is_some_and(|(a, b)| k >= a && k < b);
+        if outages.control_killed.is_some_and(|(_, b)| k == b) {
+            // Restarted: the job taken over from the last state its predecessor published,
+            // the sets since (vision's history) caught up on.
+            let requeued: Vec<i32> = control.requeued().iter().copied().collect();
+            let roi = [f64::from(window.offset_x), f64::from(window.offset_y)];
+            control = Controller::take_over(ccfg, geometry, &job, period_ns, &last_state, roi)
+                .map_err(|e| anyhow!("job: {e}"))?;
+            control.requeue(&requeued);
+            relocks_seen = 0;
+            for b in backlog.drain(..) {
+                if b.t_exposure_ns > last_state.t_ns {
+                    control.catch_up(&b);
+                }
+            }
+        }
+        let held = killed || outages.control_held.is_some_and(|(a, b)| k >= a && k < b);
         if held {
             // Held off the CPU: the set waits in control's subscriber; nothing is commanded.
             if got {
@@ -298,8 +335,34 @@ pub fn run_with(
         };
         sim.drive.command(t_centres + command_delay_ns, out.command.force_n);
         last_command_ns = t_centres + command_delay_ns;
+        if trace_frames.is_some_and(|(a, b)| k >= a && k < b) {
+            let p = control.estimator().predict(t_centres);
+            let d = sim.drive.truth();
+            let (f0, g) = control.drift().unknown();
+            let b = control.drift().bound_um();
+            eprintln!(
+                "k {k} got {got} mode {} predicted ({:.1}, {:.1}) v ({:.0}, {:.0}) truth ({:.1}, {:.1}) v ({:.0}, {:.0}) F ({:.2}, {:.2}) drift bound ({:.1}, {:.1}) unknown ({:.2}, {:.2}) N + ({:.1}, {:.1}) N/s",
+                out.state.mode, p.pos_um[0], p.pos_um[1], p.vel_um_s[0], p.vel_um_s[1],
+                d.position_um[0], d.position_um[1], d.velocity_um_s[0], d.velocity_um_s[1],
+                out.command.force_n[0], out.command.force_n[1], b[0], b[1], f0[0], f0[1], g[0], g[1]
+            );
+        }
         frames += 1;
         last_state = out.state;
+        // Each new re-lock check against the truth (while its exposure is in the record).
+        for c in control.relock_checks().iter().skip(relocks_seen) {
+            let i = sim.track.partition_point(|(t, _)| *t <= c.t_ns);
+            let p = match (i.checked_sub(1).and_then(|j| sim.track.get(j)), sim.track.get(i)) {
+                (Some(a), Some(b)) => {
+                    let w = (c.t_ns - a.0) as f64 / (b.0 - a.0) as f64;
+                    [a.1[0] + w * (b.1[0] - a.1[0]), a.1[1] + w * (b.1[1] - a.1[1])]
+                }
+                (Some(a), None) => a.1,
+                _ => [f64::NAN; 2],
+            };
+            relocks.push((*c, [p[0] - c.predicted_um[0], p[1] - c.predicted_um[1]]));
+        }
+        relocks_seen = control.relock_checks().len();
         // Diagnostics: the estimate against the truth at the same exposure.
         if out.state.t_ns > 0 {
             if let Some(p) = sim.exact.position_at(out.state.t_ns) {
@@ -358,7 +421,7 @@ pub fn run_with(
     Ok(Outcome {
         frames,
         duration_s: (k * period_ns) as f64 * 1e-9,
-        landings: sim.landings,
+        landings: std::mem::take(&mut sim.landings),
         journal,
         tracking,
         estimates,
@@ -369,6 +432,7 @@ pub fn run_with(
         printed: tally.printed,
         repassed: control.repassed().iter().copied().collect(),
         resumed: control.recoveries(),
+        relocks,
     })
 }
 

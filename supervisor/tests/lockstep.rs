@@ -113,6 +113,20 @@ fn blind_beyond_the_limit_stops_fires_nothing_blind_and_resumes_the_pass_when_ce
     assert!(o.printed >= 185, "{} printed {:?}", o.printed, o.skipped);
 }
 
+/// At every re-lock check the prediction was truly within the bound it had (with the
+/// check's slack, not its margin): the count was judged on a bound that held.
+fn the_bound_held(o: &lockstep::Outcome) {
+    for (c, truth) in &o.relocks {
+        for i in 0..2 {
+            assert!(
+                truth[i].abs() <= c.bound_um[i] + 5.0,
+                "the prediction {truth:?} µm from the stage, bound {:?}",
+                c.bound_um
+            );
+        }
+    }
+}
+
 /// Rows 0–3 of the default job with the frames `lose` says lost: the job is done, every
 /// cup accounted for, at most two not printed, every drop within 10 µm.
 fn four_rows_completed_within_10_um(lose: lockstep::DropFrame) -> lockstep::Outcome {
@@ -123,6 +137,7 @@ fn four_rows_completed_within_10_um(lose: lockstep::DropFrame) -> lockstep::Outc
         30.0,
     )
     .expect("run");
+    the_bound_held(&o);
     assert_eq!(o.final_mode, shm_schema::control_mode::DONE, "{:?}", o.stop_reason);
     let skipped: usize = o.skipped.values().sum();
     assert_eq!(o.printed + skipped, 80, "{:?}", o.skipped);
@@ -172,15 +187,33 @@ fn centres_lost_on_the_way_back_to_the_pass_stop_the_stage_at_once() {
 }
 
 #[test]
-fn centres_lost_in_the_middle_of_a_turn_the_turn_is_driven_on_and_nothing_is_misprinted() {
+fn centres_lost_in_the_middle_of_a_turn_stop_the_stage_and_nothing_is_misprinted() {
     // Frames 328–357 lost: two frames into the first turn, where the axis crossing the
     // rows has just broken away from static friction. With the disturbance learnt at rest
     // carried into the slide, the turn ended half a row off and the next row was printed
-    // 90 µm off.
+    // 90 µm off. Now the stage stops as soon as the prediction can have gone 0.15 of a
+    // row; with the turn's forces known only to 10 %, the count cannot be trusted after
+    // it, and the job ends there with every cup left on record.
     fn lose(k: u64) -> bool {
         (328..358).contains(&k)
     }
-    four_rows_completed_within_10_um(lose);
+    let o = lockstep::run(
+        &config("[job]\nrows = [0, 3]\n"),
+        Latencies::default(),
+        Some(lose),
+        30.0,
+    )
+    .expect("run");
+    the_bound_held(&o);
+    let skipped: usize = o.skipped.values().sum();
+    assert_eq!(o.printed + skipped, 80, "{:?}", o.skipped);
+    let (_, _, max) = lockstep::placement(&o.landings, false);
+    assert!(max < 10.0, "aim error max {max} µm");
+    if o.final_mode != shm_schema::control_mode::DONE {
+        let why = o.stop_reason.clone().unwrap_or_default();
+        assert!(why.starts_with("re-lock uncertain"), "{why}");
+        assert!(o.printed >= 20, "{} printed", o.printed);
+    }
 }
 
 #[test]
@@ -368,4 +401,98 @@ fn a_tracking_error_stops_the_stage_and_the_job_resumes_from_where_it_stopped() 
     the_default_job_printed_once_each(&o);
     let (_, _, max) = lockstep::placement(&o.landings, false);
     assert!(max < 10.0, "aim error max {max} µm");
+}
+
+/// The default job with frames `[from, from + len)` lost (a camera restarting).
+fn camera_lost(from: u64, len: u64, extra: &str) -> lockstep::Outcome {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    // One such run at a time: `lose` is a plain function, its range these statics.
+    static RUN: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    static FROM: AtomicU64 = AtomicU64::new(0);
+    static TO: AtomicU64 = AtomicU64::new(0);
+    fn lose(k: u64) -> bool {
+        (FROM.load(Ordering::Relaxed)..TO.load(Ordering::Relaxed)).contains(&k)
+    }
+    let _one = RUN.lock().unwrap_or_else(|e| e.into_inner());
+    FROM.store(from, Ordering::Relaxed);
+    TO.store(from + len, Ordering::Relaxed);
+    lockstep::run(&config(extra), Latencies::default(), Some(lose), 60.0).expect("run")
+}
+
+fn misprinted(o: &lockstep::Outcome) -> usize {
+    o.landings
+        .iter()
+        .filter(|l| l.aim_error_um[0].hypot(l.aim_error_um[1]) > 10.0)
+        .count()
+}
+
+#[test]
+fn a_camera_lost_as_a_pass_begins_misprints_nothing_where_the_count_would_have_slipped() {
+    // 100 frames lost just after a turn, while the disturbance estimate still follows the
+    // friction's reversal: blind, the prediction ran 208–277 µm (a pitch) from the stage,
+    // the first frame back read its cups from the neighbour within a quarter pitch, and a
+    // whole pass was printed a pitch off (frames 618–717: 160 drops; 2015–2114: 20).
+    for from in [618, 2015] {
+        let o = camera_lost(from, 100, "");
+        the_bound_held(&o);
+        assert_eq!(misprinted(&o), 0, "frames {from}+100: {:?}", o.stop_reason);
+        let skipped: usize = o.skipped.values().sum();
+        assert_eq!(o.printed + skipped, 200, "{:?}", o.skipped);
+        assert!(!o.relocks.is_empty());
+        // Without the bound (the prediction taken as exact) the same outages misprint:
+        // the test can fail.
+        let blind = camera_lost(
+            from,
+            100,
+            "[control.drift]\nforce_n = [0.0, 0.0]\nlag_ms = 0.0\nrate_gain = 0.0\nfraction = 0.0\nvelocity_um_s = 0.0\n",
+        );
+        assert!(
+            misprinted(&blind) > 0,
+            "frames {from}+100 without the bound: none misprinted"
+        );
+    }
+}
+
+#[test]
+fn a_camera_lost_on_the_way_to_the_end_leaves_the_prediction_where_the_stage_is() {
+    // Lost as the last pass ends: the way to the job's end starts blind, its y axis
+    // leaving the crawl it was parked in. Its disturbance, dropped at an old posterior,
+    // pushed the whole blind stretch again and jumped the prediction 487 µm (five rows);
+    // the first frame back was then read rows off and three drops went 450–630 µm wide.
+    for from in [2796, 2807] {
+        let o = camera_lost(from, 100, "");
+        the_bound_held(&o);
+        assert_eq!(misprinted(&o), 0, "frames {from}+100");
+        assert_eq!(o.final_mode, shm_schema::control_mode::DONE, "{:?}", o.stop_reason);
+        for (c, truth) in &o.relocks {
+            assert!(
+                truth[0].hypot(truth[1]) < 60.0,
+                "{c:?}: the prediction {truth:?} µm off"
+            );
+        }
+    }
+}
+
+#[test]
+fn control_killed_on_a_pass_is_taken_over_and_the_job_resumes() {
+    // control-proc killed at frame 500 (row 1's pass at 20 mm/s), its successor live 100
+    // frames later: the drive's watchdog braked the stage meanwhile; the successor takes
+    // the job over from the last state, follows the stage through vision's history, and
+    // resumes the pass.
+    let o = lockstep::run_with(
+        &config(""),
+        Latencies::default(),
+        None,
+        lockstep::Outages {
+            control_killed: Some((500, 600)),
+            ..Default::default()
+        },
+        60.0,
+    )
+    .expect("run");
+    the_bound_held(&o);
+    assert_eq!(o.final_mode, shm_schema::control_mode::DONE, "{:?}", o.stop_reason);
+    assert_eq!(misprinted(&o), 0);
+    the_default_job_printed_once_each(&o);
+    assert!(o.resumed >= 1);
 }

@@ -337,8 +337,6 @@ struct Recover {
     passes: Vec<(i32, Vec<i32>)>,
     since_ns: u64,
     good_frames: u32,
-    /// The first reading since the stop has been checked against the prediction.
-    checked: bool,
 }
 
 /// What one step produces.
@@ -468,7 +466,6 @@ impl Controller {
             passes: rest,
             since_ns: last.t_ns,
             good_frames: 0,
-            checked: false,
         });
         Ok(c)
     }
@@ -789,8 +786,11 @@ impl Controller {
             let _ = self.catch_up(set);
             // Commanded again from here: the drive's brake lets go.
             self.brake_at_ns = None;
-            self.stop_ramp = None;
-            self.begin_stop(now_ns, Some(Stop::Blind));
+            // (A count the catch-up could not settle has stopped the job already.)
+            if !matches!(self.stopped_for, Some(Stop::Relock(..))) {
+                self.stop_ramp = None;
+                self.begin_stop(now_ns, Some(Stop::Blind));
+            }
             self.blind_frames = 0;
             return self.step(now_ns);
         }
@@ -891,9 +891,6 @@ impl Controller {
                 // (`count::check`); if it cannot, no count is taken and the stage stops:
                 // nothing is printed on a count that may be wrong.
                 if checking {
-                    if let Some(r) = self.recover.as_mut() {
-                        r.checked = true;
-                    }
                     let outlier = self.cfg.encoder.outlier_um;
                     let cups: Vec<((i32, i32), [f64; 2])> = self
                         .scratch
@@ -1051,7 +1048,8 @@ impl Controller {
         let post = self.est.posterior();
         self.est = Estimator::new(self.cfg.model_mass_kg, self.period_ns as f64 * 1e-9, &self.cfg.filter);
         self.est.reset(post.t_ns, post.pos_um, [0.0; 2]);
-        self.drift.restart(post.t_ns, [0.0; 2], [0.0; 2]);
+        // At rest since: the bound starts with the ROI's first frame.
+        self.drift.restart(post.t_ns.max(now_ns), [0.0; 2], [0.0; 2]);
         self.geometry.roi_offset_px = [r.roi_offset[0] as f64, r.roi_offset[1] as f64];
         // From where the stage rests (static friction holds it a little short of the
         // target), which is where the ROI was placed.
@@ -1086,6 +1084,11 @@ impl Controller {
         if self.stop_ramp.is_some() {
             return;
         }
+        // A lost count stays the reason (nothing resumes on it).
+        let why = match self.stopped_for {
+            Some(s @ Stop::Relock(..)) => Some(s),
+            _ => why,
+        };
         let s = self.est.predict(now_ns);
         let speed = s.vel_um_s[0].hypot(s.vel_um_s[1]);
         self.stop_ramp = Some(StopRamp {
@@ -1109,7 +1112,6 @@ impl Controller {
                 passes: self.traj.remaining_from(self.last_good_segment),
                 since_ns: now_ns,
                 good_frames: 0,
-                checked: false,
             });
         }
     }

@@ -101,6 +101,8 @@ pub struct Drift {
     forgot_n: [f64; 2],
     /// The stopping distance's share is in since the last reading (`braked`).
     braking: bool,
+    /// Measured or restarted at least once.
+    started: bool,
 }
 
 impl Drift {
@@ -120,14 +122,17 @@ impl Drift {
             since_ns: [0; 2],
             forgot_n: [0.0; 2],
             braking: false,
+            started: false,
         }
     }
 
     /// A reading at `t_ns`, with the disturbance estimated there and the force commanded
     /// (N): the prediction is where the stage is.
     pub fn measured(&mut self, t_ns: u64, disturbance_n: [f64; 2], force_n: [f64; 2]) {
-        self.t_ns = self.t_ns.max(t_ns);
-        self.t_read_ns = self.t_ns;
+        // From the exposure (a step may have taken the bound past it already).
+        self.t_ns = t_ns;
+        self.t_read_ns = t_ns;
+        self.started = true;
         self.braking = false;
         self.pos_um = [0.0; 2];
         self.vel_um_s = [self.cfg.velocity_um_s; 2];
@@ -198,7 +203,8 @@ impl Drift {
     /// readings give the disturbance's behaviour again, `unknown_n` stands for it.
     pub fn restart(&mut self, t_ns: u64, force_n: [f64; 2], unknown_n: [f64; 2]) {
         self.disturbance.clear();
-        self.since_ns = [0; 2];
+        self.since_ns = [t_ns; 2];
+        self.started = true;
         self.braking = false;
         self.t_ns = t_ns;
         self.t_read_ns = t_ns;
@@ -206,6 +212,7 @@ impl Drift {
         self.vel_um_s = [self.cfg.velocity_um_s; 2];
         self.force_at_reading = force_n;
         self.unknown_n = std::array::from_fn(|i| unknown_n[i].max(self.cfg.force_n[i]));
+        self.forgot_n = self.unknown_n;
         self.growth_n_s = [0.0; 2];
     }
 
@@ -215,7 +222,8 @@ impl Drift {
     /// by up to `fraction` of the stopping distance (counted once per stretch), and the
     /// speed the estimate may have had wrong slides out at the brake's deceleration.
     pub fn braked(&mut self, t_ns: u64, decel_um_s2: [f64; 2], speed_um_s: [f64; 2]) {
-        if t_ns <= self.t_ns {
+        if t_ns <= self.t_ns || !self.started {
+            self.t_ns = self.t_ns.max(t_ns);
             return;
         }
         let dt = (t_ns - self.t_ns) as f64 * 1e-9;
@@ -236,9 +244,18 @@ impl Drift {
     /// The axes ran from the last update to `t_ns` with forces `force_n` (as commanded),
     /// each parked or not.
     pub fn advance(&mut self, t_ns: u64, force_n: [f64; 2], parked: [bool; 2]) {
-        // In steps of at most a millisecond (the unknown force grows with time).
+        if !self.started {
+            // Not started (homing runs before the job's first reading): from here.
+            self.started = true;
+            self.t_ns = t_ns;
+            self.t_read_ns = t_ns;
+            return;
+        }
+        // In steps of a millisecond (the unknown force grows with time), at most a
+        // thousand of them.
+        let step_ns = (t_ns.saturating_sub(self.t_ns) / 1000).max(1_000_000);
         while self.t_ns < t_ns {
-            let next = t_ns.min(self.t_ns + 1_000_000);
+            let next = t_ns.min(self.t_ns + step_ns);
             let dt = (next - self.t_ns) as f64 * 1e-9;
             let since = (next - self.t_read_ns) as f64 * 1e-9;
             for i in 0..2 {
@@ -350,6 +367,32 @@ mod tests {
         // Once per stretch.
         d.braked(200_000_000, [5.75e6, 5.57e6], [50_000.0, 0.0]);
         assert!((d.bound_um()[0] - expect).abs() < 0.01);
+    }
+
+    #[test]
+    fn a_restart_keeps_its_unknown_force_until_readings_give_it() {
+        let mut d = drift();
+        d.restart(0, [0.0; 2], [3.0, 4.0]);
+        for k in 1..=10u64 {
+            d.measured(k * 1_000_000, [0.0; 2], [0.0; 2]);
+        }
+        assert_eq!(d.unknown().0, [3.0, 4.0]);
+        for k in 11..=30u64 {
+            d.measured(k * 1_000_000, [0.0; 2], [0.0; 2]);
+        }
+        assert_eq!(d.unknown().0, [0.05, 0.05]);
+    }
+
+    #[test]
+    fn a_bound_never_started_starts_where_it_is_first_advanced() {
+        // Homing: the first step comes at the wall clock's nanoseconds since 1970.
+        let mut d = drift();
+        let t = 1_798_107_452_000_000_000u64;
+        d.advance(t, [1.0; 2], [false; 2]);
+        assert_eq!(d.bound_um(), [0.0; 2]);
+        // A long stretch after, in a thousand steps at most.
+        d.advance(t + 3_600_000_000_000, [1.0; 2], [false; 2]);
+        assert!(d.bound_um()[0].is_finite() && d.bound_um()[0] > 1e6);
     }
 
     #[test]

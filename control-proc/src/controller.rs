@@ -1338,7 +1338,7 @@ impl Controller {
                 // parked y, jumped the prediction by 487 µm (five rows).
                 if self.ref_crawling[i] && !crawling && self.home.is_none() {
                     if self.blind_frames > 0 {
-                        self.est.coast(now_ns.max(self.est.time_ns()));
+                        self.est.coast(now_ns);
                     }
                     self.est.clear_disturbance(i);
                     // Static friction's reaction against sliding friction (20 % above it).

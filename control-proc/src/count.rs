@@ -54,14 +54,6 @@ impl CupMap {
         self.cells.get(&cell).map_or(0, |c| c.n)
     }
 
-    pub fn len(&self) -> usize {
-        self.cells.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.cells.is_empty()
-    }
-
     /// One frame's noise about a cup's learned place, per axis, µm: pooled over the cups
     /// measured at least `min_frames` times (`None` before there are any).
     pub fn frame_noise_um(&self, min_frames: u32) -> Option<f64> {
@@ -73,17 +65,6 @@ impl CupMap {
             dof += 2.0 * (n - 1.0);
         }
         (dof > 0.0).then(|| (ss / dof).sqrt())
-    }
-
-    /// The cells learned, with their places (for a successor to take over).
-    pub fn entries(&self) -> impl Iterator<Item = ((i32, i32), [f64; 2], u32)> + '_ {
-        self.cells.iter().map(|(k, c)| {
-            (
-                *k,
-                [c.sum[0] / f64::from(c.n.max(1)), c.sum[1] / f64::from(c.n.max(1))],
-                c.n,
-            )
-        })
     }
 }
 

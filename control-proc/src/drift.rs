@@ -130,13 +130,7 @@ impl Drift {
     /// (N): the prediction is where the stage is.
     pub fn measured(&mut self, t_ns: u64, disturbance_n: [f64; 2], force_n: [f64; 2]) {
         // From the exposure (a step may have taken the bound past it already).
-        self.t_ns = t_ns;
-        self.t_read_ns = t_ns;
-        self.started = true;
-        self.braking = false;
-        self.pos_um = [0.0; 2];
-        self.vel_um_s = [self.cfg.velocity_um_s; 2];
-        self.force_at_reading = force_n;
+        self.start_at(t_ns, force_n);
         if disturbance_n.iter().all(|d| d.is_finite()) {
             self.disturbance.push_back((t_ns, disturbance_n));
         }
@@ -190,6 +184,17 @@ impl Drift {
         }
     }
 
+    /// The bound starts over at `t_ns` (a reading, or a restart), the force then `force_n`.
+    fn start_at(&mut self, t_ns: u64, force_n: [f64; 2]) {
+        self.t_ns = t_ns;
+        self.t_read_ns = t_ns;
+        self.started = true;
+        self.braking = false;
+        self.pos_um = [0.0; 2];
+        self.vel_um_s = [self.cfg.velocity_um_s; 2];
+        self.force_at_reading = force_n;
+    }
+
     /// Axis `axis`'s disturbance estimate was dropped at `t_ns` (its reaction to static
     /// friction, gone once the axis slides): its history before counts no more, and until
     /// readings give it again the unknown force is `unknown_n`.
@@ -204,13 +209,7 @@ impl Drift {
     pub fn restart(&mut self, t_ns: u64, force_n: [f64; 2], unknown_n: [f64; 2]) {
         self.disturbance.clear();
         self.since_ns = [t_ns; 2];
-        self.started = true;
-        self.braking = false;
-        self.t_ns = t_ns;
-        self.t_read_ns = t_ns;
-        self.pos_um = [0.0; 2];
-        self.vel_um_s = [self.cfg.velocity_um_s; 2];
-        self.force_at_reading = force_n;
+        self.start_at(t_ns, force_n);
         self.unknown_n = std::array::from_fn(|i| unknown_n[i].max(self.cfg.force_n[i]));
         self.forgot_n = self.unknown_n;
         self.growth_n_s = [0.0; 2];

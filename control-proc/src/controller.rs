@@ -1325,6 +1325,14 @@ impl Controller {
                 // slid by 57 µm in 75 ms (0.15 N off on 3.5 kg), beyond the half pitch
                 // (45 µm) within which the rows are counted when the centres come back.
                 let crawling = r.vel_um_s[i].abs() < self.cfg.friction_smoothing_um_s && r.acc_um_s2[i].abs() < 1e3;
+                // Parked only once the prediction is slow too: a reference that comes to
+                // rest faster than the stage can (the job's final stop from 20 mm/s takes
+                // 2.5 ms) left the predicted axis at 12 mm/s, and parking pinned it there
+                // while the stage, under the same decelerating force, bounced back 46 µm
+                // (and, the loop held off the CPU for a few ms under that force, hundreds
+                // of µm: a re-lock counted two columns off). Until the prediction is slow
+                // the loop drives it to rest on the model, and the stage with it.
+                let slow = x.vel_um_s[i].abs() < self.cfg.friction_smoothing_um_s;
                 // The reference leaves a crawl (the axis crossing the rows at a turn's
                 // start, any axis leaving rest): the disturbance estimated while static
                 // friction held the axis is that friction's reaction, gone once it slides
@@ -1347,8 +1355,12 @@ impl Controller {
                 self.ref_crawling[i] = crawling;
                 // (Homing runs between full frames far apart on the prediction, slowly:
                 // it parks at rest itself.)
-                if self.blind_frames > 0 && crawling && self.home.is_none() {
+                if self.blind_frames > 0 && crawling && (slow || self.blind_parked[i]) && self.home.is_none() {
                     if !self.blind_parked[i] {
+                        // The speed the pin takes off the prediction (under the crawl's
+                        // speed) may still be in the stage (the drift is at now already).
+                        let v = self.est.predict(t_act).vel_um_s[i];
+                        self.drift.parked(i, v);
                         self.blind_parked[i] = true;
                         self.est.park(i, t_act);
                     }

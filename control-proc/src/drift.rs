@@ -204,6 +204,12 @@ impl Drift {
         self.unknown_n[axis] = self.unknown_n[axis].max(unknown_n);
     }
 
+    /// Axis `axis` was parked with the estimate moving at `speed_um_s` (its velocity is
+    /// set to zero there): the stage may still have that speed, for friction to take out.
+    pub fn parked(&mut self, axis: usize, speed_um_s: f64) {
+        self.vel_um_s[axis] += speed_um_s.abs();
+    }
+
     /// Starts over without a history (a controller taking over, a new estimator): until
     /// readings give the disturbance's behaviour again, `unknown_n` stands for it.
     pub fn restart(&mut self, t_ns: u64, force_n: [f64; 2], unknown_n: [f64; 2]) {
@@ -401,5 +407,21 @@ mod tests {
         d.advance(500_000_000, [0.0; 2], [true; 2]);
         // 100 µm/s against 0.6 m/s²: 0.01 µm.
         assert!(d.bound_um()[0] < 0.02 && d.bound_um()[0] > 0.0, "{:?}", d.bound_um());
+    }
+
+    #[test]
+    fn parking_a_moving_estimate_leaves_its_speed_to_slide_out() {
+        let mut d = drift();
+        d.measured(0, [0.0; 2], [0.0; 2]);
+        // x parked with the estimate at 400 µm/s: besides the 100 µm/s it may have had
+        // wrong, the 400 its velocity was set to zero from (against 80 % of 1.5 N on
+        // 2 kg).
+        d.parked(0, -400.0);
+        d.advance(500_000_000, [0.0; 2], [true; 2]);
+        let a = 0.8 * 1.5 / 2.0 * 1e6;
+        let slide = 500.0f64.powi(2) / (2.0 * a);
+        let b = d.bound_um();
+        assert!((b[0] - slide).abs() < 0.01, "{b:?} against {slide}");
+        assert!(b[1] < 0.02, "{b:?}");
     }
 }

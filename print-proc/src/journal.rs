@@ -40,9 +40,15 @@ pub enum Entry {
 #[derive(Debug, Clone, PartialEq)]
 pub enum CupRecord {
     /// A fire was scheduled and not cancelled, but its firing is not on record (a crash
-    /// between the two): treated as fired.
+    /// between the two): treated as fired, unless it is still ahead of a restarted
+    /// print-proc, which then takes it over where it was left (its last time and
+    /// revision).
     Uncertain {
         fire_id: u64,
+        /// The time it was last sent for.
+        t_fire_ns: u64,
+        /// Its last revision (0 when first scheduled, one more each correction).
+        revision: u32,
     },
     Fired {
         fire_id: u64,
@@ -61,10 +67,28 @@ pub fn records_of(entries: impl IntoIterator<Item = Entry>) -> Records {
     let mut out = HashMap::new();
     for e in entries {
         match e {
-            Entry::Scheduled { fire_id, row, col, .. } => {
-                if !matches!(out.get(&(row, col)), Some(CupRecord::Fired { .. })) {
-                    out.insert((row, col), CupRecord::Uncertain { fire_id });
-                }
+            Entry::Scheduled {
+                fire_id,
+                row,
+                col,
+                t_fire_ns,
+            } => {
+                let revision = match out.get(&(row, col)) {
+                    Some(CupRecord::Fired { .. }) => continue,
+                    // A correction of the fire on record.
+                    Some(CupRecord::Uncertain {
+                        fire_id: id, revision, ..
+                    }) if *id == fire_id => revision + 1,
+                    _ => 0,
+                };
+                out.insert(
+                    (row, col),
+                    CupRecord::Uncertain {
+                        fire_id,
+                        t_fire_ns,
+                        revision,
+                    },
+                );
             }
             Entry::Cancelled { row, col, .. } => {
                 if matches!(out.get(&(row, col)), Some(CupRecord::Uncertain { .. })) {
@@ -172,6 +196,21 @@ mod tests {
             })
             .expect("append");
             j.append(&s(2, 0, 1)).expect("append");
+            // Corrected twice.
+            j.append(&Entry::Scheduled {
+                fire_id: 2,
+                row: 0,
+                col: 1,
+                t_fire_ns: 6,
+            })
+            .expect("append");
+            j.append(&Entry::Scheduled {
+                fire_id: 2,
+                row: 0,
+                col: 1,
+                t_fire_ns: 7,
+            })
+            .expect("append");
             j.append(&s(3, 0, 2)).expect("append");
             j.append(&Entry::Cancelled {
                 fire_id: 3,
@@ -200,7 +239,14 @@ mod tests {
                 t_fire_ns: 5
             })
         );
-        assert_eq!(after.get(&(0, 1)), Some(&CupRecord::Uncertain { fire_id: 2 }));
+        assert_eq!(
+            after.get(&(0, 1)),
+            Some(&CupRecord::Uncertain {
+                fire_id: 2,
+                t_fire_ns: 7,
+                revision: 2
+            })
+        );
         assert_eq!(after.get(&(0, 2)), None, "cancelled: free to print");
         assert!(matches!(after.get(&(0, 3)), Some(CupRecord::Skipped { .. })));
         let _ = std::fs::remove_file(&path);

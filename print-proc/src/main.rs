@@ -66,7 +66,7 @@ fn run(cli: &Cli) -> Result<()> {
         nozzle_um: ccfg.nozzle_from_view_um,
         ..Geometry::default()
     };
-    let mut scheduler = Scheduler::new(pcfg, geometry, &job, &records, &mut actions);
+    let mut scheduler = Scheduler::new(pcfg, geometry, &job, &records, now_ns(), &mut actions);
     scheduler.set_frame_size(config.camera.roi_size[0], config.camera.roi_size[1]);
     scheduler.set_drive_watchdog(((ccfg.drive_watchdog_ms * 1e3 + ccfg.command_delay_us) * 1e3) as u64);
     let rt = rt::apply_configured(&config, None, "print-proc");

@@ -230,14 +230,23 @@ pub struct Scheduler {
 }
 
 impl Scheduler {
-    /// The job's cups, resuming from what the journal holds.
+    /// The job's cups, resuming at `now_ns` from what the journal holds.
+    ///
+    /// A fire on record as scheduled (its firing not on record) that is still more than
+    /// `correct_until_us` ahead is at the printhead as it was last sent: it is taken over,
+    /// to be corrected (or cancelled in time) like one of this process's own. Left as sent,
+    /// a fire timed at the start of a pass, its corrections cut off by a kill, landed
+    /// 10.5 µm off. One nearer or past has gone or goes off as sent: the cup counts as
+    /// fired (never fired again) and is skipped as uncertain.
     pub fn new(
         cfg: PrintConfig,
         geometry: Geometry,
         job: &JobConfig,
         records: &HashMap<(i32, i32), CupRecord>,
+        now_ns: u64,
         out: &mut Vec<Action>,
     ) -> Self {
+        let adopt_after_ns = now_ns + (cfg.correct_until_us * 1e3) as u64;
         let mut cups = Vec::new();
         let mut pass_of_row = HashMap::new();
         for (p, (row, cols)) in job.passes().into_iter().enumerate() {
@@ -264,6 +273,11 @@ impl Scheduler {
                     Some(CupRecord::Skipped { reason }) => {
                         cup.status = Status::Skipped;
                         cup.skipped_for = Some(reason.clone());
+                    }
+                    Some(&CupRecord::Uncertain {
+                        t_fire_ns, revision, ..
+                    }) if t_fire_ns > adopt_after_ns => {
+                        cup.status = Status::Scheduled { t_fire_ns, revision };
                     }
                     Some(CupRecord::Uncertain { .. }) => {
                         cup.status = Status::Skipped;
@@ -789,7 +803,13 @@ impl Scheduler {
                 // it goes off as sent. Timed on a turn's accelerating prediction, two fires
                 // sent just before a kill landed 73 and 230 µm off. (The run-up before a
                 // pass's first cup leaves ample time.) Corrections go on in the turn.
-                if speed >= cfg.rest_speed_um_s && st.purpose != purpose::PASS {
+                // Nor on a pass while the prediction still accelerates more than the
+                // tolerance by the crossing: a pass's first state still carried the
+                // turn's acceleration, put three cups within the horizon 25–45 ms early,
+                // and with print-proc killed then they landed 16, 58 and 121 µm off.
+                let tau_s = (t_fire + flight_ns).saturating_sub(st.t_ns) as f64 * 1e-9;
+                let bend_um = 0.5 * a[0].hypot(a[1]) * tau_s * tau_s;
+                if speed >= cfg.rest_speed_um_s && (st.purpose != purpose::PASS || bend_um > cfg.tolerance_um) {
                     return true;
                 }
                 if t_fire < now_ns + lead_ns {
@@ -974,18 +994,30 @@ mod tests {
             nozzle_um: [nozzle_x, 0.0],
             ..Geometry::default()
         };
-        for wrong_on in [purpose::PASS, purpose::TURN] {
-            let mut s = Scheduler::new(PrintConfig::default(), geometry, &job, &HashMap::new(), &mut Vec::new());
+        // (the state's purpose, whether the wrong estimate accelerates)
+        for (wrong_on, accelerating) in [(purpose::PASS, false), (purpose::PASS, true), (purpose::TURN, true)] {
+            let mut s = Scheduler::new(
+                PrintConfig::default(),
+                geometry,
+                &job,
+                &HashMap::new(),
+                0,
+                &mut Vec::new(),
+            );
             let wrong = |k: u64, st: &mut ControlState| {
                 if k == 3 {
                     let tau: f64 = 10e-3;
-                    let v = [st.vel_um_s[0], 2.0 * st.vel_um_s[0]];
                     let d = [-nozzle_x - st.pos_um[0], 0.0];
-                    st.vel_um_s = v;
-                    st.acc_um_s2 = [
-                        2.0 * (d[0] - v[0] * tau) / (tau * tau),
-                        2.0 * (d[1] - v[1] * tau) / (tau * tau),
-                    ];
+                    if accelerating {
+                        let v = [st.vel_um_s[0], 2.0 * st.vel_um_s[0]];
+                        st.vel_um_s = v;
+                        st.acc_um_s2 = [
+                            2.0 * (d[0] - v[0] * tau) / (tau * tau),
+                            2.0 * (d[1] - v[1] * tau) / (tau * tau),
+                        ];
+                    } else {
+                        st.vel_um_s = [d[0] / tau, 0.0];
+                    }
                     st.purpose = wrong_on;
                 }
                 true
@@ -994,13 +1026,17 @@ mod tests {
             let early = fires.iter().any(|f| {
                 f.flags & fire_flags::CANCEL == 0 && (f.t_fire_ns as f64) < fire_time_of(f.col, nozzle_x) - 30e6
             });
-            if wrong_on == purpose::PASS {
+            if !accelerating {
                 // It did schedule cup 0 more than a horizon early (the case under test).
                 assert!(early, "no early fire: the test does not reach the case: {fires:?}");
             } else {
-                // In a turn nothing is first scheduled: a fire sent there goes off as sent
-                // if print-proc dies.
-                assert!(!early, "a fire first scheduled in the turn: {fires:?}");
+                // Nothing is first scheduled on an accelerating prediction (in a turn, or
+                // a pass's first state still carrying the turn's acceleration): a fire sent
+                // there goes off as sent if print-proc dies.
+                assert!(
+                    !early,
+                    "a fire first scheduled on an acceleration ({wrong_on}): {fires:?}"
+                );
             }
             for col in 0..6 {
                 let shots: Vec<_> = fired.iter().filter(|f| f.1 == col).collect();
@@ -1013,6 +1049,66 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn a_restart_takes_over_a_fire_still_ahead_and_leaves_one_gone_off_as_fired() {
+        // The journal of a print-proc killed 50 ms into the pass: cup 5's fire sent 0.3 ms
+        // late (6 µm) and corrected three times, still 21 ms ahead; cup 2's due 19 ms ago.
+        let job = JobConfig {
+            rows: [0, 0],
+            cols: [0, 11],
+            ..JobConfig::default()
+        };
+        let now = 1_000_000_000 + 50_000_000;
+        let stale = fire_time_of(5, 0.0) as u64 + 300_000;
+        let records = HashMap::from([
+            (
+                (0, 5),
+                CupRecord::Uncertain {
+                    fire_id: fire_id(0, 5),
+                    t_fire_ns: stale,
+                    revision: 3,
+                },
+            ),
+            (
+                (0, 2),
+                CupRecord::Uncertain {
+                    fire_id: fire_id(0, 2),
+                    t_fire_ns: fire_time_of(2, 0.0) as u64,
+                    revision: 0,
+                },
+            ),
+        ]);
+        let mut out = Vec::new();
+        let mut s = Scheduler::new(
+            PrintConfig::default(),
+            Geometry::default(),
+            &job,
+            &records,
+            now,
+            &mut out,
+        );
+        assert!(
+            out.iter()
+                .any(|a| matches!(a, Action::Journal(Entry::Skipped { col: 2, .. }))),
+            "{out:?}"
+        );
+        assert!(!out
+            .iter()
+            .any(|a| matches!(a, Action::Journal(Entry::Skipped { col: 5, .. }))));
+        let (fires, fired) = pass_with(&mut s, &[(0, 2)], |k, _| k >= 50);
+        // Cup 5: its first command under its own id at a later revision than the one at
+        // the printhead (an older one is ignored there): here a cancel, the cup not yet
+        // seen by this process, then scheduled afresh once seen; fired once, on time.
+        let fixes: Vec<_> = fires.iter().filter(|f| f.col == 5).collect();
+        assert!(!fixes.is_empty(), "cup 5 left as sent: {fires:?}");
+        assert!(fixes[0].fire_id == fire_id(0, 5) && fixes[0].revision >= 4, "{fixes:?}");
+        let five: Vec<_> = fired.iter().filter(|f| f.1 == 5).collect();
+        assert_eq!(five.len(), 1, "{fired:?}");
+        let want = fire_time_of(5, 0.0);
+        assert!((five[0].2 as f64 - want).abs() < 1_000.0, "{:?} for {want}", five[0]);
+        assert!(!fired.iter().any(|f| f.1 == 2), "{fired:?}");
     }
 
     #[test]
@@ -1029,6 +1125,7 @@ mod tests {
             Geometry::default(),
             &job,
             &HashMap::new(),
+            0,
             &mut Vec::new(),
         );
         let (_, fired) = pass_with(&mut s, &[], |k, _| k >= 90);
@@ -1056,6 +1153,7 @@ mod tests {
             Geometry::default(),
             &job,
             &HashMap::new(),
+            0,
             &mut out,
         );
         s.finish(1, Reason::JobStopped, &mut out);
@@ -1066,6 +1164,7 @@ mod tests {
             Geometry::default(),
             &job,
             &HashMap::new(),
+            0,
             &mut out,
         );
         let g = Geometry::default();
@@ -1109,6 +1208,7 @@ mod tests {
             Geometry::default(),
             &job,
             &HashMap::new(),
+            0,
             &mut out,
         );
         // Row 0 blind, then control on row 1's pass (it went on after a stop) ...

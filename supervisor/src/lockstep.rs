@@ -201,7 +201,7 @@ pub fn run_with(
     };
     let mut control = Controller::new(ccfg, geometry, &job, period_ns).map_err(|e| anyhow!("job: {e}"))?;
     let mut actions = Vec::new();
-    let mut print = Scheduler::new(pcfg, geometry, &job, &HashMap::new(), &mut actions);
+    let mut print = Scheduler::new(pcfg, geometry, &job, &HashMap::new(), 0, &mut actions);
     print.set_frame_size(config.camera.roi_size[0], config.camera.roi_size[1]);
     print.set_drive_watchdog(watchdog_ns);
     let mut journal: Vec<Entry> = Vec::new();
@@ -277,6 +277,7 @@ pub fn run_with(
                 geometry,
                 &job,
                 &print_proc::journal::records_of(journal.iter().cloned()),
+                t_centres,
                 &mut actions,
             );
             print.set_frame_size(config.camera.roi_size[0], config.camera.roi_size[1]);

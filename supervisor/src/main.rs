@@ -61,6 +61,10 @@ enum Cmd {
         /// With --chaos: the mean time between kills, ms (each ± half of it).
         #[arg(long, default_value_t = 250.0, requires = "chaos")]
         chaos_interval_ms: f64,
+        /// Write estimate.csv into the run folder: control's estimate of every frame beside
+        /// the simulator's truth of it (kept in memory until the end: ~100 bytes a frame).
+        #[arg(long)]
+        trace: bool,
     },
     /// List the processes of a running instance (from its status.json, pids checked now).
     /// Exits 1 when the instance is not running (with --json after printing
@@ -177,6 +181,7 @@ fn main() -> ExitCode {
             chaos,
             chaos_kills,
             chaos_interval_ms,
+            trace,
         } => {
             if !(chaos_interval_ms.is_finite() && chaos_interval_ms > 0.0) {
                 eprintln!("servo: --chaos-interval-ms {chaos_interval_ms}: must be > 0");
@@ -192,6 +197,7 @@ fn main() -> ExitCode {
                     kills: chaos_kills,
                     interval_ms: chaos_interval_ms,
                 }),
+                trace,
             };
             let r = match run::run(&opts) {
                 Ok(r) => r,
@@ -310,6 +316,7 @@ fn main() -> ExitCode {
                     duration_s: Some(duration),
                     bench_raw: true,
                     chaos: None,
+                    trace: false,
                 };
                 match bench::pipeline(&opts, json.as_deref()) {
                     Ok(code) => ExitCode::from(code),

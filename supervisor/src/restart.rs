@@ -8,6 +8,9 @@
 //! after it got ready starts the doubling over), and at most `budget` times within
 //! `window_s`.
 //!
+//! A child killed from outside (SIGKILL) is started again after `backoff_ms` whatever it
+//! had done, within the same budget: a kill says nothing about the child.
+//!
 //! Stability is counted from ready, not from the spawn: a crash loop is a process that dies
 //! on its first frames, and one that did its work for a while and was then killed is not one
 //! (under `--chaos`, with kills a few hundred ms apart, counting from the spawn over a
@@ -71,6 +74,26 @@ impl Restarts {
         if now_ns.saturating_sub(ready_ns) as f64 >= p.stable_s * 1e9 {
             self.in_a_row = 0;
         }
+        let delay_ms = (p.backoff_ms * 2f64.powi(self.in_a_row.min(30) as i32)).min(p.backoff_max_ms);
+        let d = self.admit(p, now_ns, delay_ms);
+        if matches!(d, Decision::RestartAt { .. }) {
+            self.in_a_row += 1;
+        }
+        d
+    }
+
+    /// The child was killed from outside at `now_ns` (SIGKILL: an operator, the OOM
+    /// killer, chaos mode): started again after `backoff_ms`, within the budget. A kill
+    /// is no sign of a crash loop (the doubling is for a process that dies by itself, and
+    /// under `--chaos` it put a fifth kill in a row 160 ms from its restart), nor of a
+    /// configuration error (one killed before it was ready is started again too). It
+    /// leaves the count in a row as it was.
+    pub fn on_kill(&mut self, p: &RestartPolicy, now_ns: u64) -> Decision {
+        self.admit(p, now_ns, p.backoff_ms.min(p.backoff_max_ms))
+    }
+
+    /// A restart `delay_ms` from `now_ns`, if the budget has room.
+    fn admit(&mut self, p: &RestartPolicy, now_ns: u64, delay_ms: f64) -> Decision {
         let window_ns = (p.window_s * 1e9) as u64;
         while self
             .recent
@@ -86,8 +109,6 @@ impl Restarts {
                 p.window_s
             ));
         }
-        let delay_ms = (p.backoff_ms * 2f64.powi(self.in_a_row.min(30) as i32)).min(p.backoff_max_ms);
-        self.in_a_row += 1;
         self.total += 1;
         self.recent.push_back(now_ns);
         Decision::RestartAt {
@@ -177,6 +198,33 @@ mod tests {
             }
         }
         assert_eq!(delays, [40, 80, 160, 320]);
+    }
+
+    #[test]
+    fn a_kill_restarts_at_the_base_backoff_within_the_budget_and_leaves_the_doubling() {
+        let p = policy();
+        let mut r = Restarts::default();
+        // Two crashes soon after ready: 20, then 40 ms.
+        for (k, want) in [(1, 20), (2, 40)] {
+            match r.on_exit(&p, k * S, Some(k * S - 10 * MS)) {
+                Decision::RestartAt { t_ns, .. } => assert_eq!((t_ns - k * S) / MS, want),
+                d => panic!("{d:?}"),
+            }
+        }
+        // Kills, even soon after ready or before it: the base backoff each time.
+        for k in 3..=4 {
+            match r.on_kill(&p, k * S) {
+                Decision::RestartAt { t_ns, .. } => assert_eq!((t_ns - k * S) / MS, 20),
+                d => panic!("{d:?}"),
+            }
+        }
+        // The next crash doubles on from where the crashes left it.
+        match r.on_exit(&p, 5 * S, Some(5 * S - 10 * MS)) {
+            Decision::RestartAt { t_ns, n } => assert_eq!(((t_ns - 5 * S) / MS, n), (80, 5)),
+            d => panic!("{d:?}"),
+        }
+        // The budget (5 within the window) counts kills too.
+        assert!(matches!(r.on_kill(&p, 6 * S), Decision::GiveUp(_)));
     }
 
     #[test]

@@ -474,6 +474,30 @@ fn a_camera_lost_on_the_way_to_the_end_leaves_the_prediction_where_the_stage_is(
 }
 
 #[test]
+fn a_camera_lost_through_the_final_stop_leaves_the_prediction_with_the_stage() {
+    // Lost 20 frames before the last pass ends: the job's final stop (20 mm/s to rest in
+    // 2.5 ms) runs blind. The reference is at rest before the stage is; parked at once,
+    // the axis was pinned at 12 mm/s while the stage, under the same force, bounced 46 µm
+    // back beyond a bound of 27 µm, and the job ended blind, two cups passed unprinted
+    // (live, with the loop held off the CPU a few ms under that force, a re-lock counted
+    // two columns off and three drops went 530 µm wide). Driven to rest on the model
+    // before it is parked, the prediction stays with the stage: the stop is for the
+    // centres, the re-lock within the bound, and the two cups are printed.
+    let o = camera_lost(2820, 57, "");
+    the_bound_held(&o);
+    assert_eq!(misprinted(&o), 0);
+    assert_eq!(o.final_mode, shm_schema::control_mode::DONE, "{:?}", o.stop_reason);
+    assert!(!o.relocks.is_empty(), "no re-lock after the outage");
+    for (c, truth) in &o.relocks {
+        assert!(
+            truth[0].hypot(truth[1]) < 15.0,
+            "{c:?}: the prediction {truth:?} µm off"
+        );
+    }
+    assert_eq!(o.printed, 200, "skipped {:?}", o.skipped);
+}
+
+#[test]
 fn control_killed_on_a_pass_is_taken_over_and_the_job_resumes() {
     // control-proc killed at frame 500 (row 1's pass at 20 mm/s), its successor live 100
     // frames later: the drive's watchdog braked the stage meanwhile; the successor takes

@@ -29,8 +29,8 @@ use servo_runtime::ipc::Outlet;
 use servo_runtime::ipc::{self, Inlet, Svc};
 use servo_runtime::rt::{self, RtRequest};
 use shm_schema::{
-    control_mode, process_kind, process_state, service, CentreSet, ControlState, DropReport, Health, ServoReply,
-    ServoRequest, ViewTruth, VisionActive,
+    control_mode, process_kind, process_state, service, CentreSet, ControlState, DropReport, Health, MotorCommand,
+    ServoReply, ServoRequest, StageTruth, ViewTruth, VisionActive,
 };
 use std::collections::{BTreeMap, VecDeque};
 use std::os::unix::process::ExitStatusExt;
@@ -51,8 +51,7 @@ const STOP_TIMEOUT: Duration = Duration::from_secs(2);
 const DRAIN: Duration = Duration::from_millis(100);
 /// Centre sets stopping for this long (while the camera runs) is a silence, ns.
 const SILENCE_NS: u64 = 100_000_000;
-/// Children are polled for exits (and restarts) at least this often while centre sets
-/// wake the loop, ns.
+/// Children are polled for exits (and restarts) at least this often, ns.
 const POLL_NS: u64 = 5_000_000;
 /// A running child without health for this long is reported, ns.
 const HEALTH_SILENCE_NS: u64 = 1_000_000_000;
@@ -69,6 +68,9 @@ pub struct RunOptions {
     /// Chaos: SIGKILL random processes (camera, vision, control, print) at random times
     /// of the job, from this seed.
     pub chaos: Option<Chaos>,
+    /// Write `estimate.csv` into the run folder: control's estimate of every frame beside
+    /// the simulator's truth of it (about 100 bytes a frame are kept until the end).
+    pub trace: bool,
 }
 
 /// What `--chaos` does: `kills` SIGKILLs, each `interval_ms` (± half) after the one before,
@@ -114,6 +116,8 @@ struct Ports {
     active: Outlet<VisionActive>,
     requests: Inlet<ServoRequest>,
     replies: Outlet<ServoReply>,
+    /// With `--trace`: the stage's truth and control's commands, for `stage.csv`.
+    stage: Option<(Inlet<StageTruth>, Inlet<MotorCommand>)>,
 }
 
 /// Everything the loop keeps.
@@ -146,13 +150,16 @@ struct State {
     pending_restarts: Vec<(usize, u64)>,
     /// Children that died and were started again (kept for the report).
     retired: Vec<Supervised>,
-    /// Restarted children waiting for their first useful output (health RUNNING): child
-    /// index, name, when it died (or chaos killed it), ns.
-    recovering: Vec<(usize, String, u64)>,
+    /// Restarted children waiting for their first useful output (health RUNNING).
+    recovering: Vec<Recovering>,
     /// From a death to the restarted process's first useful output, ms, per restart.
     recoveries_ms: Vec<(String, f64)>,
     /// Chaos mode's state.
     chaos: Option<ChaosState>,
+    /// With `--trace`: control's states with the truth of their frame.
+    trace: Option<Vec<printing::TraceRow>>,
+    /// With `--trace`: the stage's truth samples and control's commands, as they came.
+    stage_trace: Vec<printing::StageRow>,
     /// The last time the children were polled, ns.
     last_poll_ns: u64,
     /// `[vision]`: the swap's settings.
@@ -295,6 +302,8 @@ pub fn run(opts: &RunOptions) -> Result<RunResult, Failure> {
         retired: Vec::new(),
         recovering: Vec::new(),
         recoveries_ms: Vec::new(),
+        trace: opts.trace.then(Vec::new),
+        stage_trace: Vec::new(),
         chaos: opts.chaos.map(|cfg| ChaosState {
             cfg,
             rng: cfg.seed,
@@ -314,7 +323,7 @@ pub fn run(opts: &RunOptions) -> Result<RunResult, Failure> {
     };
     write_status(&mut st, true);
     let (measure_s, raw) = {
-        let ports = open_ports(&opts.instance).map_err(fail(1))?;
+        let ports = open_ports(&opts.instance, opts.trace).map_err(fail(1))?;
         // Installs iceoryx2's SIGINT/SIGTERM handler now (it is installed on first use),
         // so a Ctrl-C from here on stops the children in order.
         let _ = ports.node.wait(Duration::ZERO);
@@ -349,6 +358,14 @@ pub fn run(opts: &RunOptions) -> Result<RunResult, Failure> {
         } else {
             for f in printing::write_plots(&folder, p) {
                 eprintln!("servo: plot {f}");
+            }
+            if let Some(rows) = &st.trace {
+                if let Err(e) = printing::write_trace(&folder.join("estimate.csv"), rows) {
+                    eprintln!("servo: estimate.csv: {e:#}");
+                }
+                if let Err(e) = printing::write_stage(&folder.join("stage.csv"), &st.stage_trace) {
+                    eprintln!("servo: stage.csv: {e:#}");
+                }
             }
         }
     }
@@ -419,7 +436,7 @@ fn apply_rt(config: &Config) -> Option<rt::IdleLatency> {
     rt::IdleLatency::configured(config, "servo")
 }
 
-fn open_ports(instance: &str) -> anyhow::Result<Ports> {
+fn open_ports(instance: &str, trace: bool) -> anyhow::Result<Ports> {
     let node = ipc::node(instance, "servo")?;
     let health = Inlet::new(&node, instance, service::HEALTH)?;
     let centres = Inlet::new(&node, instance, service::CENTRES)?;
@@ -431,6 +448,14 @@ fn open_ports(instance: &str) -> anyhow::Result<Ports> {
     active.send(VisionActive::default())?;
     let requests = Inlet::new(&node, instance, service::SERVO_REQUEST)?;
     let replies = Outlet::new(&node, instance, service::SERVO_REPLY)?;
+    let stage = if trace {
+        Some((
+            Inlet::new(&node, instance, service::SIM_TRUTH)?,
+            Inlet::new(&node, instance, service::MOTOR_COMMAND)?,
+        ))
+    } else {
+        None
+    };
     Ok(Ports {
         node,
         health,
@@ -441,6 +466,7 @@ fn open_ports(instance: &str) -> anyhow::Result<Ports> {
         active,
         requests,
         replies,
+        stage,
     })
 }
 
@@ -557,11 +583,20 @@ fn pump(ports: &Ports, st: &mut State) {
         }
     }
     let _ = ports.truth.drain(|t| st.collector.on_truth(t));
+    if let Some((truth, commands)) = &ports.stage {
+        let rows = &mut st.stage_trace;
+        let _ = truth.drain(|t| rows.push(printing::StageRow::Truth(t)));
+        let _ = commands.drain(|c| rows.push(printing::StageRow::Command(c)));
+    }
     if let Some(p) = st.print.as_mut() {
         let _ = ports.landed.drain(|d| p.on_drop(d));
         let frame = &mut st.control_frame_seq;
+        let (trace, truth) = (&mut st.trace, &st.collector.truth);
         let _ = ports.states.drain(|s| {
             *frame = (*frame).max(s.frame_seq);
+            if let Some(rows) = trace.as_mut() {
+                rows.push(printing::TraceRow::new(&s, truth.get(s.frame_seq)));
+            }
             p.on_state(s)
         });
     }
@@ -609,16 +644,19 @@ fn take_health(ports: &Ports, st: &mut State) {
 /// ([`crate::restart`]; control, print, camera and the stage are not restarted yet: a job
 /// does not survive them, #6).
 fn watch_children(ports: &Ports, st: &mut State) {
+    let seen_ns = now_ns();
     let mut died = Vec::new();
     for (i, c) in st.children.iter_mut().enumerate() {
         let starting = c.phase == Phase::Starting;
         if let Some(status) = c.poll() {
             if c.phase == Phase::Died {
-                died.push((i, children::describe(&status), starting));
+                use std::os::unix::process::ExitStatusExt;
+                let killed = status.signal() == Some(libc::SIGKILL);
+                died.push((i, children::describe(&status), starting, killed));
             }
         }
     }
-    for (i, status, starting) in died {
+    for (i, status, starting, killed) in died {
         let (name, pid, tail) = {
             let c = &st.children[i];
             (c.spec.name.clone(), c.pid, c.stderr_tail())
@@ -653,20 +691,29 @@ fn watch_children(ports: &Ports, st: &mut State) {
             .as_ref()
             .and_then(|ch| ch.killed.get(&pid).copied())
             .unwrap_or_else(now_ns);
+        // The backoff runs from when the death was seen: the dead nodes' cleanup above
+        // (15–30 ms on this machine) is part of it, not added to it.
         let decision = restartable.then(|| {
             let policy = st.restart_policy;
-            st.restarts
-                .entry(name.clone())
-                .or_default()
-                .on_exit(&policy, now_ns(), c.ready_ns)
+            let r = st.restarts.entry(name.clone()).or_default();
+            if killed {
+                r.on_kill(&policy, seen_ns)
+            } else {
+                r.on_exit(&policy, seen_ns, c.ready_ns)
+            }
         });
         match decision {
             Some(Decision::RestartAt { t_ns, n }) => {
-                let wait_ms = t_ns.saturating_sub(now_ns()) as f64 / 1e6;
+                let wait_ms = t_ns.saturating_sub(seen_ns) as f64 / 1e6;
                 st.event(&name, pid, format!("{what}; restart {n} in {wait_ms:.0} ms"));
                 st.pending_restarts.push((i, t_ns));
-                st.recovering.retain(|(k, _, _)| *k != i);
-                st.recovering.push((i, name.clone(), died_ns));
+                st.recovering.retain(|r| r.i != i);
+                st.recovering.push(Recovering {
+                    i,
+                    name: name.clone(),
+                    died_ns,
+                    seen_ns,
+                });
             }
             Some(Decision::GiveUp(why)) => {
                 st.failed(format!("{name} (pid {pid}) {what}; not restarted: {why}"));
@@ -719,27 +766,28 @@ fn restart_due(st: &mut State) {
 }
 
 /// Restarted children whose first useful output (health RUNNING) has come: the time
-/// from the death to it.
+/// from the death to it, and where it went (the death seen, the new process spawned).
 fn note_recoveries(st: &mut State) {
     let mut done = Vec::new();
-    for (k, (i, name, died_ns)) in st.recovering.iter().enumerate() {
-        let c = &st.children[*i];
-        if c.started_ns < *died_ns {
+    for (k, r) in st.recovering.iter().enumerate() {
+        let c = &st.children[r.i];
+        if c.started_ns < r.died_ns {
             continue; // not restarted yet
         }
         if let Some((h, _)) = &c.health {
             if h.state == process_state::RUNNING {
-                done.push((k, name.clone(), h.t_ns.saturating_sub(*died_ns) as f64 / 1e6));
+                let ms = |t: u64| t.saturating_sub(r.died_ns) as f64 / 1e6;
+                let how = format!("seen {:.0}, spawned {:.0}", ms(r.seen_ns), ms(c.started_ns));
+                done.push((k, r.name.clone(), c.pid, ms(h.t_ns), how));
             }
         }
     }
-    for (k, name, ms) in done.into_iter().rev() {
+    for (k, name, pid, ms, how) in done.into_iter().rev() {
         st.recovering.remove(k);
-        let pid = st.children.iter().find(|c| c.spec.name == name).map_or(0, |c| c.pid);
         st.event(
             &name,
             pid,
-            format!("recovered: first output {ms:.0} ms after the death"),
+            format!("recovered: first output {ms:.0} ms after the death ({how} ms)"),
         );
         st.recoveries_ms.push((name, ms));
     }
@@ -853,6 +901,18 @@ fn housekeeping(ports: &Ports, st: &mut State) {
         st.event(&name, pid, what.into());
     }
     write_status(st, false);
+}
+
+/// A child that died and is being started again, until its first useful output.
+#[derive(Debug, Clone)]
+pub(crate) struct Recovering {
+    /// Its index in `State::children`.
+    pub i: usize,
+    pub name: String,
+    /// When it died (or chaos killed it), ns.
+    pub died_ns: u64,
+    /// When the supervisor saw the death, ns.
+    pub seen_ns: u64,
 }
 
 /// How the WaitSet woke up.
@@ -999,7 +1059,10 @@ fn phases(
             b
         });
         loop {
-            let w = wait(TICK)?;
+            // Centre sets wake the loop every frame; when they stop (the camera or both
+            // vision instances died) the wait still ends within a poll, so a death is seen
+            // within POLL_NS, not a TICK later (camera-proc's deaths were seen 40–48 ms late).
+            let w = wait(Duration::from_nanos(POLL_NS))?;
             pump(ports, st);
             swap::take_requests(ports, st);
             swap::step(ports, st);

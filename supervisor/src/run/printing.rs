@@ -6,7 +6,7 @@ use crate::summary::{Cups, ErrorUm, Job};
 use control_proc::JobConfig;
 use print_proc::{CupRecord, Journal};
 use servo_runtime::hist::Hist;
-use shm_schema::{control_mode, drop_flags, purpose, ControlState, DropReport};
+use shm_schema::{control_mode, drop_flags, purpose, ControlState, DropReport, MotorCommand, StageTruth, ViewTruth};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -179,6 +179,119 @@ fn write_drops(path: &Path, drops: &[DropReport]) -> anyhow::Result<()> {
             u8::from(d.flags & drop_flags::LATE != 0),
             u8::from(d.flags & drop_flags::DOUBLE != 0),
         );
+    }
+    std::fs::write(path, text)?;
+    Ok(())
+}
+
+/// One row of `estimate.csv`: a control state and the truth of the frame it was measured
+/// on.
+#[derive(Debug, Clone, Copy)]
+pub struct TraceRow {
+    state: ControlState,
+    /// The frame's exposure and the true view (stage) position then, µm.
+    truth: Option<(u64, [f64; 2])>,
+}
+
+impl TraceRow {
+    pub fn new(state: &ControlState, truth: Option<&ViewTruth>) -> Self {
+        Self {
+            state: *state,
+            truth: truth.map(|t| (t.t_exposure_ns, t.view_um)),
+        }
+    }
+}
+
+/// `estimate.csv`: per control state, its frame, mode, purpose and estimate (the
+/// acceleration is the reference's, as print-proc extrapolates with it), and the true
+/// view of that frame (empty when the frame's truth was not kept). The estimate is for the
+/// state's time `t_ns`; `est_at_exposure` takes it back to the frame's exposure along the
+/// estimated velocity, so `est − true` is (up to a constant offset between the job's and
+/// the substrate's frames) the estimate's error.
+pub fn write_trace(path: &Path, rows: &[TraceRow]) -> anyhow::Result<()> {
+    use std::fmt::Write as _;
+    let mut text = String::with_capacity(rows.len() * 120);
+    text.push_str(
+        "state_seq,frame_seq,t_ns,mode,purpose,locked,blind_frames,cup_row,cup_col,\
+         est_x_um,est_y_um,vel_x_um_s,vel_y_um_s,acc_x_um_s2,acc_y_um_s2,t_exposure_ns,\
+         est_at_exposure_x_um,est_at_exposure_y_um,true_x_um,true_y_um\n",
+    );
+    for r in rows {
+        let s = &r.state;
+        let _ = write!(
+            text,
+            "{},{},{},{},{},{},{},{},{},{:.3},{:.3},{:.1},{:.1},{:.0},{:.0}",
+            s.seq,
+            s.frame_seq,
+            s.t_ns,
+            control_mode::name(s.mode),
+            s.purpose,
+            s.locked,
+            s.blind_frames,
+            s.cup_row,
+            s.cup_col,
+            s.pos_um[0],
+            s.pos_um[1],
+            s.vel_um_s[0],
+            s.vel_um_s[1],
+            s.acc_um_s2[0],
+            s.acc_um_s2[1],
+        );
+        match r.truth {
+            Some((t_exp, view)) => {
+                let dt = (t_exp as f64 - s.t_ns as f64) / 1e9;
+                let _ = writeln!(
+                    text,
+                    ",{t_exp},{:.3},{:.3},{:.3},{:.3}",
+                    s.pos_um[0] + s.vel_um_s[0] * dt,
+                    s.pos_um[1] + s.vel_um_s[1] * dt,
+                    view[0],
+                    view[1]
+                );
+            }
+            None => text.push_str(",,,,,\n"),
+        }
+    }
+    std::fs::write(path, text)?;
+    Ok(())
+}
+
+/// One row of `stage.csv`: a truth sample of the stage (sim-proc, every tick) or a command
+/// control sent, in the order servo took them.
+#[derive(Debug, Clone, Copy)]
+pub enum StageRow {
+    Truth(StageTruth),
+    Command(MotorCommand),
+}
+
+/// `stage.csv`: `kind` T (truth: position, velocity and the force the drive applied, its
+/// flags, the last command it had taken) or C (a command: its time and force).
+pub fn write_stage(path: &Path, rows: &[StageRow]) -> anyhow::Result<()> {
+    use std::fmt::Write as _;
+    let mut text = String::with_capacity(rows.len() * 100);
+    text.push_str("kind,seq,t_ns,pos_x_um,pos_y_um,vel_x_um_s,vel_y_um_s,force_x_n,force_y_n,flags,last_command_seq\n");
+    for r in rows {
+        let _ = match r {
+            StageRow::Truth(t) => writeln!(
+                text,
+                "T,{},{},{:.3},{:.3},{:.1},{:.1},{:.4},{:.4},{},{}",
+                t.seq,
+                t.t_ns,
+                t.pos_um[0],
+                t.pos_um[1],
+                t.vel_um_s[0],
+                t.vel_um_s[1],
+                t.force_n[0],
+                t.force_n[1],
+                t.flags,
+                t.last_command_seq
+            ),
+            StageRow::Command(c) => writeln!(
+                text,
+                "C,{},{},,,,,{:.4},{:.4},{},",
+                c.seq, c.t_ns, c.force_n[0], c.force_n[1], c.flags
+            ),
+        };
     }
     std::fs::write(path, text)?;
     Ok(())

@@ -307,7 +307,7 @@ fn retire(ports: &Ports, st: &mut State, i: usize) {
     let _ = children::renice(st.children[i].pid, 19);
     st.children[i].terminate();
     st.pending_restarts.retain(|(k, _)| *k != i);
-    st.recovering.retain(|(k, _, _)| *k != i);
+    st.recovering.retain(|r| r.i != i);
 }
 
 /// Starts the candidate.

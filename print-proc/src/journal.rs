@@ -1,7 +1,9 @@
 //! The print journal: an append-only file of JSON lines, one per decision, flushed before
 //! the decision takes effect. A fire is written when it is first scheduled, so after a
 //! crash every cup with a fire that was not cancelled counts as (possibly) fired and is
-//! never fired again: at most once, even across restarts.
+//! never fired again (a restarted print-proc may take such a fire over while it is still
+//! ahead, and correct or cancel it in time: `Scheduler::new`): at most once, even across
+//! restarts.
 
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
@@ -18,6 +20,11 @@ pub enum Entry {
         row: i32,
         col: i32,
         t_fire_ns: u64,
+        /// The cup's measured place against its nominal one that the fire was timed for,
+        /// µm (stage axes): what a restarted print-proc taking the fire over aims at
+        /// until it has seen the cup itself (absent in journals from before it).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        offset_um: Option<[f64; 2]>,
     },
     /// Withdrawn before its time.
     Cancelled { fire_id: u64, row: i32, col: i32 },
@@ -49,6 +56,8 @@ pub enum CupRecord {
         t_fire_ns: u64,
         /// Its last revision (0 when first scheduled, one more each correction).
         revision: u32,
+        /// The cup's measured place it was timed for (see [`Entry::Scheduled`]).
+        offset_um: Option<[f64; 2]>,
     },
     Fired {
         fire_id: u64,
@@ -72,6 +81,7 @@ pub fn records_of(entries: impl IntoIterator<Item = Entry>) -> Records {
                 row,
                 col,
                 t_fire_ns,
+                offset_um,
             } => {
                 let revision = match out.get(&(row, col)) {
                     Some(CupRecord::Fired { .. }) => continue,
@@ -87,6 +97,7 @@ pub fn records_of(entries: impl IntoIterator<Item = Entry>) -> Records {
                         fire_id,
                         t_fire_ns,
                         revision,
+                        offset_um,
                     },
                 );
             }
@@ -186,6 +197,7 @@ mod tests {
                 row,
                 col,
                 t_fire_ns: 5,
+                offset_um: None,
             };
             j.append(&s(1, 0, 0)).expect("append");
             j.append(&Entry::Fired {
@@ -202,6 +214,7 @@ mod tests {
                 row: 0,
                 col: 1,
                 t_fire_ns: 6,
+                offset_um: Some([0.5, -0.25]),
             })
             .expect("append");
             j.append(&Entry::Scheduled {
@@ -209,6 +222,7 @@ mod tests {
                 row: 0,
                 col: 1,
                 t_fire_ns: 7,
+                offset_um: Some([0.75, -0.25]),
             })
             .expect("append");
             j.append(&s(3, 0, 2)).expect("append");
@@ -244,7 +258,8 @@ mod tests {
             Some(&CupRecord::Uncertain {
                 fire_id: 2,
                 t_fire_ns: 7,
-                revision: 2
+                revision: 2,
+                offset_um: Some([0.75, -0.25]),
             })
         );
         assert_eq!(after.get(&(0, 2)), None, "cancelled: free to print");

@@ -1,7 +1,8 @@
 //! `print-proc`: schedules the nozzle's fires. Centre sets (`vision/centres`) say where
 //! each cup is; each control state (`control/state`) gives the estimate to time the fires
 //! with; fires go out on `print/fire`, every decision to the journal first. On start the
-//! journal is read back: a cup fired, or scheduled and not cancelled, is never fired again.
+//! journal is read back: a cup fired, or scheduled and not cancelled, is never fired again
+//! (a fire still ahead is taken over, corrected or cancelled in time).
 //! Health: `items` cups fired, `mode` 1 once every cup of the job is fired or skipped.
 
 use anyhow::{anyhow, Context, Result};

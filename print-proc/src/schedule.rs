@@ -234,10 +234,13 @@ impl Scheduler {
     ///
     /// A fire on record as scheduled (its firing not on record) that is still more than
     /// `correct_until_us` ahead is at the printhead as it was last sent: it is taken over,
-    /// to be corrected (or cancelled in time) like one of this process's own. Left as sent,
-    /// a fire timed at the start of a pass, its corrections cut off by a kill, landed
+    /// to be corrected (or cancelled in time) like one of this process's own, aimed at the
+    /// cup's place it was timed for until this process has seen the cup itself. Left as
+    /// sent, a fire timed at the start of a pass, its corrections cut off by a kill, landed
     /// 10.5 µm off. One nearer or past has gone or goes off as sent: the cup counts as
-    /// fired (never fired again) and is skipped as uncertain.
+    /// fired (never fired again) and is skipped as uncertain. So does one more than the
+    /// horizon ahead, which no fire is sent: a journal from another clock (the monotonic
+    /// clock starts over at a boot).
     pub fn new(
         cfg: PrintConfig,
         geometry: Geometry,
@@ -247,6 +250,7 @@ impl Scheduler {
         out: &mut Vec<Action>,
     ) -> Self {
         let adopt_after_ns = now_ns + (cfg.correct_until_us * 1e3) as u64;
+        let adopt_until_ns = now_ns + (cfg.horizon_ms * 1e6) as u64 + (cfg.lead_ms * 1e6) as u64;
         let mut cups = Vec::new();
         let mut pass_of_row = HashMap::new();
         for (p, (row, cols)) in job.passes().into_iter().enumerate() {
@@ -275,9 +279,19 @@ impl Scheduler {
                         cup.skipped_for = Some(reason.clone());
                     }
                     Some(&CupRecord::Uncertain {
-                        t_fire_ns, revision, ..
-                    }) if t_fire_ns > adopt_after_ns => {
+                        t_fire_ns,
+                        revision,
+                        offset_um,
+                        ..
+                    }) if t_fire_ns > adopt_after_ns && t_fire_ns <= adopt_until_ns => {
                         cup.status = Status::Scheduled { t_fire_ns, revision };
+                        // Measured by the process that timed it: its place stands in for
+                        // the views this one has not had (a journal without it leaves the
+                        // cup unseen: the fire is cancelled in time and planned afresh).
+                        if let Some(o) = offset_um {
+                            cup.views = cfg.min_views;
+                            cup.offset_sum = o;
+                        }
                     }
                     Some(CupRecord::Uncertain { .. }) => {
                         cup.status = Status::Skipped;
@@ -611,6 +625,7 @@ impl Scheduler {
             row: c.row,
             col: c.col,
             t_fire_ns,
+            offset_um: Some(c.offset_sum),
         }));
         out.push(Action::Fire(FireCommand {
             fire_id,
@@ -1054,31 +1069,31 @@ mod tests {
     #[test]
     fn a_restart_takes_over_a_fire_still_ahead_and_leaves_one_gone_off_as_fired() {
         // The journal of a print-proc killed 50 ms into the pass: cup 5's fire sent 0.3 ms
-        // late (6 µm) and corrected three times, still 21 ms ahead; cup 2's due 19 ms ago.
+        // late (6 µm) and corrected three times, 21 ms ahead; cup 4's 8 ms ahead, from a
+        // journal that did not keep the cup's place; cup 2's due 19 ms ago; cup 9's 10 s
+        // ahead (a journal from another clock).
         let job = JobConfig {
             rows: [0, 0],
             cols: [0, 11],
             ..JobConfig::default()
         };
         let now = 1_000_000_000 + 50_000_000;
-        let stale = fire_time_of(5, 0.0) as u64 + 300_000;
+        let uncertain = |col: i32, t_fire_ns: u64, revision: u32, offset_um: Option<[f64; 2]>| {
+            (
+                (0, col),
+                CupRecord::Uncertain {
+                    fire_id: fire_id(0, col),
+                    t_fire_ns,
+                    revision,
+                    offset_um,
+                },
+            )
+        };
         let records = HashMap::from([
-            (
-                (0, 5),
-                CupRecord::Uncertain {
-                    fire_id: fire_id(0, 5),
-                    t_fire_ns: stale,
-                    revision: 3,
-                },
-            ),
-            (
-                (0, 2),
-                CupRecord::Uncertain {
-                    fire_id: fire_id(0, 2),
-                    t_fire_ns: fire_time_of(2, 0.0) as u64,
-                    revision: 0,
-                },
-            ),
+            uncertain(5, fire_time_of(5, 0.0) as u64 + 300_000, 3, Some([0.0; 2])),
+            uncertain(4, fire_time_of(4, 0.0) as u64 + 300_000, 1, None),
+            uncertain(2, fire_time_of(2, 0.0) as u64, 0, Some([0.0; 2])),
+            uncertain(9, now + 10_000_000_000, 0, Some([0.0; 2])),
         ]);
         let mut out = Vec::new();
         let mut s = Scheduler::new(
@@ -1089,26 +1104,28 @@ mod tests {
             now,
             &mut out,
         );
-        assert!(
+        let skipped = |col: i32| {
             out.iter()
-                .any(|a| matches!(a, Action::Journal(Entry::Skipped { col: 2, .. }))),
-            "{out:?}"
-        );
-        assert!(!out
-            .iter()
-            .any(|a| matches!(a, Action::Journal(Entry::Skipped { col: 5, .. }))));
-        let (fires, fired) = pass_with(&mut s, &[(0, 2)], |k, _| k >= 50);
-        // Cup 5: its first command under its own id at a later revision than the one at
-        // the printhead (an older one is ignored there): here a cancel, the cup not yet
-        // seen by this process, then scheduled afresh once seen; fired once, on time.
-        let fixes: Vec<_> = fires.iter().filter(|f| f.col == 5).collect();
-        assert!(!fixes.is_empty(), "cup 5 left as sent: {fires:?}");
-        assert!(fixes[0].fire_id == fire_id(0, 5) && fixes[0].revision >= 4, "{fixes:?}");
-        let five: Vec<_> = fired.iter().filter(|f| f.1 == 5).collect();
-        assert_eq!(five.len(), 1, "{fired:?}");
-        let want = fire_time_of(5, 0.0);
-        assert!((five[0].2 as f64 - want).abs() < 1_000.0, "{:?} for {want}", five[0]);
-        assert!(!fired.iter().any(|f| f.1 == 2), "{fired:?}");
+                .any(|a| matches!(a, Action::Journal(Entry::Skipped { col: c, .. }) if *c == col))
+        };
+        assert!(skipped(2) && skipped(9) && !skipped(4) && !skipped(5), "{out:?}");
+        let (fires, fired) = pass_with(&mut s, &[(0, 2), (0, 9)], |k, _| k >= 50);
+        // Each taken over: its first command under its own id at a later revision than
+        // the one at the printhead (an older one is ignored there). Cup 5, whose place the
+        // journal kept, is corrected; cup 4 is cancelled in time (this process has not
+        // seen it) and scheduled afresh once seen. Each fired once, on time.
+        for (col, rev, cancel) in [(5, 4, false), (4, 2, true)] {
+            let cmds: Vec<_> = fires.iter().filter(|f| f.col == col).collect();
+            assert!(!cmds.is_empty(), "cup {col} left as sent: {fires:?}");
+            assert_eq!(cmds[0].fire_id, fire_id(0, col));
+            assert!(cmds[0].revision >= rev, "{cmds:?}");
+            assert_eq!(cmds[0].flags & fire_flags::CANCEL != 0, cancel, "{cmds:?}");
+            let shots: Vec<_> = fired.iter().filter(|f| f.1 == col).collect();
+            assert_eq!(shots.len(), 1, "{fired:?}");
+            let want = fire_time_of(col, 0.0);
+            assert!((shots[0].2 as f64 - want).abs() < 1_000.0, "{:?} for {want}", shots[0]);
+        }
+        assert!(!fired.iter().any(|f| f.1 == 2 || f.1 == 9), "{fired:?}");
     }
 
     #[test]

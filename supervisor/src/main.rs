@@ -61,8 +61,10 @@ enum Cmd {
         /// With --chaos: the mean time between kills, ms (each ± half of it).
         #[arg(long, default_value_t = 250.0, requires = "chaos")]
         chaos_interval_ms: f64,
-        /// Write estimate.csv into the run folder: control's estimate of every frame beside
-        /// the simulator's truth of it (kept in memory until the end: ~100 bytes a frame).
+        /// Write estimate.csv (control's estimate of every frame beside the simulator's
+        /// truth of it) and stage.csv (the stage's truth and control's commands) into the
+        /// run folder; kept in memory until the end, about 0.5 kB a frame (30 MB a minute):
+        /// for jobs, not for runs of hours.
         #[arg(long)]
         trace: bool,
     },

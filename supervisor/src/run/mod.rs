@@ -68,8 +68,9 @@ pub struct RunOptions {
     /// Chaos: SIGKILL random processes (camera, vision, control, print) at random times
     /// of the job, from this seed.
     pub chaos: Option<Chaos>,
-    /// Write `estimate.csv` into the run folder: control's estimate of every frame beside
-    /// the simulator's truth of it (about 100 bytes a frame are kept until the end).
+    /// Write `estimate.csv` (control's estimate of every frame beside the simulator's truth
+    /// of it) and `stage.csv` (the stage's truth and control's commands) into the run
+    /// folder; about 0.5 kB a frame is kept until the end.
     pub trace: bool,
 }
 
@@ -137,6 +138,9 @@ struct State {
     health_silent: BTreeMap<u32, bool>,
     next_status_ns: u64,
     stop: bool,
+    /// Every child has started (the collect loop runs, restarts are spawned): before, a
+    /// child killed is a failed start like any other (nothing would restart it).
+    collecting: bool,
     /// Centre sets taken by [`pump`] before they are scored (kept for its capacity).
     inbox: Vec<(CentreSet, u64)>,
     /// The print job's drops, states and cups (when the run prints).
@@ -293,6 +297,7 @@ pub fn run(opts: &RunOptions) -> Result<RunResult, Failure> {
         health_silent: BTreeMap::new(),
         next_status_ns: 0,
         stop: false,
+        collecting: false,
         inbox: Vec::with_capacity(64),
         print,
         mask,
@@ -645,13 +650,14 @@ fn take_health(ports: &Ports, st: &mut State) {
 /// does not survive them, #6).
 fn watch_children(ports: &Ports, st: &mut State) {
     let seen_ns = now_ns();
+    let collecting = st.collecting;
     let mut died = Vec::new();
     for (i, c) in st.children.iter_mut().enumerate() {
         let starting = c.phase == Phase::Starting;
         if let Some(status) = c.poll() {
             if c.phase == Phase::Died {
                 use std::os::unix::process::ExitStatusExt;
-                let killed = status.signal() == Some(libc::SIGKILL);
+                let killed = status.signal() == Some(libc::SIGKILL) && collecting;
                 died.push((i, children::describe(&status), starting, killed));
             }
         }
@@ -690,7 +696,7 @@ fn watch_children(ports: &Ports, st: &mut State) {
             .chaos
             .as_ref()
             .and_then(|ch| ch.killed.get(&pid).copied())
-            .unwrap_or_else(now_ns);
+            .unwrap_or(seen_ns);
         // The backoff runs from when the death was seen: the dead nodes' cleanup above
         // (15–30 ms on this machine) is part of it, not added to it.
         let decision = restartable.then(|| {
@@ -1042,6 +1048,7 @@ fn phases(
         .map_or_else(now_ns, |c| c.started_ns);
     let end_ns = (config.run.duration_s > 0.0).then(|| t_measure + (config.run.duration_s * 1e9) as u64);
     let mut next_tick = 0u64;
+    st.collecting = true;
     if st.failure.is_none() && !st.stop {
         eprintln!(
             "servo: instance {} running{}",

@@ -264,13 +264,19 @@ pub enum StageRow {
     Command(MotorCommand),
 }
 
-/// `stage.csv`: `kind` T (truth: position, velocity and the force the drive applied, its
-/// flags, the last command it had taken) or C (a command: its time and force).
+/// `stage.csv`, in time order: `kind` T (truth: position, velocity and the force the drive
+/// applied, its flags, the last command it had taken) or C (a command: its time and force).
 pub fn write_stage(path: &Path, rows: &[StageRow]) -> anyhow::Result<()> {
     use std::fmt::Write as _;
+    let t = |r: &StageRow| match r {
+        StageRow::Truth(t) => t.t_ns,
+        StageRow::Command(c) => c.t_ns,
+    };
+    let mut rows = rows.to_vec();
+    rows.sort_by_key(t);
     let mut text = String::with_capacity(rows.len() * 100);
     text.push_str("kind,seq,t_ns,pos_x_um,pos_y_um,vel_x_um_s,vel_y_um_s,force_x_n,force_y_n,flags,last_command_seq\n");
-    for r in rows {
+    for r in &rows {
         let _ = match r {
             StageRow::Truth(t) => writeln!(
                 text,

@@ -53,8 +53,15 @@ struct Cli {
     frames: u64,
 }
 
-/// The stage truth is stale (sim-proc gone) beyond this: no frame can be rendered.
-const TRUTH_STALE_NS: u64 = 20_000_000;
+/// A frame is rendered only from stage truth that reaches within this of its exposure's
+/// end (two of sim-proc's 500 µs ticks): beyond, the renderer would extrapolate a stage the
+/// world may not have. With sim-proc held off the CPU for 3.6 ms in a turn, a frame
+/// extrapolated from the last sample showed the stage 33 µm from where it was, control
+/// corrected its estimate to it, and the next frame's cups were counted a row off.
+const TRUTH_FRESH_NS: u64 = 1_000_000;
+/// How long a frame waits for that truth (the world running late): then it is not taken,
+/// a lost frame, as when sim-proc is gone.
+const TRUTH_WAIT_NS: u64 = 20_000_000;
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
@@ -162,13 +169,8 @@ enum Flow {
 }
 
 impl Camera {
-    /// One slot: called by `clock` once the schedule's next slot has ended.
-    fn step(&mut self, clock: usize) -> Result<Flow> {
-        if self.node.wait(Duration::ZERO).is_err() || (self.frame_limit > 0 && self.published >= self.frame_limit) {
-            return Ok(Flow::Stop);
-        }
-        let now = now_ns();
-        let slot = self.schedule.take(now);
+    /// The stage truth samples that have come.
+    fn take_truth(&mut self) -> Result<()> {
         let source = &mut self.source;
         self.truth_in.drain(|s| {
             // A restarted sim-proc starts its own clock of samples over.
@@ -177,6 +179,26 @@ impl Camera {
             }
             source.truth.push(s)
         })?;
+        Ok(())
+    }
+
+    /// One slot: called by `clock` once the schedule's next slot has ended.
+    fn step(&mut self, clock: usize) -> Result<Flow> {
+        if self.node.wait(Duration::ZERO).is_err() || (self.frame_limit > 0 && self.published >= self.frame_limit) {
+            return Ok(Flow::Stop);
+        }
+        let now = now_ns();
+        let slot = self.schedule.take(now);
+        self.take_truth()?;
+        // The truth of the exposure first: a world running late is waited for (the frame
+        // goes out late, as a frame does whose transfer was held up), never extrapolated.
+        let fresh = |c: &Self| c.source.truth.reaches(slot.t_end_ns, TRUTH_FRESH_NS);
+        while !fresh(self) && now_ns() < now + TRUTH_WAIT_NS {
+            if self.node.wait(Duration::from_micros(100)).is_err() {
+                return Ok(Flow::Stop);
+            }
+            self.take_truth()?;
+        }
         self.cmd_in.drain_events();
         // The heartbeat (about every 100 ms) before the frame, not between its send and the
         // sleep: the percentiles it computes would hold up the vision-proc it woke.
@@ -208,15 +230,13 @@ impl Camera {
             t_mid_ns: slot.t_mid_ns,
             t_end_ns: slot.t_end_ns,
         };
-        let stale = self
-            .source
-            .truth
-            .newest()
-            .is_none_or(|n| slot.t_end_ns > n.t_ns + TRUTH_STALE_NS);
-        if stale {
+        if !fresh(self) {
             self.schedule.failed(&slot);
             if self.health.health.state != process_state::WAITING {
-                self.health.error(now, "no stage truth for 20 ms: frames are not taken");
+                self.health.error(
+                    now,
+                    "no stage truth for the exposure within 20 ms: frames are not taken",
+                );
             }
             self.health.set_state(now, process_state::WAITING);
         } else {

@@ -62,6 +62,12 @@ impl TruthHistory {
         (!self.samples.is_empty()).then(|| self.get(self.samples.len() - 1))
     }
 
+    /// Whether the samples reach to within `slack_ns` of `t_ns`: a frame ending at `t_ns`
+    /// is rendered from the world's truth, not from an extrapolation beyond it.
+    pub fn reaches(&self, t_ns: u64, slack_ns: u64) -> bool {
+        self.newest().is_some_and(|n| t_ns <= n.t_ns.saturating_add(slack_ns))
+    }
+
     /// The view position at `t_ns`, µm: cubic Hermite between the samples around it (their
     /// positions and velocities), or constant-acceleration extrapolation from the nearest
     /// sample beyond either end (the frame's end usually lies a fraction of a tick past the
@@ -108,6 +114,20 @@ impl TruthHistory {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_truth_reaches_an_exposure_only_up_to_the_slack() {
+        let mut h = TruthHistory::new();
+        assert!(!h.reaches(0, 1_000_000), "no samples: no truth");
+        h.push(StageTruth {
+            seq: 1,
+            t_ns: 10_000_000,
+            ..Default::default()
+        });
+        assert!(h.reaches(10_500_000, 1_000_000));
+        assert!(h.reaches(11_000_000, 1_000_000));
+        assert!(!h.reaches(11_000_001, 1_000_000), "beyond the slack: the world is late");
+    }
 
     fn sample(t_ns: u64, f: impl Fn(f64) -> (f64, f64, f64)) -> StageTruth {
         let t = t_ns as f64 * 1e-9;

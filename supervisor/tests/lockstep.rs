@@ -237,17 +237,10 @@ fn a_nozzle_beside_the_camera_prints_where_the_cups_are() {
 fn cups_passed_while_print_was_down_are_printed_on_a_pass_over_their_rows_at_the_end() {
     // print-proc down for 200 ms in the middle of the job (about 15 cups pass meanwhile),
     // then started again from its journal.
-    let o = lockstep::run_with(
-        &config(""),
-        Latencies::default(),
-        None,
-        lockstep::Outages {
-            print_down: Some((900, 1100)),
-            ..Default::default()
-        },
-        60.0,
-    )
-    .expect("run");
+    let o = default_job_with(lockstep::Outages {
+        print_down: Some((900, 1100)),
+        ..Default::default()
+    });
     assert_eq!(o.final_mode, shm_schema::control_mode::DONE, "{:?}", o.stop_reason);
     assert!(
         !o.repassed.is_empty(),
@@ -353,17 +346,10 @@ fn fires_the_drives_watchdog_dropped_are_printed_on_a_later_pass() {
     // its fault output disables the printhead, which drops the fires waiting.
     let mut dropped = 0;
     for from in [1000u64, 1500, 2300] {
-        let o = lockstep::run_with(
-            &config(""),
-            Latencies::default(),
-            None,
-            lockstep::Outages {
-                control_held: Some((from, from + 12)),
-                ..Default::default()
-            },
-            60.0,
-        )
-        .expect("run");
+        let o = default_job_with(lockstep::Outages {
+            control_held: Some((from, from + 12)),
+            ..Default::default()
+        });
         assert_eq!(o.final_mode, shm_schema::control_mode::DONE, "{:?}", o.stop_reason);
         dropped += o.journal.iter().filter(|e| matches!(e, Entry::Dropped { .. })).count();
         // Every cup on record as fired has its drop: none is lost as `fired, no drop landed`.
@@ -417,6 +403,11 @@ fn camera_lost(from: u64, len: u64, extra: &str) -> lockstep::Outcome {
     FROM.store(from, Ordering::Relaxed);
     TO.store(from + len, Ordering::Relaxed);
     lockstep::run(&config(extra), Latencies::default(), Some(lose), 60.0).expect("run")
+}
+
+/// The default job on the lockstep machine with `outages`, every frame delivered.
+fn default_job_with(outages: lockstep::Outages) -> lockstep::Outcome {
+    lockstep::run_with(&config(""), Latencies::default(), None, outages, 60.0).expect("run")
 }
 
 fn misprinted(o: &lockstep::Outcome) -> usize {
@@ -503,17 +494,10 @@ fn control_killed_on_a_pass_is_taken_over_and_the_job_resumes() {
     // frames later: the drive's watchdog braked the stage meanwhile; the successor takes
     // the job over from the last state, follows the stage through vision's history, and
     // resumes the pass.
-    let o = lockstep::run_with(
-        &config(""),
-        Latencies::default(),
-        None,
-        lockstep::Outages {
-            control_killed: Some((500, 600)),
-            ..Default::default()
-        },
-        60.0,
-    )
-    .expect("run");
+    let o = default_job_with(lockstep::Outages {
+        control_killed: Some((500, 600)),
+        ..Default::default()
+    });
     the_bound_held(&o);
     assert_eq!(o.final_mode, shm_schema::control_mode::DONE, "{:?}", o.stop_reason);
     assert_eq!(misprinted(&o), 0);

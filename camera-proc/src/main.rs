@@ -12,6 +12,7 @@
 //! the machine does not delay it. The ports are iceoryx2's thread-safe variant for that.
 
 use anyhow::{anyhow, bail, Context, Result};
+use camera_proc::replay::Replay;
 use camera_proc::schedule::Schedule;
 use camera_proc::source::{Exposure, FrameSource, SimSource, Window};
 use clap::Parser;
@@ -45,9 +46,15 @@ struct Cli {
     /// Configuration (TOML), merged over the embedded default.
     #[arg(long)]
     config: Option<PathBuf>,
-    /// Frame source (overrides camera.source): sim.
+    /// Frame source (overrides camera.source): sim, or replay (with --recording).
     #[arg(long)]
     source: Option<String>,
+    /// The recording the replay source plays (`servo record`; docs/recording.md).
+    #[arg(long, value_name = "FILE")]
+    recording: Option<PathBuf>,
+    /// The replay's speed: 1 on the recorded schedule, 2 twice as fast.
+    #[arg(long, default_value_t = 1.0)]
+    speed: f64,
     /// Stop after this many frames (0 = until SIGTERM).
     #[arg(long, default_value_t = 0)]
     frames: u64,
@@ -354,8 +361,11 @@ fn run(cli: &Cli) -> Result<()> {
     let config = Config::load(cli.config.as_deref())?;
     let seq_base = now_ns() / config.frame_period_ns(CameraMode::Roi).max(1);
     let source_name = cli.source.clone().unwrap_or_else(|| config.camera.source.clone());
+    if source_name == "replay" {
+        return run_replay(cli, &config);
+    }
     if source_name != "sim" {
-        bail!("source {source_name:?} is not in this build (sim)");
+        bail!("source {source_name:?} is not in this build (sim, replay)");
     }
     // One frame clock per configured core (one unpinned clock when none is).
     let cores: Vec<Option<usize>> = if config.cores.camera.is_empty() {
@@ -459,6 +469,79 @@ fn run(cli: &Cli) -> Result<()> {
     }
     result?;
     stop(&mut camera.health)
+}
+
+/// The `replay` source: the recording's frames on its schedule (scaled by `--speed`), each
+/// with its recorded truth; `camera/cmd` is not followed (the frames' modes and windows are
+/// the recorded ones). Ends at the recording's end.
+fn run_replay(cli: &Cli, config: &Config) -> Result<()> {
+    let path = cli
+        .recording
+        .as_ref()
+        .ok_or_else(|| anyhow!("--source replay needs --recording FILE"))?;
+    if !(cli.speed.is_finite() && cli.speed > 0.0) {
+        bail!("--speed {}: must be > 0", cli.speed);
+    }
+    let mut replay = Replay::open(path, cli.speed)?;
+    let rt = rt::apply_configured(config, config.cores.camera.first().copied(), "camera-proc");
+    let instance = &cli.instance;
+    let node = ipc::node_of::<SvcThreads>(instance, "camera-proc")?;
+    let frames = FrameOutlet::new(&node, instance)?;
+    let truth_out: Outlet<ViewTruth, SvcThreads> = Outlet::new(&node, instance, service::FRAME_TRUTH)?;
+    let mut health = Reporter::new(&node, instance, process_kind::CAMERA, 0, rt.core_i32())?;
+    let late_after_ns = (config.camera.late_after_us * 1e3).round() as u64;
+    health.set_state(now_ns(), process_state::RUNNING);
+    // Vision has started before the camera (servo's order): the first frame 20 ms on.
+    let start = now_ns() + 20_000_000;
+    let (mut published, mut late) = (0u64, 0u64);
+    while let Some(f) = replay.next_frame()? {
+        if cli.frames > 0 && published >= cli.frames {
+            break;
+        }
+        let due = start + f.due_ns;
+        loop {
+            let now = now_ns();
+            if node.wait(Duration::ZERO).is_err() {
+                return stop(&mut health);
+            }
+            if now >= due {
+                break;
+            }
+            health.tick(now);
+            sleep_until_ns(due.min(now + 50_000_000));
+        }
+        let exposure = start + f.header.t_exposure_ns;
+        if let Some(t) = f.truth {
+            truth_out.send(ViewTruth {
+                t_exposure_ns: exposure,
+                ..t
+            })?;
+        }
+        let mut sample = frames.loan(f.pixels.len())?;
+        sample.payload_mut().copy_from_slice(&f.pixels);
+        let t_published_ns = now_ns();
+        *sample.user_header_mut() = FrameHeader {
+            t_exposure_ns: exposure,
+            t_published_ns,
+            ..f.header
+        };
+        frames.send(sample).context("publishing a frame")?;
+        health.latency.record_between(exposure, t_published_ns);
+        published += 1;
+        late += u64::from(t_published_ns > due + late_after_ns);
+        let h = &mut health.health;
+        h.loops += 1;
+        h.items = published;
+        h.late = late;
+        h.mode = f.header.mode as u8;
+    }
+    eprintln!(
+        "camera-proc: replayed {published} frames of {} ({} late, {} records not whole frames)",
+        path.display(),
+        late,
+        replay.bad_frames
+    );
+    stop(&mut health)
 }
 
 fn stop(health: &mut Reporter<SvcThreads>) -> Result<()> {

@@ -10,6 +10,7 @@
 //! - [`config`]: the machine's TOML configuration, shared by `servo` and its children;
 //! - [`sim_io`]: the simulation's messages to the `sim` crate's types;
 //! - [`checkpoint`]: a process's last state in a mapped file, for the one taking over.
+//! - [`recording`]: frames and messages of a run in one file, for replay.
 
 pub mod checkpoint;
 pub mod clock;
@@ -17,6 +18,7 @@ pub mod config;
 pub mod health;
 pub mod hist;
 pub mod ipc;
+pub mod recording;
 pub mod rt;
 pub mod select;
 pub mod sim_io;

@@ -1096,9 +1096,132 @@ impl Health {
     }
 }
 
+/// A message as the bytes of its C layout, and back: how recordings store messages
+/// (`servo_runtime::recording`), in the layouts written beside each type.
+///
+/// # Safety
+///
+/// Implemented only for this crate's `#[repr(C)]` messages whose every byte belongs to a
+/// field (no implicit padding: `every_plain_type_is_its_fields` re-derives each size from
+/// the fields in this file) and whose every bit pattern is a value (integers, floats and
+/// arrays of them; no `bool`, enum or reference).
+pub unsafe trait Plain: Copy + 'static {
+    /// The value's bytes (native endianness: little-endian on the machines we build for).
+    fn as_bytes(&self) -> &[u8] {
+        // SAFETY: `Self` has no padding (the trait's contract), so all its bytes are
+        // initialised, and the slice lives as long as the borrow of `self`.
+        unsafe { std::slice::from_raw_parts((self as *const Self).cast::<u8>(), size_of::<Self>()) }
+    }
+
+    /// The value of `bytes`, `None` unless they are exactly its size.
+    fn from_bytes(bytes: &[u8]) -> Option<Self> {
+        // SAFETY: the length is checked, every bit pattern is a value (the trait's
+        // contract), and the read does not need alignment.
+        (bytes.len() == size_of::<Self>()).then(|| unsafe { std::ptr::read_unaligned(bytes.as_ptr().cast::<Self>()) })
+    }
+}
+
+// SAFETY: each is `#[repr(C)]` of integers, floats and arrays of them without padding (the
+// size asserts above, and the test that adds up the fields).
+unsafe impl Plain for FrameHeader {}
+unsafe impl Plain for CentreSet {}
+unsafe impl Plain for StageTruth {}
+unsafe impl Plain for ViewTruth {}
+unsafe impl Plain for MotorCommand {}
+unsafe impl Plain for CameraCommand {}
+unsafe impl Plain for VisionCommand {}
+unsafe impl Plain for VisionActive {}
+unsafe impl Plain for PrintRequeue {}
+unsafe impl Plain for ControlState {}
+unsafe impl Plain for FireCommand {}
+unsafe impl Plain for DropReport {}
+unsafe impl Plain for Health {}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// No `Plain` type has implicit padding: the fields of each struct in this file, summed
+    /// by their declared types, make up its whole size.
+    #[test]
+    fn every_plain_type_is_its_fields() {
+        fn scalar(t: &str) -> Option<usize> {
+            Some(match t {
+                "u8" | "i8" => 1,
+                "u16" | "i16" => 2,
+                "u32" | "i32" | "f32" => 4,
+                "u64" | "i64" | "f64" => 8,
+                "CupCentre" | "TrueCup" => 16,
+                "Percentiles" => 32,
+                _ => return None,
+            })
+        }
+        fn size(t: &str) -> usize {
+            let t = t.trim();
+            if let Some(inner) = t.strip_prefix('[').and_then(|r| r.strip_suffix(']')) {
+                let (elem, n) = inner.rsplit_once(';').expect("array type");
+                let n = match n.trim() {
+                    "MAX_CUPS" => MAX_CUPS,
+                    "TEXT_LEN" => TEXT_LEN,
+                    "ERROR_LEN" => ERROR_LEN,
+                    "REQUEUE_ROWS / 64" => REQUEUE_ROWS / 64,
+                    n => n.parse().expect("array length"),
+                };
+                return size(elem) * n;
+            }
+            scalar(t).unwrap_or_else(|| panic!("field type {t}"))
+        }
+        let src = include_str!("lib.rs");
+        let fields = |name: &str| -> usize {
+            let start = src.find(&format!("pub struct {name} {{")).expect("struct");
+            let body = &src[start..start + src[start..].find("\n}").expect("end")];
+            body.lines()
+                .filter_map(|l| l.trim().strip_prefix("pub "))
+                .filter_map(|l| l.split_once(": "))
+                .map(|(_, t)| size(t.trim_end_matches(',')))
+                .sum()
+        };
+        let plain = [
+            ("FrameHeader", size_of::<FrameHeader>()),
+            ("CentreSet", size_of::<CentreSet>()),
+            ("StageTruth", size_of::<StageTruth>()),
+            ("ViewTruth", size_of::<ViewTruth>()),
+            ("MotorCommand", size_of::<MotorCommand>()),
+            ("CameraCommand", size_of::<CameraCommand>()),
+            ("VisionCommand", size_of::<VisionCommand>()),
+            ("VisionActive", size_of::<VisionActive>()),
+            ("PrintRequeue", size_of::<PrintRequeue>()),
+            ("ControlState", size_of::<ControlState>()),
+            ("FireCommand", size_of::<FireCommand>()),
+            ("DropReport", size_of::<DropReport>()),
+            ("Health", size_of::<Health>()),
+            ("CupCentre", size_of::<CupCentre>()),
+            ("TrueCup", size_of::<TrueCup>()),
+            ("Percentiles", size_of::<Percentiles>()),
+        ];
+        for (name, bytes) in plain {
+            assert_eq!(fields(name), bytes, "{name} has padding");
+        }
+    }
+
+    #[test]
+    fn a_plain_message_survives_its_bytes() {
+        let mut s = CentreSet {
+            seq: 77,
+            angle_rad: 0.01,
+            ..Default::default()
+        };
+        s.push(CupCentre {
+            x_px: 12.25,
+            y_px: -3.5,
+            ..Default::default()
+        });
+        let back = CentreSet::from_bytes(s.as_bytes()).expect("size");
+        // Bytes, not `==`: the default upper-left cup is NaN.
+        assert_eq!(back.as_bytes(), s.as_bytes());
+        assert_eq!((back.seq, back.cups[0].x_px), (77, 12.25));
+        assert!(CentreSet::from_bytes(&s.as_bytes()[1..]).is_none());
+    }
 
     #[test]
     fn names_carry_instance_and_version() {

@@ -223,6 +223,11 @@ impl CupErrors {
 /// measurement) it is a false cup. Eligible truth cups left without a measurement are
 /// missed. Filled and rejected cups are not measurements and are not scored.
 pub fn score_set(set: &CentreSet, truth: &ViewTruth, acc: &mut CupErrors) {
+    score_set_with(set, truth, acc, |_| {});
+}
+
+/// [`score_set`], handing each error sample (px) to `on_error` too.
+pub fn score_set_with(set: &CentreSet, truth: &ViewTruth, acc: &mut CupErrors, mut on_error: impl FnMut(f64)) {
     let cups = truth.cups();
     let eligible = |i: usize| cups[i].margin_px >= MIN_MARGIN_PX && truth.defective & (1 << i) == 0;
     let mut taken = [false; shm_schema::MAX_CUPS];
@@ -245,6 +250,7 @@ pub fn score_set(set: &CentreSet, truth: &ViewTruth, acc: &mut CupErrors) {
                     acc.sum_sq_px2 += d * d;
                     acc.sum_px += d;
                     acc.max_px = acc.max_px.max(d);
+                    on_error(d);
                 } else {
                     acc.ignored_cups += 1;
                 }

@@ -8,17 +8,23 @@
 //! - [`run`]: `servo run`, the phases and the loop;
 //! - [`status`]: `status.json` and `servo status`;
 //! - [`summary`]: the report and its JSON schema;
-//! - [`bench`]: `servo bench pipeline` and its raw iceoryx2 pair.
+//! - [`bench`]: `servo bench pipeline` and its raw iceoryx2 pair;
+//! - [`tap`]: read-only subscribers on a running instance (monitor, recorder);
+//! - [`record`]: `servo record`, an instance's frames and messages into one file;
+//! - [`compare`]: `servo compare`, two algorithms on one recording side by side.
 
 pub mod bench;
 pub mod children;
 pub mod clocks;
 pub mod collect;
+pub mod compare;
 pub mod lockstep;
 pub mod plots;
+pub mod record;
 pub mod restart;
 pub mod run;
 pub mod rundir;
 pub mod status;
 pub mod summary;
 pub mod swap;
+pub mod tap;

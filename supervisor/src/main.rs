@@ -112,6 +112,61 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Record a running instance: its frames and every message, with the time each was
+    /// taken, into one file (format: docs/recording.md). Read-only: the machine runs on as
+    /// if nobody listened. Ends at --duration, Ctrl-C, the size bound or the instance's end.
+    Record {
+        #[arg(long, value_name = "FILE")]
+        out: PathBuf,
+        /// Seconds to record (default: until Ctrl-C or the instance's end).
+        #[arg(long)]
+        duration: Option<f64>,
+        /// The file's size bound, MB (10⁶ bytes): recording stops before passing it.
+        #[arg(long, default_value_t = 2000.0)]
+        max_mb: f64,
+    },
+    /// Play a recording (`servo record`) through camera-proc's replay source: vision-proc
+    /// measures the recorded frames on their recorded schedule, and servo scores the
+    /// centres against the recorded truth of each frame, as in a live run (no world, no
+    /// job: control's commands cannot move recorded frames). Prints the summary.
+    Replay {
+        /// The recording.
+        file: PathBuf,
+        /// bbox, ruler, cog or edgefit (default: the recorded run's).
+        #[arg(long)]
+        algo: Option<String>,
+        /// 1 on the recorded schedule, 2 twice as fast.
+        #[arg(long, default_value_t = 1.0)]
+        speed: f64,
+        /// A configuration merged over the default instead of the recorded one.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Also write the summary as JSON to FILE (the schema of `servo run`'s, with
+        /// `replay`: recording, speed, algorithm).
+        #[arg(long, value_name = "FILE")]
+        summary_json: Option<PathBuf>,
+    },
+    /// Two vision algorithms on the ROI frames of one recording, side by side: each frame
+    /// through vision-proc's worker once per algorithm (`recorded`: the sets the run
+    /// published), each scored against the recorded truth, and the two against each other.
+    Compare {
+        /// The recording (`servo record`).
+        file: PathBuf,
+        /// bbox, ruler, cog, edgefit or recorded.
+        #[arg(long, default_value = "edgefit")]
+        a: String,
+        #[arg(long, default_value = "cog")]
+        b: String,
+        /// At most this many ROI frames.
+        #[arg(long)]
+        frames: Option<u64>,
+        /// Frames listed side by side: the first half of them, then the most different.
+        #[arg(long, default_value_t = 20)]
+        rows: usize,
+        /// Also write the comparison as JSON to FILE.
+        #[arg(long, value_name = "FILE")]
+        json: Option<PathBuf>,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -154,6 +209,11 @@ enum BenchCmd {
     },
 }
 
+fn write_json(path: &std::path::Path, v: &impl serde::Serialize) -> anyhow::Result<()> {
+    std::fs::write(path, serde_json::to_string_pretty(v)?)?;
+    Ok(())
+}
+
 fn report(f: Failure) -> ExitCode {
     eprintln!("servo: {:#}", f.error);
     ExitCode::from(f.code)
@@ -166,6 +226,87 @@ fn main() -> ExitCode {
         return ExitCode::from(2);
     }
     match cli.command {
+        Cmd::Record { out, duration, max_mb } => {
+            if !(max_mb.is_finite() && max_mb > 0.0) || duration.is_some_and(|d| !(d.is_finite() && d > 0.0)) {
+                eprintln!("servo: --max-mb and --duration must be positive numbers");
+                return ExitCode::from(2);
+            }
+            let opts = supervisor::record::RecordOptions {
+                instance: cli.instance,
+                out,
+                duration_s: duration,
+                max_bytes: (max_mb * 1e6) as u64,
+            };
+            match supervisor::record::record(&opts) {
+                Ok(r) => {
+                    print!("{}", r.text());
+                    ExitCode::SUCCESS
+                }
+                Err(e) => {
+                    eprintln!("servo: {e:#}");
+                    ExitCode::from(1)
+                }
+            }
+        }
+        Cmd::Replay {
+            file,
+            algo,
+            speed,
+            config,
+            summary_json,
+        } => {
+            let opts = RunOptions {
+                instance: cli.instance,
+                config,
+                duration_s: None,
+                bench_raw: false,
+                chaos: None,
+                trace: false,
+                replay: Some(run::ReplayOptions {
+                    recording: file,
+                    speed,
+                    algorithm: algo,
+                }),
+            };
+            let r = match run::run(&opts) {
+                Ok(r) => r,
+                Err(f) => return report(f),
+            };
+            r.summary.print();
+            if let Some(path) = summary_json {
+                if let Err(e) = write_json(&path, &r.summary) {
+                    eprintln!("servo: writing {}: {e:#}", path.display());
+                    return ExitCode::from(1);
+                }
+            }
+            if let Some(f) = &r.failure {
+                eprintln!("servo: {f}");
+            }
+            ExitCode::from(r.summary.exit_code)
+        }
+        Cmd::Compare {
+            file,
+            a,
+            b,
+            frames,
+            rows,
+            json,
+        } => match supervisor::compare::compare(&file, &a, &b, frames, rows) {
+            Ok(c) => {
+                print!("{}", c.text());
+                if let Some(path) = json {
+                    if let Err(e) = write_json(&path, &c) {
+                        eprintln!("servo: writing {}: {e:#}", path.display());
+                        return ExitCode::from(1);
+                    }
+                }
+                ExitCode::SUCCESS
+            }
+            Err(e) => {
+                eprintln!("servo: {e:#}");
+                ExitCode::from(2)
+            }
+        },
         Cmd::Config { config } => match Config::load(config.as_deref()) {
             Ok(c) => {
                 print!("{}", c.to_toml());
@@ -200,6 +341,7 @@ fn main() -> ExitCode {
                     interval_ms: chaos_interval_ms,
                 }),
                 trace,
+                replay: None,
             };
             let r = match run::run(&opts) {
                 Ok(r) => r,
@@ -319,6 +461,7 @@ fn main() -> ExitCode {
                     bench_raw: true,
                     chaos: None,
                     trace: false,
+                    replay: None,
                 };
                 match bench::pipeline(&opts, json.as_deref()) {
                     Ok(code) => ExitCode::from(code),

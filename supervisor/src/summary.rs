@@ -235,6 +235,17 @@ pub struct Summary {
     /// Control's reference − estimate, per frame while servoing on a pass or at a cup.
     pub tracking_um: Option<ErrorUm>,
     pub faults: Faults,
+    /// `servo replay`: what was played (null for a live run).
+    pub replay: Option<ReplayInfo>,
+}
+
+/// The recording a replay played, and how.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct ReplayInfo {
+    pub recording: String,
+    pub speed: f64,
+    /// The algorithm vision ran on the recorded frames.
+    pub algorithm: String,
 }
 
 /// Health percentiles (ns) in the summary's form (µs).

@@ -22,7 +22,8 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
-    /// Detect cup centres in 8-bit greyscale PNG images.
+    /// Detect cup centres in 8-bit greyscale PNG images, or in the ROI frames of a
+    /// recording (`servo record`; each frame is named FILE@SEQ).
     Detect {
         /// bbox, ruler, cog or edgefit.
         #[arg(long, default_value = "edgefit")]
@@ -145,6 +146,57 @@ pub(crate) struct Loaded {
     pub(crate) pixels: Vec<u8>,
 }
 
+/// The images of `paths`: a recording (`servo record`) stands for its ROI frames, each
+/// named `FILE@SEQ` (its full frames are calibration's: `calibrate` takes them as PNG).
+fn load_inputs(paths: &[PathBuf]) -> Result<Vec<Loaded>> {
+    use servo_runtime::recording::{Kind, Reader, MAGIC};
+    use std::io::Read;
+    let mut out = Vec::new();
+    for path in paths {
+        let mut magic = [0u8; 8];
+        let is_recording = std::fs::File::open(path)
+            .and_then(|mut f| f.read_exact(&mut magic))
+            .is_ok()
+            && &magic == MAGIC;
+        if !is_recording {
+            out.push(load_grey(path)?);
+            continue;
+        }
+        let (mut frames, mut full) = (0usize, 0usize);
+        for r in Reader::open(path)? {
+            let r = r?;
+            if r.kind != Kind::Frame {
+                continue;
+            }
+            let Some((h, px)) = r.frame() else { continue };
+            if h.mode != shm_schema::FrameMode::Roi as u32 {
+                full += 1;
+                continue;
+            }
+            frames += 1;
+            out.push(Loaded {
+                name: format!("{}@{}", path.display(), h.seq),
+                width: h.width as usize,
+                height: h.height as usize,
+                pixels: px.to_vec(),
+            });
+        }
+        if frames == 0 {
+            bail!(
+                "{}: a recording without ROI frames ({full} full frames)",
+                path.display()
+            );
+        }
+        if full > 0 {
+            eprintln!(
+                "vision-proc: {}: {frames} ROI frames, {full} full frames left out",
+                path.display()
+            );
+        }
+    }
+    Ok(out)
+}
+
 pub(crate) fn load_grey(path: &PathBuf) -> Result<Loaded> {
     let img = image::ImageReader::open(path)
         .with_context(|| format!("cannot open {}", path.display()))?
@@ -242,7 +294,7 @@ fn detect(
     if repeat == Some(0) {
         bail!("--repeat must be at least 1");
     }
-    let loaded = images.iter().map(load_grey).collect::<Result<Vec<_>>>()?;
+    let loaded = load_inputs(&images)?;
     let config = DetectorConfig {
         segmentation,
         algorithm,

@@ -72,6 +72,18 @@ pub struct RunOptions {
     /// of it) and `stage.csv` (the stage's truth and control's commands) into the run
     /// folder; about 0.5 kB a frame is kept until the end.
     pub trace: bool,
+    /// `servo replay`: camera-proc plays a recording instead of rendering the world; no
+    /// sim-proc, no job; the run ends with the recording.
+    pub replay: Option<ReplayOptions>,
+}
+
+/// What `servo replay` plays.
+#[derive(Debug, Clone)]
+pub struct ReplayOptions {
+    pub recording: PathBuf,
+    pub speed: f64,
+    /// The vision algorithm (default: the recorded run's).
+    pub algorithm: Option<String>,
 }
 
 /// What `--chaos` does: `kills` SIGKILLs, each `interval_ms` (± half) after the one before,
@@ -181,6 +193,8 @@ struct State {
     job_over: bool,
     /// The vision instance of control's last centre set, by its health.
     control_source: Option<u8>,
+    /// A replay: camera-proc's end (exit 0) is the recording's, and ends the run.
+    replay: bool,
 }
 
 /// Chaos mode under way.
@@ -244,7 +258,10 @@ impl State {
 /// Runs the chain; see the module documentation.
 pub fn run(opts: &RunOptions) -> Result<RunResult, Failure> {
     rundir::check_instance(&opts.instance).map_err(fail(2))?;
-    let mut config = Config::load(opts.config.as_deref()).map_err(fail(2))?;
+    let mut config = match &opts.replay {
+        Some(r) => replay_config(r, opts.config.as_deref()).map_err(fail(2))?,
+        None => Config::load(opts.config.as_deref()).map_err(fail(2))?,
+    };
     if let Some(d) = opts.duration_s {
         if !(d.is_finite() && d >= 0.0) {
             return Err(fail(2)(anyhow!("--duration {d}: must be a number of seconds ≥ 0")));
@@ -261,7 +278,15 @@ pub fn run(opts: &RunOptions) -> Result<RunResult, Failure> {
         None
     };
     let bin_dir = children::bin_dir().map_err(fail(1))?;
-    let specs = child_specs(&config, &opts.instance, &bin_dir, opts.bench_raw, print.is_some()).map_err(fail(1))?;
+    let specs = child_specs(
+        &config,
+        &opts.instance,
+        &bin_dir,
+        opts.bench_raw,
+        print.is_some(),
+        opts.replay.as_ref(),
+    )
+    .map_err(fail(1))?;
 
     let lock = RunLock::acquire(&opts.instance).map_err(|e| fail(1)(e.into()))?;
     let dir = lock.dir().to_path_buf();
@@ -325,6 +350,7 @@ pub fn run(opts: &RunOptions) -> Result<RunResult, Failure> {
         control_frame_seq: 0,
         job_over: false,
         control_source: None,
+        replay: opts.replay.is_some(),
     };
     write_status(&mut st, true);
     let (measure_s, raw) = {
@@ -350,6 +376,11 @@ pub fn run(opts: &RunOptions) -> Result<RunResult, Failure> {
         );
     }
     let mut summary = build_summary(&st, measure_s, leftover);
+    summary.replay = opts.replay.as_ref().map(|r| crate::summary::ReplayInfo {
+        recording: r.recording.display().to_string(),
+        speed: r.speed,
+        algorithm: config.vision.algorithm.clone(),
+    });
     if let Some(p) = &st.print {
         let folder = run_folder(&config, &opts.instance);
         summary.cups = Some(p.cups());
@@ -380,6 +411,28 @@ pub fn run(opts: &RunOptions) -> Result<RunResult, Failure> {
         raw,
         failure: st.failure.clone(),
     })
+}
+
+/// A replay's configuration: `file` merged over the default if given, else the recorded
+/// run's (its effective configuration, kept in the recording), else the default; then no
+/// job, until the recording ends, and the algorithm asked for.
+fn replay_config(r: &ReplayOptions, file: Option<&Path>) -> anyhow::Result<Config> {
+    if !(r.speed.is_finite() && r.speed > 0.0) {
+        anyhow::bail!("--speed {}: must be > 0", r.speed);
+    }
+    let reader = servo_runtime::recording::Reader::open(&r.recording)?;
+    let mut config = match (file, reader.meta.config.as_deref()) {
+        (Some(f), _) => Config::load(Some(f))?,
+        (None, Some(text)) => Config::from_toml(text, "the recording's configuration")?,
+        (None, None) => Config::default_config(),
+    };
+    config.run.print = false;
+    config.run.duration_s = 0.0;
+    if let Some(a) = &r.algorithm {
+        config.vision.algorithm = a.clone();
+    }
+    // Checked as a file would be (an unknown algorithm is refused by name).
+    Config::from_toml(&config.to_toml(), "the replay's configuration")
 }
 
 /// `<run.out_dir>/<instance>-<unix seconds>`, a new one per run.
@@ -482,6 +535,7 @@ fn child_specs(
     bin_dir: &Path,
     bench_raw: bool,
     print: bool,
+    replay: Option<&ReplayOptions>,
 ) -> anyhow::Result<Vec<ChildSpec>> {
     let cfg = rundir::config_path(&rundir::run_dir(instance)).display().to_string();
     let common = ["--instance".to_string(), instance.to_string(), "--config".into(), cfg];
@@ -503,15 +557,18 @@ fn child_specs(
             nice: 0,
         })
     };
-    specs.push(spec(
-        "sim-proc".into(),
-        "sim-proc",
-        &["run"],
-        if print { vec!["--job-start".into()] } else { vec![] },
-        Some(process_kind::SIM),
-        0,
-        running.clone(),
-    )?);
+    // A replay has no world: its frames are recorded.
+    if replay.is_none() {
+        specs.push(spec(
+            "sim-proc".into(),
+            "sim-proc",
+            &["run"],
+            if print { vec!["--job-start".into()] } else { vec![] },
+            Some(process_kind::SIM),
+            0,
+            running.clone(),
+        )?);
+    }
     let n = config.vision.instances;
     for id in 0..n {
         let name = if n == 1 {
@@ -555,11 +612,22 @@ fn child_specs(
             ready,
         )?);
     }
+    let camera_args = match replay {
+        Some(r) => vec![
+            "--source".into(),
+            "replay".into(),
+            "--recording".into(),
+            r.recording.display().to_string(),
+            "--speed".into(),
+            r.speed.to_string(),
+        ],
+        None => vec![],
+    };
     specs.push(spec(
         "camera-proc".into(),
         "camera-proc",
         &[],
-        vec![],
+        camera_args,
         Some(process_kind::CAMERA),
         0,
         running,
@@ -678,6 +746,11 @@ fn watch_children(ports: &Ports, st: &mut State) {
             format!("{how} ({status}); stderr: {tail}")
         };
         ipc::cleanup_dead_nodes();
+        if st.replay && st.children[i].spec.kind == Some(process_kind::CAMERA) && status == "exit 0" && !starting {
+            st.event(&name, pid, "the recording ended".into());
+            st.stop = true;
+            continue;
+        }
         if st.children[i].spec.kind == Some(process_kind::VISION) && swap::on_vision_death(ports, st, i, &what) {
             // A new instance of a swap not yet switched: the swap fails, nothing restarts.
             st.event(&name, pid, format!("{what}; the swap fails"));
@@ -1053,7 +1126,11 @@ fn phases(
         eprintln!(
             "servo: instance {} running{}",
             st.instance,
-            end_ns.map_or(" until Ctrl-C".into(), |_| format!(" for {} s", config.run.duration_s))
+            match end_ns {
+                _ if st.replay => " until the recording ends".into(),
+                None => " until Ctrl-C".into(),
+                Some(_) => format!(" for {} s", config.run.duration_s),
+            }
         );
         // A progress bar of the job's cups (drawn only on a terminal).
         let bar = st.print.as_ref().map(|p| {
@@ -1103,6 +1180,10 @@ fn phases(
                 break;
             }
             if end_ns.is_some_and(|e| now >= e) {
+                break;
+            }
+            if st.replay && st.stop {
+                // The recording ended: the last frames' sets drain in the stop below.
                 break;
             }
             if st.print.is_some() && job_finished(st) {

@@ -96,8 +96,17 @@ pub(super) fn leftovers(instance: &str) -> Leftover {
     let mut left = Leftover::default();
     for attempt in 0..10 {
         ipc::cleanup_dead_nodes();
-        left.nodes = ipc::live_nodes(instance);
-        left.services = ipc::services_of(instance);
+        // An observer (a monitor, a recorder) may stay attached: its node is not the
+        // run's, and the services it holds open are its own.
+        let (observers, nodes): (Vec<String>, Vec<String>) = ipc::live_nodes(instance)
+            .into_iter()
+            .partition(|n| crate::tap::is_observer(n, instance));
+        left.nodes = nodes;
+        left.services = if observers.is_empty() {
+            ipc::services_of(instance)
+        } else {
+            Vec::new()
+        };
         if left.nodes.is_empty() && left.services.is_empty() {
             break;
         }

@@ -9,16 +9,20 @@
 //! - [`status`]: `status.json` and `servo status`;
 //! - [`summary`]: the report and its JSON schema;
 //! - [`bench`]: `servo bench pipeline` and its raw iceoryx2 pair;
+//! - [`bench_monitor`]: `servo bench monitor`, the loop watched, unwatched and stalled;
 //! - [`tap`]: read-only subscribers on a running instance (monitor, recorder);
+//! - [`monitor`]: `servo monitor`, the terminal view of a running instance;
 //! - [`record`]: `servo record`, an instance's frames and messages into one file;
 //! - [`compare`]: `servo compare`, two algorithms on one recording side by side.
 
 pub mod bench;
+pub mod bench_monitor;
 pub mod children;
 pub mod clocks;
 pub mod collect;
 pub mod compare;
 pub mod lockstep;
+pub mod monitor;
 pub mod plots;
 pub mod record;
 pub mod restart;

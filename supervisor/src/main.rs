@@ -112,6 +112,31 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Watch a running instance in the terminal: its processes (state, rates, processing
+    /// percentiles, deadline misses), the frame with its cups (+ measured, x filled from
+    /// the grid, o rejected), the tracking and placement errors, the print progress. Keys:
+    /// p pause, s save the frame as PNG with its cups, a swap the vision algorithm (through
+    /// the supervisor), q quit. Read-only: attaching or detaching, or a monitor held up,
+    /// changes nothing for the machine.
+    Monitor {
+        /// Draws a second (each is 0.3-1 ms of CPU, which a 2-core machine's loop feels:
+        /// `servo bench monitor`).
+        #[arg(long, default_value_t = 5.0)]
+        fps: f64,
+        /// Where `s` saves frames (frame-<instance>-<seq>.png).
+        #[arg(long, default_value = ".")]
+        save_dir: PathBuf,
+        /// Without a terminal: draw into memory (COLSxROWS, default 160x48) and print the
+        /// last screen as text at the end (--duration or Ctrl-C).
+        #[arg(long, value_name = "COLSxROWS", num_args = 0..=1, default_missing_value = "160x48")]
+        headless: Option<String>,
+        /// Stop after this long, s.
+        #[arg(long)]
+        duration: Option<f64>,
+        /// With --headless: also save the last frame on view as PNG into --save-dir.
+        #[arg(long, requires = "headless")]
+        save_frame: bool,
+    },
     /// Record a running instance: its frames and every message, with the time each was
     /// taken, into one file (format: docs/recording.md). Read-only: the machine runs on as
     /// if nobody listened. Ends at --duration, Ctrl-C, the size bound or the instance's end.
@@ -188,6 +213,23 @@ enum BenchCmd {
         #[arg(long, value_name = "FILE")]
         json: Option<PathBuf>,
     },
+    /// The loop's latency (control's exposure → command) and frame loss with nobody
+    /// watching, with `servo monitor` attached, and with a monitor stalled (SIGSTOP),
+    /// in phases cycled over one run of a 64-row job; ratios against the unwatched phases.
+    Monitor {
+        /// Seconds per phase (the first 0.4 s of each not counted).
+        #[arg(long, default_value_t = 1.5)]
+        phase_s: f64,
+        /// Configuration merged over the bench's job.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Write the figures as JSON to FILE.
+        #[arg(long, value_name = "FILE")]
+        json: Option<PathBuf>,
+        /// The monitor's draws a second.
+        #[arg(long, default_value_t = 5.0)]
+        monitor_fps: f64,
+    },
     /// How often this machine holds a 1 kHz frame clock off its core: one clock, and two
     /// clocks on two cores (camera-proc's `cores.camera`), pinned and unpinned.
     Clocks(clocks::Clocks),
@@ -226,6 +268,46 @@ fn main() -> ExitCode {
         return ExitCode::from(2);
     }
     match cli.command {
+        Cmd::Monitor {
+            fps,
+            save_dir,
+            headless,
+            duration,
+            save_frame,
+        } => {
+            let size = match headless.as_deref().map(|s| s.split_once('x')) {
+                None => None,
+                Some(Some((w, h))) => match (w.parse::<u16>(), h.parse::<u16>()) {
+                    (Ok(w), Ok(h)) if (60..=1000).contains(&w) && (20..=500).contains(&h) => Some((w, h)),
+                    _ => {
+                        eprintln!("servo: --headless {w}x{h}: at least 60x20 and at most 1000x500");
+                        return ExitCode::from(2);
+                    }
+                },
+                Some(None) => {
+                    eprintln!("servo: --headless takes COLSxROWS, e.g. 160x48");
+                    return ExitCode::from(2);
+                }
+            };
+            let opts = supervisor::monitor::MonitorOptions {
+                instance: cli.instance,
+                fps,
+                save_dir: save_dir.clone(),
+                headless: size,
+                duration_s: duration,
+                save_last: save_frame,
+            };
+            match supervisor::monitor::monitor(&opts) {
+                Ok(text) => {
+                    print!("{text}");
+                    ExitCode::SUCCESS
+                }
+                Err(e) => {
+                    eprintln!("servo: {e:#}");
+                    ExitCode::from(1)
+                }
+            }
+        }
         Cmd::Record { out, duration, max_mb } => {
             if !(max_mb.is_finite() && max_mb > 0.0) || duration.is_some_and(|d| !(d.is_finite() && d > 0.0)) {
                 eprintln!("servo: --max-mb and --duration must be positive numbers");
@@ -466,6 +548,30 @@ fn main() -> ExitCode {
                 match bench::pipeline(&opts, json.as_deref()) {
                     Ok(code) => ExitCode::from(code),
                     Err(f) => report(f),
+                }
+            }
+            BenchCmd::Monitor {
+                phase_s,
+                config,
+                json,
+                monitor_fps,
+            } => {
+                let o = supervisor::bench_monitor::BenchMonitorOptions {
+                    instance: cli.instance,
+                    phase_s,
+                    config,
+                    json,
+                    monitor_fps,
+                };
+                match supervisor::bench_monitor::bench_monitor(&o) {
+                    Ok(r) => {
+                        print!("{}", r.text());
+                        ExitCode::SUCCESS
+                    }
+                    Err(e) => {
+                        eprintln!("servo: {e:#}");
+                        ExitCode::from(1)
+                    }
                 }
             }
             BenchCmd::RawPub { rate_hz } => child_result(bench::raw_pub(&cli.instance, rate_hz)),

@@ -70,8 +70,9 @@ pub enum Scope {
     Monitor,
     /// Every service of DESIGN.md §4 but the supervisor's requests and replies.
     Everything,
-    /// Subscribed, never read (the benchmark's stalled subscriber).
-    Frames,
+    /// Control's states and the heartbeats (and the centres): what the monitor benchmark
+    /// measures the loop on.
+    Loop,
 }
 
 /// The subscribers of one observer.
@@ -79,7 +80,7 @@ pub enum Scope {
 pub struct Tap {
     pub node: Node<Svc>,
     pub instance: String,
-    frames: FrameInlet,
+    frames: Option<FrameInlet>,
     centres: Inlet<CentreSet>,
     states: Option<Inlet<ControlState>>,
     health: Option<Inlet<Health>>,
@@ -102,7 +103,7 @@ impl Tap {
     pub fn open(instance: &str, what: &str, scope: Scope) -> Result<Self> {
         let node = ipc::node(instance, &format!("{OBSERVER}{what}-{}", std::process::id()))?;
         let some = |on: bool| on || scope == Scope::Everything;
-        let monitor = scope != Scope::Frames;
+        let monitor = scope != Scope::Loop;
         macro_rules! inlet {
             ($on:expr, $svc:expr) => {
                 if some($on) {
@@ -112,10 +113,14 @@ impl Tap {
                 }
             };
         }
-        let frames = FrameInlet::new(&node, instance)?;
+        let frames = if monitor {
+            Some(FrameInlet::new(&node, instance)?)
+        } else {
+            None
+        };
         let centres = Inlet::new(&node, instance, service::CENTRES)?;
-        let states = inlet!(monitor, service::CONTROL_STATE);
-        let health = inlet!(monitor, service::HEALTH);
+        let states = inlet!(true, service::CONTROL_STATE);
+        let health = inlet!(true, service::HEALTH);
         let frame_truth = inlet!(monitor, service::FRAME_TRUTH);
         let landed = inlet!(monitor, service::SIM_LANDED);
         let active = inlet!(monitor, service::VISION_ACTIVE);
@@ -152,7 +157,8 @@ impl Tap {
     /// Waits up to `timeout` for a frame or a centre set; false once SIGINT or SIGTERM
     /// asked the process to end.
     pub fn wait(&self, timeout: Duration) -> Result<bool> {
-        let listeners: [&Listener<Svc>; 2] = [self.frames.listener(), self.centres.listener()];
+        let mut listeners: Vec<&Listener<Svc>> = vec![self.centres.listener()];
+        listeners.extend(self.frames.as_ref().map(|f| f.listener()));
         let guards = listeners
             .iter()
             .map(|l| self.waitset.attach_notification(*l))
@@ -163,16 +169,28 @@ impl Tap {
             .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, timeout)
             .map_err(|e| anyhow!("WaitSet: {e:?}"))?;
         drop(guards);
-        self.frames.drain_events();
+        if let Some(f) = &self.frames {
+            f.drain_events();
+        }
         self.centres.drain_events();
         Ok(r != WaitSetRunResult::TerminationRequest && self.node.wait(Duration::ZERO).is_ok())
+    }
+
+    /// Sleeps `timeout` (woken early only by a signal); false once SIGINT or SIGTERM asked
+    /// the process to end. For an observer that only needs the latest of each service
+    /// (the monitor): it wakes 50 times a second instead of with every frame and set.
+    pub fn sleep(&self, timeout: Duration) -> bool {
+        self.node.wait(timeout).is_ok()
     }
 
     /// Every pending message into `f` with when it was taken (CLOCK_MONOTONIC ns), frames
     /// first, then each service's in order; returns how many.
     pub fn poll(&mut self, mut f: impl FnMut(u64, Msg<'_>)) -> Result<usize> {
         let mut n = 0;
-        while let Some(sample) = self.frames.recv()? {
+        while let Some(sample) = match &self.frames {
+            Some(f) => f.recv()?,
+            None => None,
+        } {
             let t = now_ns();
             let header = *sample.user_header();
             self.pixels.clear();

@@ -64,7 +64,8 @@ pub fn spec(suffix: &str) -> Spec {
         // the CPU.
         service::CENTRES => s(10, 8, CENTRES_HISTORY, CENTRES_HISTORY),
         // Every process at ~10 Hz; the supervisor drains every 50 ms.
-        service::HEALTH => s(16, 4, 64, 0),
+        // Observers (monitors, recorders) read it beside servo.
+        service::HEALTH => s(16, 8, 64, 0),
         // At 2 kHz of truth camera-proc reads two or three per frame.
         service::SIM_TRUTH => s(2, 8, 64, 0),
         service::FRAME_TRUTH => s(2, 4, 256, 0),

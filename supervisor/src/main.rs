@@ -119,7 +119,7 @@ enum Cmd {
     /// the supervisor), q quit. Read-only: attaching or detaching, or a monitor held up,
     /// changes nothing for the machine.
     Monitor {
-        /// Draws a second (each is 0.3-1 ms of CPU, which a 2-core machine's loop feels:
+        /// Draws a second (a draw took 0.9 ms here, which a 2-core machine's loop feels:
         /// `servo bench monitor`).
         #[arg(long, default_value_t = 5.0)]
         fps: f64,
@@ -251,6 +251,25 @@ enum BenchCmd {
     },
 }
 
+/// `servo run` or `servo replay`: the run, its summary printed (and written as JSON).
+fn run_and_report(opts: &RunOptions, summary_json: Option<&std::path::Path>) -> ExitCode {
+    let r = match run::run(opts) {
+        Ok(r) => r,
+        Err(f) => return report(f),
+    };
+    r.summary.print();
+    if let Some(path) = summary_json {
+        if let Err(e) = write_json(path, &r.summary) {
+            eprintln!("servo: writing {}: {e:#}", path.display());
+            return ExitCode::from(1);
+        }
+    }
+    if let Some(f) = &r.failure {
+        eprintln!("servo: {f}");
+    }
+    ExitCode::from(r.summary.exit_code)
+}
+
 fn write_json(path: &std::path::Path, v: &impl serde::Serialize) -> anyhow::Result<()> {
     std::fs::write(path, serde_json::to_string_pretty(v)?)?;
     Ok(())
@@ -350,21 +369,7 @@ fn main() -> ExitCode {
                     algorithm: algo,
                 }),
             };
-            let r = match run::run(&opts) {
-                Ok(r) => r,
-                Err(f) => return report(f),
-            };
-            r.summary.print();
-            if let Some(path) = summary_json {
-                if let Err(e) = write_json(&path, &r.summary) {
-                    eprintln!("servo: writing {}: {e:#}", path.display());
-                    return ExitCode::from(1);
-                }
-            }
-            if let Some(f) = &r.failure {
-                eprintln!("servo: {f}");
-            }
-            ExitCode::from(r.summary.exit_code)
+            run_and_report(&opts, summary_json.as_deref())
         }
         Cmd::Compare {
             file,
@@ -425,24 +430,7 @@ fn main() -> ExitCode {
                 trace,
                 replay: None,
             };
-            let r = match run::run(&opts) {
-                Ok(r) => r,
-                Err(f) => return report(f),
-            };
-            r.summary.print();
-            if let Some(path) = summary_json {
-                let written = serde_json::to_string_pretty(&r.summary)
-                    .map_err(anyhow::Error::from)
-                    .and_then(|t| std::fs::write(&path, t).map_err(Into::into));
-                if let Err(e) = written {
-                    eprintln!("servo: writing {}: {e:#}", path.display());
-                    return ExitCode::from(1);
-                }
-            }
-            if let Some(f) = &r.failure {
-                eprintln!("servo: {f}");
-            }
-            ExitCode::from(r.summary.exit_code)
+            run_and_report(&opts, summary_json.as_deref())
         }
         Cmd::Lockstep { config, max_s } => {
             let run = || -> anyhow::Result<()> {

@@ -128,6 +128,8 @@ where
         }
         tap.poll(|t, m| model.on(t, m))?;
         let now = now_ns();
+        // A process gone for 10 s leaves the table (shown `exited` or `silent` before).
+        model.forget_silent(now, 10_000_000_000);
         if end_ns.is_some_and(|e| now >= e) {
             term.draw(|f| view::draw(f, model, now)).map_err(|e| anyhow!("{e}"))?;
             return Ok(());

@@ -68,7 +68,8 @@ pub struct Model {
     pub job_cups: Option<usize>,
     /// Frames taken by the monitor (it takes the latest few each round, not every one).
     pub frames_seen: u64,
-    /// The camera's frames a second, from the frame numbers: (when, seq) a second ago.
+    /// The camera's frames a second, from the frame numbers: (when, seq) a quarter of a
+    /// second ago, and the rate over it.
     fps: (u64, u64, f64),
     /// Frozen: the frame, its cups and the sparklines stay; processes go on.
     pub paused: bool,
@@ -145,12 +146,12 @@ impl Model {
 
     fn on_frame(&mut self, t_ns: u64, h: &FrameHeader, px: &[u8]) {
         self.frames_seen += 1;
-        // Frame numbers count the camera's periods (ROI), so over a second they give its
+        // Frame numbers count the camera's periods (ROI), so over a quarter second they give its
         // rate whichever frames the monitor took; full frames come every few numbers.
         let (t0, s0, _) = self.fps;
         if t0 == 0 || h.seq < s0 {
             self.fps = (h.t_exposure_ns, h.seq, 0.0);
-        } else if h.t_exposure_ns >= t0 + 1_000_000_000 {
+        } else if h.t_exposure_ns >= t0 + 250_000_000 {
             let periods = (h.seq - s0) as f64;
             let f = if h.mode == shm_schema::FrameMode::Roi as u32 {
                 periods / ((h.t_exposure_ns - t0) as f64 / 1e9)
@@ -230,6 +231,12 @@ impl Model {
             self.tracking_acc = (0, 0.0);
             push(&mut self.tracking_um, w);
         }
+    }
+
+    /// Forgets the processes silent for longer than `after_ns` (stopped by a swap, or
+    /// replaced by a restart under another instance number).
+    pub fn forget_silent(&mut self, now_ns: u64, after_ns: u64) {
+        self.procs.retain(|_, p| now_ns.saturating_sub(p.seen_ns) <= after_ns);
     }
 
     fn on_health(&mut self, t_ns: u64, h: &Health) {

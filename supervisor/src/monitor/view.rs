@@ -310,7 +310,9 @@ fn draw_procs(f: &mut Frame, m: &Model, area: Rect, now_ns: u64) {
         .map(|p| {
             let h = &p.health;
             let silent = now_ns.saturating_sub(p.seen_ns) > 1_000_000_000;
-            let state = if silent {
+            let state = if silent && !crate::status::pid_alive(h.pid) {
+                "exited".to_string()
+            } else if silent {
                 "silent".to_string()
             } else {
                 process_state::name(h.state).to_string()
@@ -405,5 +407,66 @@ fn purpose_name(p: u32) -> &'static str {
         DWELL => "dwell",
         END => "end",
         _ => "-",
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ratatui::backend::TestBackend;
+    use ratatui::Terminal;
+
+    #[test]
+    fn a_frame_is_two_pixel_rows_a_cell_with_its_cups_marked() {
+        // 6 × 4 px: the top half dark, the bottom bright; a measured cup at (1, 2), a
+        // filled one at (4.4, 0.6) (image coordinates: pixel centres are whole numbers).
+        let header = FrameHeader {
+            width: 6,
+            height: 4,
+            ..Default::default()
+        };
+        let mut pixels = vec![20u8; 12];
+        pixels.extend([200u8; 12]);
+        let marks = [
+            Mark {
+                x_px: 1.0,
+                y_px: 2.0,
+                state: CupState::Measured,
+            },
+            Mark {
+                x_px: 4.4,
+                y_px: 0.6,
+                state: CupState::Filled,
+            },
+        ];
+        let mut term = Terminal::new(TestBackend::new(6, 2)).expect("terminal");
+        term.draw(|f| {
+            f.render_widget(
+                FrameView {
+                    header: &header,
+                    pixels: &pixels,
+                    marks: &marks,
+                },
+                f.area(),
+            )
+        })
+        .expect("draw");
+        let buf = term.backend().buffer();
+        let at = |x, y| buf.cell((x, y)).expect("cell");
+        assert_eq!(
+            (at(0, 0).symbol(), at(0, 0).fg, at(0, 0).bg),
+            ("▀", Color::Rgb(20, 20, 20), Color::Rgb(20, 20, 20))
+        );
+        assert_eq!((at(0, 1).symbol(), at(0, 1).fg), ("▀", Color::Rgb(200, 200, 200)));
+        assert_eq!((at(1, 1).symbol(), at(1, 1).fg), ("+", Color::LightGreen));
+        // (4.4, 0.6) lies in pixel (4, 1): the first cell row.
+        assert_eq!((at(4, 0).symbol(), at(4, 0).fg), ("x", Color::Yellow));
+        // Halved to fit 3 columns: each cell the mean of 2 × 2 pixels.
+        let view = FrameView {
+            header: &header,
+            pixels: &pixels,
+            marks: &[],
+        };
+        assert_eq!(view.step(Rect::new(0, 0, 3, 1)), 2);
     }
 }

@@ -482,7 +482,6 @@ fn run_replay(cli: &Cli, config: &Config) -> Result<()> {
     if !(cli.speed.is_finite() && cli.speed > 0.0) {
         bail!("--speed {}: must be > 0", cli.speed);
     }
-    let mut replay = Replay::open(path, cli.speed)?;
     let rt = rt::apply_configured(config, config.cores.camera.first().copied(), "camera-proc");
     let instance = &cli.instance;
     let node = ipc::node_of::<SvcThreads>(instance, "camera-proc")?;
@@ -490,7 +489,9 @@ fn run_replay(cli: &Cli, config: &Config) -> Result<()> {
     let truth_out: Outlet<ViewTruth, SvcThreads> = Outlet::new(&node, instance, service::FRAME_TRUTH)?;
     let mut health = Reporter::new(&node, instance, process_kind::CAMERA, 0, rt.core_i32())?;
     let late_after_ns = (config.camera.late_after_us * 1e3).round() as u64;
+    // Running from here: the first pass over a large file keeps the heartbeat going.
     health.set_state(now_ns(), process_state::RUNNING);
+    let mut replay = Replay::open_with(path, cli.speed, || health.tick(now_ns()))?;
     // Vision has started before the camera (servo's order): the first frame 20 ms on.
     let start = now_ns() + 20_000_000;
     let (mut published, mut late) = (0u64, 0u64);
@@ -534,6 +535,8 @@ fn run_replay(cli: &Cli, config: &Config) -> Result<()> {
         h.items = published;
         h.late = late;
         h.mode = f.header.mode as u8;
+        // Also when frames come back to back (a high --speed): about every 100 ms.
+        health.tick(t_published_ns);
     }
     eprintln!(
         "camera-proc: replayed {published} frames of {} ({} late, {} records not whole frames)",

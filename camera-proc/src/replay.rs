@@ -38,8 +38,17 @@ pub struct Replay {
 impl Replay {
     /// Opens `path`; reads the frames' truth first (a pass over the file).
     pub fn open(path: &Path, speed: f64) -> Result<Self, recording::Error> {
+        Self::open_with(path, speed, || {})
+    }
+
+    /// [`Replay::open`], calling `progress` every 4096 records of the first pass (the
+    /// process's heartbeat goes on while a large file is read).
+    pub fn open_with(path: &Path, speed: f64, mut progress: impl FnMut()) -> Result<Self, recording::Error> {
         let mut truth = HashMap::new();
-        for r in Reader::open(path)? {
+        for (i, r) in Reader::open(path)?.enumerate() {
+            if i % 4096 == 0 {
+                progress();
+            }
             let r = r?;
             if r.kind == Kind::FrameTruth {
                 if let Some(t) = r.message::<ViewTruth>() {

@@ -526,12 +526,13 @@ def main(argv=None):
             return 2
         time.sleep(0.05)
 
-    # The default global config, as the Rust side (Config::global_config()). Not named
-    # servo/<instance>/..., so that servo does not count it among the instance's nodes.
+    # The default global config, as the Rust side (Config::global_config()). Named as an
+    # observer (servo/<instance>/observer/...), which servo does not count among the
+    # instance's own nodes, nor the services it subscribes to as left behind.
     # Signals are Python's (Ctrl-C raises KeyboardInterrupt).
     node = (
         iox2.NodeBuilder.new()
-        .name(iox2.NodeName.new(f"servo-watch/{args.instance}"))
+        .name(iox2.NodeName.new(f"servo/{args.instance}/observer/python-{os.getpid()}"))
         .signal_handling_mode(iox2.SignalHandlingMode.Disabled)
         .create(iox2.ServiceType.Ipc)
     )

@@ -56,22 +56,30 @@ pub fn spec(suffix: &str) -> Spec {
     match suffix {
         // Two publishers: a restarted camera-proc may overlap its predecessor's node for a
         // moment. Four frames of buffer: vision takes the newest and counts the skipped.
-        service::FRAMES => s(2, 8, 4, 0),
+        // Subscribers: the vision instances, twice as many at a swap's peak (up to 8), and
+        // observers (monitors, recorders: `servo monitor`, `servo record`) beside them.
+        service::FRAMES => s(2, 16, 4, 0),
         // Up to four vision instances, as many being swapped in, and restarts overlapping
         // their predecessors' nodes. Half a second of sets is kept
         // as history: a restarted control-proc follows the stage through the frames it
         // missed (from its last checkpoint); the same depth for a subscriber held off
         // the CPU.
-        service::CENTRES => s(10, 8, CENTRES_HISTORY, CENTRES_HISTORY),
+        service::CENTRES => s(10, 16, CENTRES_HISTORY, CENTRES_HISTORY),
         // Every process at ~10 Hz; the supervisor drains every 50 ms.
         // Observers (monitors, recorders) read it beside servo.
         service::HEALTH => s(16, 8, 64, 0),
         // At 2 kHz of truth camera-proc reads two or three per frame.
         service::SIM_TRUTH => s(2, 8, 64, 0),
-        service::FRAME_TRUTH => s(2, 4, 256, 0),
+        service::FRAME_TRUTH => s(2, 8, 256, 0),
         // 64 ms of commands: a drive (sim-proc) held off the CPU applies each at its time
         // when it runs again (with 4, a hold over 4 ms lost commands and braked the stage).
-        service::MOTOR_COMMAND => s(2, 4, 64, 0),
+        service::MOTOR_COMMAND => s(2, 8, 64, 0),
+        // 64 states: print-proc, servo and observers held off for up to 64 ms lose none.
+        service::CONTROL_STATE => s(2, 8, 64, 0),
+        // 64 fires: the printhead (sim-proc) held off the CPU still takes every fire and
+        // correction; 256 drops for servo.
+        service::PRINT_FIRE => s(2, 8, 64, 0),
+        service::SIM_LANDED => s(2, 8, 256, 0),
         // Commands keep the last one as history: a restarted process takes up the mode the
         // supervisor last asked for.
         service::CAMERA_CMD | service::VISION_CMD => s(4, 8, 8, 1),
@@ -79,13 +87,27 @@ pub fn spec(suffix: &str) -> Spec {
         // takes the sets servo last named.
         service::VISION_ACTIVE => s(2, 8, 8, 1),
         // A restarted control-proc takes the rows to pass over again.
-        service::PRINT_REQUEUE => s(2, 4, 8, 1),
+        service::PRINT_REQUEUE => s(2, 8, 8, 1),
         // Requests from clients (`servo swap-vision`); their replies, which a client
         // subscribes to before it sends.
         service::SERVO_REQUEST => s(8, 2, 8, 0),
         service::SERVO_REPLY => s(2, 8, 16, 0),
         _ => s(4, 8, 16, 0),
     }
+}
+
+/// A node `servo/<instance>/<name>` for an observer (a monitor, a recorder): as [`node`],
+/// but it leaves dead nodes alone. Their cleanup takes each dead node's lock; a monitor at
+/// idle priority starved while it held one would hold up servo's own cleanup of a child it
+/// is restarting.
+pub fn observer_node(instance: &str, name: &str) -> Result<Node<Svc>> {
+    set_log_level_from_env_or(LogLevel::Error);
+    let node_name = format!("servo/{instance}/{name}");
+    NodeBuilder::new()
+        .name(&NodeName::new(&node_name).map_err(|e| anyhow!("node name {node_name}: {e:?}"))?)
+        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+        .create::<Svc>()
+        .map_err(|e| anyhow!("creating node {node_name}: {e:?}"))
 }
 
 /// A node `servo/<instance>/<name>` with iceoryx2's termination-signal handling (SIGINT and

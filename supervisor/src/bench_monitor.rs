@@ -7,7 +7,7 @@
 //!   the heartbeats: the same in every phase);
 //! - `monitor`: `servo monitor --headless` (drawing 5 times a second into memory: all of a
 //!   monitor's work but the terminal's);
-//! - `stalled`: a monitor stopped (SIGSTOP) after it attached: its subscribers on the
+//! - `stalled`: a monitor stopped (SIGSTOP) once its node exists: its subscribers on the
 //!   frames, centres, states and heartbeats never read again while the machine runs on.
 //!
 //! Per phase kind it reports control's exposure → command latency (p50, p99, max) and the
@@ -105,10 +105,20 @@ pub fn bench_monitor(o: &BenchMonitorOptions) -> Result<BenchMonitorReport> {
     let exe = std::env::current_exe().context("finding servo")?;
     let dir = std::env::temp_dir().join(format!("servo-bench-monitor-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
-    let mut config = JOB.to_string();
-    if let Some(p) = &o.config {
-        config.push_str(&std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?);
+    if !(o.phase_s.is_finite() && o.phase_s >= 0.8) {
+        anyhow::bail!(
+            "--phase-s {}: at least 0.8 (the first 0.4 s of each phase is left out)",
+            o.phase_s
+        );
     }
+    // The user's file merged over the bench's job, key by key.
+    let mut config: toml::Table = toml::from_str(JOB)?;
+    if let Some(p) = &o.config {
+        let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+        let over: toml::Table = toml::from_str(&text).with_context(|| format!("{}", p.display()))?;
+        merge(&mut config, over);
+    }
+    let config = toml::to_string(&config)?;
     let config_path = dir.join("bench.toml");
     std::fs::write(&config_path, config)?;
     let summary_path = dir.join("summary.json");
@@ -143,6 +153,35 @@ pub fn bench_monitor(o: &BenchMonitorOptions) -> Result<BenchMonitorReport> {
     Ok(report)
 }
 
+/// `over` into `base`, tables key by key.
+fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
+/// A monitor the bench started: however the bench ends, it is woken (if stopped) and
+/// killed, never left stopped holding its subscribers.
+struct Watcher(Child);
+
+impl Drop for Watcher {
+    fn drop(&mut self) {
+        signal(&self.0, libc::SIGCONT);
+        signal(&self.0, libc::SIGTERM);
+        let end = now_ns() + 2_000_000_000;
+        while matches!(self.0.try_wait(), Ok(None)) && now_ns() < end {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
 fn signal(c: &Child, sig: i32) {
     // SAFETY: kill(2) on our own child's pid; no memory is touched.
     unsafe {
@@ -150,7 +189,7 @@ fn signal(c: &Child, sig: i32) {
     }
 }
 
-fn start_monitor(exe: &Path, instance: &str, fps: f64) -> Result<Child> {
+fn start_monitor(exe: &Path, instance: &str, fps: f64) -> Result<Watcher> {
     Command::new(exe)
         .args([
             "--instance",
@@ -165,13 +204,14 @@ fn start_monitor(exe: &Path, instance: &str, fps: f64) -> Result<Child> {
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
+        .map(Watcher)
         .context("starting servo monitor")
 }
 
-fn stop_monitor(mut c: Child) {
-    signal(&c, libc::SIGCONT);
-    signal(&c, libc::SIGTERM);
-    let _ = c.wait();
+/// Whether the monitor's node exists: it has attached.
+fn attached(instance: &str, w: &Watcher) -> bool {
+    let node = format!("servo/{instance}/observer/monitor-{}", w.0.id());
+    servo_runtime::ipc::live_nodes(instance).contains(&node)
 }
 
 fn measure(o: &BenchMonitorOptions, exe: &Path, run: &mut Child) -> Result<BenchMonitorReport> {
@@ -192,12 +232,14 @@ fn measure(o: &BenchMonitorOptions, exe: &Path, run: &mut Child) -> Result<Bench
     let mut done = false;
     let mut last_frame: Option<u64> = None;
     let (mut phase, mut phase_end, mut phase_start_counters) = (0usize, 0u64, (0, 0, 0));
-    let mut child: Option<Child> = None;
+    let mut child: Option<Watcher> = None;
     let mut stop_at: Option<u64> = None;
     let mut settled = false;
     eprintln!("servo bench monitor: waiting for control to servo");
     loop {
-        if !tap.wait(Duration::from_millis(10))? {
+        // Polled every 5 ms (states keep 64, heartbeats 64): the bench's own observer
+        // wakes 200 times a second in every phase, not with every set.
+        if !tap.sleep(Duration::from_millis(5)) {
             break;
         }
         let now = now_ns();
@@ -238,10 +280,15 @@ fn measure(o: &BenchMonitorOptions, exe: &Path, run: &mut Child) -> Result<Bench
         }
         if let Some(t) = stop_at {
             if now >= t {
-                if let Some(c) = &child {
-                    signal(c, libc::SIGSTOP);
+                // Stopped once attached (its node made, its subscribers with it).
+                match &child {
+                    Some(c) if attached(&o.instance, c) => {
+                        signal(&c.0, libc::SIGSTOP);
+                        stop_at = None;
+                    }
+                    Some(_) => stop_at = Some(now + 20_000_000),
+                    None => stop_at = None,
                 }
-                stop_at = None;
             }
         }
         if !settled && phase_end > 0 && now + phase_ns >= phase_end + SETTLE_NS {
@@ -258,17 +305,15 @@ fn measure(o: &BenchMonitorOptions, exe: &Path, run: &mut Child) -> Result<Bench
                 a.camera_lost += c.0.saturating_sub(phase_start_counters.0);
                 a.camera_late += c.1.saturating_sub(phase_start_counters.1);
                 a.vision_misses += c.2.saturating_sub(phase_start_counters.2);
-                if let Some(c) = child.take() {
-                    stop_monitor(c);
-                }
+                drop(child.take());
                 phase = (phase + 1) % PHASES.len();
             }
             match PHASES[phase] {
                 "monitor" => child = Some(start_monitor(exe, &o.instance, o.monitor_fps)?),
                 "stalled" => {
                     child = Some(start_monitor(exe, &o.instance, o.monitor_fps)?);
-                    // Attached (its node and subscribers made) within 300 ms, then stopped.
-                    stop_at = Some(now_ns() + 300_000_000);
+                    // Stopped once attached: looked for from 100 ms on.
+                    stop_at = Some(now_ns() + 100_000_000);
                 }
                 _ => {}
             }
@@ -277,9 +322,7 @@ fn measure(o: &BenchMonitorOptions, exe: &Path, run: &mut Child) -> Result<Bench
         }
     }
     // A phase cut short by the job's end is left out (its latencies stay: they are real).
-    if let Some(c) = child.take() {
-        stop_monitor(c);
-    }
+    drop(child.take());
     drop(tap);
     let none = acc[0].latency.stats_us();
     let phases = acc

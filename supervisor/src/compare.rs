@@ -3,7 +3,7 @@
 //! Each ROI frame of a recording goes through vision-proc's per-frame worker
 //! (`vision_proc::live::Worker`, what `vision-proc run` runs) once per algorithm, in the
 //! recorded order; `recorded` stands for the centre sets the run itself published (the
-//! first set of each frame). Each side is scored against the recorded truth of the frame
+//! set of the instance active for each frame). Each side is scored against the recorded truth of the frame
 //! (`collect::score_set`, as `servo run` scores vision), and the two sides against each
 //! other as a swap compares two instances (`swap::Agreement`: each cup with the other's
 //! nearest within 4 px).
@@ -14,7 +14,7 @@ use anyhow::{bail, Result};
 use serde::Serialize;
 use servo_runtime::hist::{Hist, StatsUs};
 use servo_runtime::recording::{Kind, Reader};
-use shm_schema::{CentreSet, CupState, FrameMode, ViewTruth};
+use shm_schema::{CentreSet, CupState, FrameMode, ViewTruth, VisionActive};
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 use std::time::Instant;
@@ -77,7 +77,8 @@ pub struct Row {
     /// Measured cups, largest error against the truth (px, null without), time (µs).
     pub a: (u8, Option<f64>, f64),
     pub b: (u8, Option<f64>, f64),
-    /// Largest distance between the two's centres of the same cup, px.
+    /// Largest distance from a measured cup of a to the nearest measured cup of b, px
+    /// (null when either measured none).
     pub a_to_b_px: Option<f64>,
 }
 
@@ -89,6 +90,7 @@ enum Measure {
 
 impl Measure {
     fn of(name: &str, recorded: &HashMap<u64, CentreSet>) -> Result<Self> {
+        // `recorded`: the set of the instance active for each frame (below).
         if name == "recorded" {
             return Ok(Self::Recorded(recorded.clone()));
         }
@@ -180,7 +182,8 @@ impl Tally {
 pub fn compare(path: &Path, a: &str, b: &str, max_frames: Option<u64>, rows: usize) -> Result<Comparison> {
     // The truth and the recorded sets first (a pass over the file).
     let mut truth = HashMap::new();
-    let mut recorded = HashMap::new();
+    let mut sets: HashMap<u64, Vec<CentreSet>> = HashMap::new();
+    let mut actives: Vec<VisionActive> = Vec::new();
     let mut roi_frames = 0u32;
     for r in Reader::open(path)? {
         let r = r?;
@@ -195,12 +198,32 @@ pub fn compare(path: &Path, a: &str, b: &str, max_frames: Option<u64>, rows: usi
             }
             Kind::Centres => {
                 if let Some(s) = r.message::<CentreSet>() {
-                    recorded.entry(s.seq).or_insert(s);
+                    sets.entry(s.seq).or_default().push(s);
                 }
             }
+            Kind::VisionActive => actives.extend(r.message::<VisionActive>()),
             _ => {}
         }
     }
+    // The recorded set of each frame is the one of the instance control took it from:
+    // the active one (by the last `vision/active` naming a frame at or before it), else
+    // any instance's.
+    let active_for = |seq: u64| -> u32 {
+        actives
+            .iter()
+            .rev()
+            .find(|v| v.from_frame <= seq)
+            .map(|v| v.active)
+            .or_else(|| actives.first().map(|v| v.previous))
+            .unwrap_or(0)
+    };
+    let recorded: HashMap<u64, CentreSet> = sets
+        .iter()
+        .filter_map(|(&seq, v)| {
+            let want = active_for(seq);
+            v.iter().find(|s| s.instance == want).or(v.first()).map(|s| (seq, *s))
+        })
+        .collect();
     let (mut ma, mut mb) = (Measure::of(a, &recorded)?, Measure::of(b, &recorded)?);
     let (mut ta, mut tb) = (Tally::new(a), Tally::new(b));
     let mut agreement = Agreement::new(roi_frames, f64::INFINITY);
@@ -226,17 +249,13 @@ pub fn compare(path: &Path, a: &str, b: &str, max_frames: Option<u64>, rows: usi
         let t = truth.get(&h.seq);
         let (ca, ea) = ta.add(&sa, t, na);
         let (cb, eb) = tb.add(&sb, t, nb);
-        let mut one = Agreement::new(1, f64::INFINITY);
-        one.offer(&sa, true);
-        one.offer(&sb, false);
-        let f = one.figures();
         agreement.offer(&sa, true);
         agreement.offer(&sb, false);
         all_rows.push(Row {
             seq: h.seq,
             a: (ca, ea, na as f64 / 1e3),
             b: (cb, eb, nb as f64 / 1e3),
-            a_to_b_px: (ca > 0 && cb > 0).then_some(f.max_px),
+            a_to_b_px: farthest(&sa, &sb),
         });
     }
     if out.frames == 0 {
@@ -258,12 +277,36 @@ pub fn compare(path: &Path, a: &str, b: &str, max_frames: Option<u64>, rows: usi
     // The first frames, then the most different of the rest.
     let first = rows / 2;
     let mut rest: Vec<Row> = all_rows.split_off(first.min(all_rows.len()));
-    rest.sort_by(|x, y| y.a_to_b_px.unwrap_or(0.0).total_cmp(&x.a_to_b_px.unwrap_or(0.0)));
+    // Most different first: a side that measured nothing against one that did first of all.
+    let key = |r: &Row| r.a_to_b_px.unwrap_or(if r.a.0 != r.b.0 { f64::INFINITY } else { 0.0 });
+    rest.sort_by(|x, y| key(y).total_cmp(&key(x)));
     rest.truncate(rows - first.min(rows));
     let mut picked: BTreeMap<u64, Row> = all_rows.into_iter().map(|r| (r.seq, r)).collect();
     picked.extend(rest.into_iter().map(|r| (r.seq, r)));
     out.rows = picked.into_values().collect();
     Ok(out)
+}
+
+/// The largest distance from a measured cup of `a` to the nearest measured cup of `b`, px.
+fn farthest(a: &CentreSet, b: &CentreSet) -> Option<f64> {
+    let measured = |s: &CentreSet| -> Vec<(f64, f64)> {
+        s.cups()
+            .iter()
+            .filter(|c| CupState::from_u8(c.state) == Some(CupState::Measured))
+            .map(|c| (f64::from(c.x_px), f64::from(c.y_px)))
+            .collect()
+    };
+    let (ma, mb) = (measured(a), measured(b));
+    if ma.is_empty() || mb.is_empty() {
+        return None;
+    }
+    ma.iter()
+        .map(|&(x, y)| {
+            mb.iter()
+                .map(|&(u, v)| (x - u).hypot(y - v))
+                .fold(f64::INFINITY, f64::min)
+        })
+        .reduce(f64::max)
 }
 
 impl Comparison {

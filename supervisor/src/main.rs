@@ -116,8 +116,9 @@ enum Cmd {
     /// percentiles, deadline misses), the frame with its cups (+ measured, x filled from
     /// the grid, o rejected), the tracking and placement errors, the print progress. Keys:
     /// p pause, s save the frame as PNG with its cups, a swap the vision algorithm (through
-    /// the supervisor), q quit. Read-only: attaching or detaching, or a monitor held up,
-    /// changes nothing for the machine.
+    /// the supervisor), q quit. Read-only subscribers (safe overflow: a monitor held up
+    /// never holds a publisher up), at idle priority; what its draws cost the loop on a
+    /// small machine, `servo bench monitor` measures.
     Monitor {
         /// Draws a second (a draw took 0.9 ms here, which a 2-core machine's loop feels:
         /// `servo bench monitor`).
@@ -138,8 +139,9 @@ enum Cmd {
         save_frame: bool,
     },
     /// Record a running instance: its frames and every message, with the time each was
-    /// taken, into one file (format: docs/recording.md). Read-only: the machine runs on as
-    /// if nobody listened. Ends at --duration, Ctrl-C, the size bound or the instance's end.
+    /// taken, into one file (format: docs/recording.md). Read-only subscribers (safe
+    /// overflow: never holding a publisher up), at nice 10. Ends at --duration, Ctrl-C,
+    /// the size bound or the instance's end.
     Record {
         #[arg(long, value_name = "FILE")]
         out: PathBuf,
@@ -217,7 +219,7 @@ enum BenchCmd {
     /// watching, with `servo monitor` attached, and with a monitor stalled (SIGSTOP),
     /// in phases cycled over one run of a 64-row job; ratios against the unwatched phases.
     Monitor {
-        /// Seconds per phase (the first 0.4 s of each not counted).
+        /// Seconds per phase, at least 0.8 (the first 0.4 s of each not counted).
         #[arg(long, default_value_t = 1.5)]
         phase_s: f64,
         /// Configuration merged over the bench's job.

@@ -1,6 +1,8 @@
 //! `servo record`: the frames and every message of a running instance into one recording
 //! (`servo_runtime::recording`, documented in docs/recording.md), through read-only
-//! subscribers (`tap`): the machine runs on as if nobody listened.
+//! subscribers (`tap`): safe overflow, so it never holds a publisher up; it runs at nice
+//! 10, but its own work (woken by every frame and set, copying and writing 7 MB a second)
+//! shares the cores of a small machine.
 
 use crate::rundir;
 use crate::tap::{Msg, Scope, Tap};
@@ -30,11 +32,14 @@ pub struct RecordReport {
     /// Records per kind (by service).
     pub records: Vec<(String, u64)>,
     pub frames: u64,
-    /// Frames the camera numbered between the first and last recorded that are not in the
-    /// recording: not taken by the camera (its lost frames) or missed by the recorder.
+    /// Frame numbers missing between consecutive recorded ROI frames: frames the camera
+    /// did not take (its lost frames, a restart) or the recorder missed. (Full frames come
+    /// every few numbers: the numbers count ROI periods.)
     pub frame_gaps: u64,
-    /// Frames camera-proc says it published while recording less those recorded: the
-    /// recorder's own misses (its buffer of 4 frames overflowed), as far as health tells.
+    /// Of the frames camera-proc published between its first and last heartbeat the
+    /// recorder saw (its counter), those not recorded: the recorder's own misses (its
+    /// buffer of 4 frames overflowed while it was held off). None unless one camera-proc
+    /// ran throughout.
     pub missed_by_recorder: Option<i64>,
     /// Why it ended: "duration", "signal", "size bound", "instance stopped".
     pub ended: String,
@@ -49,6 +54,12 @@ pub fn record(o: &RecordOptions) -> Result<RecordReport> {
         );
     }
     let config = std::fs::read_to_string(rundir::config_path(&rundir::run_dir(&o.instance))).ok();
+    // Below the machine's processes where it shares their cores (not idle priority: it
+    // must keep up with every frame).
+    // SAFETY: setpriority(2) on this process; no memory is touched.
+    unsafe {
+        libc::setpriority(libc::PRIO_PROCESS, 0, 10);
+    }
     let mut tap = Tap::open(&o.instance, "recorder", Scope::Everything)?;
     let started_ns = now_ns();
     let meta = Meta {
@@ -65,9 +76,11 @@ pub fn record(o: &RecordOptions) -> Result<RecordReport> {
     let end_ns = o.duration_s.map(|s| started_ns + (s.max(0.0) * 1e9) as u64);
     let mut ended = String::new();
     let mut error = None;
-    let (mut first_seq, mut last_seq, mut frames) = (None::<u64>, 0u64, 0u64);
-    // camera-proc's published-frame counter at the first and last of its heartbeats.
-    let (mut camera_first, mut camera_last) = (None::<(u32, u64)>, None::<(u32, u64)>);
+    let (mut last_roi, mut frame_gaps, mut frames) = (None::<u64>, 0u64, 0u64);
+    // When each recorded frame was published, and camera-proc's published-frame counter
+    // at the first and last of its heartbeats: (pid, sent, items).
+    let mut published_ns: Vec<u64> = Vec::new();
+    let (mut camera_first, mut camera_last) = (None::<(u32, u64, u64)>, None::<(u32, u64, u64)>);
     let mut next_check_ns = 0;
     while ended.is_empty() {
         if !tap.wait(Duration::from_millis(2))? {
@@ -80,15 +93,20 @@ pub fn record(o: &RecordOptions) -> Result<RecordReport> {
             }
             let r = match m {
                 Msg::Frame(h, px) => {
-                    first_seq.get_or_insert(h.seq);
-                    last_seq = last_seq.max(h.seq);
+                    if h.mode == shm_schema::FrameMode::Roi as u32 {
+                        if let Some(l) = last_roi.filter(|&l| h.seq > l) {
+                            frame_gaps += h.seq - l - 1;
+                        }
+                        last_roi = Some(h.seq);
+                    }
                     frames += 1;
+                    published_ns.push(h.t_published_ns);
                     w.frame(t, h, px)
                 }
                 other => {
                     if let Msg::Health(x) = other {
                         if x.process == process_kind::CAMERA {
-                            let c = (x.pid, x.items);
+                            let c = (x.pid, x.t_ns, x.items);
                             camera_first.get_or_insert(c);
                             camera_last = Some(c);
                         }
@@ -125,10 +143,13 @@ pub fn record(o: &RecordOptions) -> Result<RecordReport> {
         .filter(|k| counts[**k as usize] > 0)
         .map(|k| (k.service().to_string(), counts[*k as usize]))
         .collect();
-    let frame_gaps = first_seq.map_or(0, |f| (last_seq - f + 1).saturating_sub(frames));
-    // Only when one camera-proc ran throughout (a restart starts its counter over).
+    // Only when one camera-proc ran throughout (a restart starts its counter over): the
+    // frames it published between the two heartbeats against those recorded of them.
     let missed_by_recorder = match (camera_first, camera_last) {
-        (Some((p0, a)), Some((p1, b))) if p0 == p1 && frames > 0 => Some(b as i64 - a as i64 - frames as i64),
+        (Some((p0, t0, a)), Some((p1, t1, b))) if p0 == p1 && t1 > t0 => {
+            let recorded = published_ns.iter().filter(|&&t| t > t0 && t <= t1).count() as i64;
+            Some(b as i64 - a as i64 - recorded)
+        }
         _ => None,
     };
     Ok(RecordReport {
@@ -177,12 +198,12 @@ impl RecordReport {
             s.push_str(&format!("  {svc:<18} {n}\n"));
         }
         s.push_str(&format!(
-            "  frame numbers missing between the first and last: {}",
+            "  frame numbers missing between recorded ROI frames: {}",
             self.frame_gaps
         ));
         match self.missed_by_recorder {
             Some(m) => s.push_str(&format!(
-                "; of the frames camera-proc published meanwhile, missed by the recorder: {m}\n"
+                "; of the frames camera-proc published between its first and last heartbeat, missed by the recorder: {m}\n"
             )),
             None => s.push('\n'),
         }

@@ -112,7 +112,7 @@ impl RunLock {
         // A crashed run may leave the directory; another run may remove it at any moment
         // (its end), so the lock is taken on an open file and then checked to still be the
         // file at the path: otherwise two runs could each hold a lock on a different inode.
-        for _ in 0..8 {
+        for attempt in 0..8 {
             std::fs::create_dir_all(&dir).map_err(io(&dir))?;
             let path = lock_path(&dir);
             let mut file = OpenOptions::new()
@@ -127,6 +127,12 @@ impl RunLock {
                 let mut pid = String::new();
                 let _ = file.read_to_string(&mut pid);
                 let pid = pid.trim();
+                // No pid: `is_running` testing the lock for a moment (an observer polls
+                // it), or a run between its lock and its pid: look again.
+                if pid.is_empty() && attempt < 7 {
+                    std::thread::sleep(std::time::Duration::from_millis(5));
+                    continue;
+                }
                 return Err(RunLockError::AlreadyRunning {
                     instance: instance.to_string(),
                     pid: if pid.is_empty() {

@@ -101,7 +101,7 @@ pub struct Tap {
 impl Tap {
     /// Attaches to `instance` as `observer/<what>-<pid>`.
     pub fn open(instance: &str, what: &str, scope: Scope) -> Result<Self> {
-        let node = ipc::node(instance, &format!("{OBSERVER}{what}-{}", std::process::id()))?;
+        let node = ipc::observer_node(instance, &format!("{OBSERVER}{what}-{}", std::process::id()))?;
         let some = |on: bool| on || scope == Scope::Everything;
         let monitor = scope != Scope::Loop;
         macro_rules! inlet {
@@ -223,6 +223,14 @@ impl Tap {
         take!(opt self.requeue, Requeue);
         Ok(n)
     }
+}
+
+/// Whether an observer may hold the service `servo/<instance>/<suffix>` open (it
+/// subscribes to every service a recording takes).
+pub fn observed(service_name: &str, instance: &str) -> bool {
+    service_name
+        .strip_prefix(&format!("servo/{instance}/"))
+        .is_some_and(|suffix| Kind::ALL.iter().any(|k| k.service() == suffix))
 }
 
 /// Whether a node name (`servo/<instance>/…`) is an observer's.

@@ -53,7 +53,11 @@ fn a_monitor_and_a_recorder_watch_a_print_run_and_the_recording_replays_through_
         &name,
         &["record", "--instance", &name, "--out", rec.to_str().expect("utf-8")],
     );
-    // The monitor attaches while it runs, draws into memory and saves its last frame.
+    // The monitor attaches once the camera runs, draws into memory and saves its last
+    // frame.
+    wait_for("camera-proc running", WATCHDOG, || {
+        status_json(&name).and_then(|s| pid_in_status(&s, "camera-proc"))
+    });
     let mut monitor = Guard::servo(
         &name,
         &[
@@ -89,8 +93,16 @@ fn a_monitor_and_a_recorder_watch_a_print_run_and_the_recording_replays_through_
         assert!(screen.contains(process), "{process} missing:\n{screen}");
     }
     assert!(screen.contains("of 120 cups printed"), "{screen}");
-    // The frame in half blocks, with at least one measured cup marked on it.
-    assert!(screen.contains('▀') && screen.contains('+'), "{screen}");
+    // The frame in half blocks (its rows open with the border and a half block), with at
+    // least one measured cup marked on it.
+    let frame_rows: Vec<&str> = screen.lines().filter(|l| l.starts_with("│▀")).collect();
+    assert!(frame_rows.len() >= 5, "{screen}");
+    assert!(
+        frame_rows
+            .iter()
+            .any(|l| l.split('│').nth(1).is_some_and(|f| f.contains('+'))),
+        "{screen}"
+    );
     let saved = screen
         .lines()
         .find_map(|l| l.strip_prefix("saved "))
@@ -216,10 +228,11 @@ fn a_monitor_and_a_recorder_watch_a_print_run_and_the_recording_replays_through_
     assert_eq!(out.status.code(), Some(0), "{}", String::from_utf8_lossy(&out.stderr));
     let d: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(det.path()).expect("detect JSON")).expect("parses");
-    assert_eq!(
-        d["images"].as_array().map(Vec::len),
-        Some(roi as usize),
-        "ROI frames of the recording"
+    // Every ROI frame of the recording (compare took those with a recorded set).
+    let images = d["images"].as_array().map_or(0, Vec::len) as f64;
+    assert!(
+        images >= roi && images <= recorded as f64,
+        "{images} images, {roi} compared"
     );
 
     drop((run, recorder, replay));

@@ -108,9 +108,15 @@ impl Model {
         }
     }
 
-    /// The camera's frames a second (over the last second or so).
-    pub fn fps(&self) -> f64 {
-        self.fps.2
+    /// The camera's frames a second (over the last quarter second or so); None when no
+    /// frame came for a second (the camera stopped, or full frames: they come every few
+    /// frame numbers, not one a period).
+    pub fn fps(&self, now_ns: u64) -> Option<f64> {
+        let fresh = self
+            .frame
+            .as_ref()
+            .is_some_and(|f| now_ns.saturating_sub(f.2) < 1_000_000_000);
+        (fresh && self.fps.2 > 0.0).then_some(self.fps.2)
     }
 
     /// Cups printed, by print-proc's heartbeat.

@@ -83,7 +83,7 @@ fn draw_info(f: &mut Frame, m: &Model, area: Rect) {
         None => lines.push(Line::from("no control state yet")),
     }
     lines.push(Line::from(format!("active vision-proc-{}", m.active.active)));
-    lines.push(Line::from(format!("camera {:.0} fps", m.fps())));
+
     f.render_widget(
         Paragraph::new(lines).block(Block::default().borders(Borders::ALL).title(" control ")),
         area,
@@ -106,7 +106,10 @@ fn title_line(m: &Model, now_ns: u64) -> Line<'static> {
             format!(" servo monitor: {} ", m.instance),
             Style::default().add_modifier(Modifier::BOLD),
         ),
-        Span::raw(format!(" {control}  camera {:.0} fps ", m.fps())),
+        Span::raw(format!(
+            " {control}  camera {} fps ",
+            m.fps(now_ns).map_or("-".to_string(), |f| format!("{f:.0}"))
+        )),
     ];
     if stale {
         spans.push(Span::styled(

@@ -746,8 +746,14 @@ fn watch_children(ports: &Ports, st: &mut State) {
             format!("{how} ({status}); stderr: {tail}")
         };
         ipc::cleanup_dead_nodes();
-        if st.replay && st.children[i].spec.kind == Some(process_kind::CAMERA) && status == "exit 0" && !starting {
-            st.event(&name, pid, "the recording ended".into());
+        if st.replay && st.children[i].spec.kind == Some(process_kind::CAMERA) {
+            // Never restarted: a new one would play the recording from its start again.
+            if status == "exit 0" && !starting {
+                st.event(&name, pid, "the recording ended".into());
+            } else {
+                st.failed(format!("{name} (pid {pid}) {what}: the replay ends"));
+                st.event(&name, pid, format!("{what}; the replay ends"));
+            }
             st.stop = true;
             continue;
         }

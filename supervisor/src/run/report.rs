@@ -97,16 +97,16 @@ pub(super) fn leftovers(instance: &str) -> Leftover {
     for attempt in 0..10 {
         ipc::cleanup_dead_nodes();
         // An observer (a monitor, a recorder) may stay attached: its node is not the
-        // run's, and the services it holds open are its own.
+        // run's, and the services it subscribes to are held open by it (the others, the
+        // supervisor's request and reply among them, still count).
         let (observers, nodes): (Vec<String>, Vec<String>) = ipc::live_nodes(instance)
             .into_iter()
             .partition(|n| crate::tap::is_observer(n, instance));
         left.nodes = nodes;
-        left.services = if observers.is_empty() {
-            ipc::services_of(instance)
-        } else {
-            Vec::new()
-        };
+        left.services = ipc::services_of(instance)
+            .into_iter()
+            .filter(|svc| observers.is_empty() || !crate::tap::observed(svc, instance))
+            .collect();
         if left.nodes.is_empty() && left.services.is_empty() {
             break;
         }

@@ -75,10 +75,12 @@ pub fn spec(suffix: &str) -> Spec {
         // when it runs again (with 4, a hold over 4 ms lost commands and braked the stage).
         service::MOTOR_COMMAND => s(2, 8, 64, 0),
         // 64 states: print-proc, servo and observers held off for up to 64 ms lose none.
-        service::CONTROL_STATE => s(2, 8, 64, 0),
+        // Four publishers, as before the buffers were deepened: a restarted control-proc
+        // or print-proc may overlap a predecessor whose node is not yet cleaned.
+        service::CONTROL_STATE => s(4, 8, 64, 0),
         // 64 fires: the printhead (sim-proc) held off the CPU still takes every fire and
         // correction; 256 drops for servo.
-        service::PRINT_FIRE => s(2, 8, 64, 0),
+        service::PRINT_FIRE => s(4, 8, 64, 0),
         service::SIM_LANDED => s(2, 8, 256, 0),
         // Commands keep the last one as history: a restarted process takes up the mode the
         // supervisor last asked for.

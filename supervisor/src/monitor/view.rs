@@ -201,9 +201,7 @@ impl Widget for FrameView<'_> {
                 let top = grey(x, y0);
                 let bottom = if y0 + step < h { grey(x, y0 + step) } else { top };
                 if let Some(cell) = buf.cell_mut((area.x + c as u16, area.y + r as u16)) {
-                    cell.set_char('▀')
-                        .set_fg(Color::Rgb(top, top, top))
-                        .set_bg(Color::Rgb(bottom, bottom, bottom));
+                    cell.set_char('▀').set_fg(grey_of(top)).set_bg(grey_of(bottom));
                 }
             }
         }
@@ -229,10 +227,23 @@ impl Widget for FrameView<'_> {
                 let g = grey(c * step, 2 * r * step);
                 cell.set_char(ch)
                     .set_fg(colour)
-                    .set_bg(Color::Rgb(g / 2, g / 2, g / 2))
+                    .set_bg(grey_of(g / 2))
                     .set_style(Style::default().add_modifier(Modifier::BOLD));
             }
         }
+    }
+}
+
+/// A grey level as one of the terminal's 24 greys (xterm's 232–255, levels 8 to 238) or
+/// black: neighbouring cells of the bank or of a cup share a colour, so the terminal gets a
+/// colour change only at edges. In 24-bit colour every cell carried two colours, about
+/// 120 kB a draw, and a terminal (tmux) parsing that 5 times a second took enough of a
+/// 2-core machine that control stopped twice on "blind too long" in a 600-cup job.
+pub fn grey_of(v: u8) -> Color {
+    if v < 4 {
+        Color::Indexed(16)
+    } else {
+        Color::Indexed(232 + ((u16::from(v.max(8)) - 8) * 23 / 230).min(23) as u8)
     }
 }
 
@@ -458,9 +469,20 @@ mod tests {
         let at = |x, y| buf.cell((x, y)).expect("cell");
         assert_eq!(
             (at(0, 0).symbol(), at(0, 0).fg, at(0, 0).bg),
-            ("▀", Color::Rgb(20, 20, 20), Color::Rgb(20, 20, 20))
+            ("▀", grey_of(20), grey_of(20))
         );
-        assert_eq!((at(0, 1).symbol(), at(0, 1).fg), ("▀", Color::Rgb(200, 200, 200)));
+        assert_eq!((at(0, 1).symbol(), at(0, 1).fg), ("▀", grey_of(200)));
+        // The terminal's grey ramp: 8 → 232, 238 → 255, 20 and 200 between.
+        assert_eq!(
+            (grey_of(0), grey_of(8), grey_of(20), grey_of(200), grey_of(255)),
+            (
+                Color::Indexed(16),
+                Color::Indexed(232),
+                Color::Indexed(233),
+                Color::Indexed(251),
+                Color::Indexed(255)
+            )
+        );
         assert_eq!((at(1, 1).symbol(), at(1, 1).fg), ("+", Color::LightGreen));
         // (4.4, 0.6) lies in pixel (4, 1): the first cell row.
         assert_eq!((at(4, 0).symbol(), at(4, 0).fg), ("x", Color::Yellow));

@@ -9,12 +9,12 @@
 //! nearest within 4 px).
 
 use crate::collect::{score_set_with, CupErrors};
-use crate::swap::Agreement;
+use crate::swap::{measured, Agreement};
 use anyhow::{bail, Result};
 use serde::Serialize;
 use servo_runtime::hist::{Hist, StatsUs};
 use servo_runtime::recording::{Kind, Reader};
-use shm_schema::{CentreSet, CupState, FrameMode, ViewTruth, VisionActive};
+use shm_schema::{CentreSet, FrameMode, ViewTruth, VisionActive};
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 use std::time::Instant;
@@ -138,12 +138,8 @@ impl Tally {
     /// Scores one frame's set; returns its measured cups and largest error.
     fn add(&mut self, set: &CentreSet, truth: Option<&ViewTruth>, ns: u64) -> (u8, Option<f64>) {
         self.side.frames += 1;
-        let measured = set
-            .cups()
-            .iter()
-            .filter(|c| CupState::from_u8(c.state) == Some(CupState::Measured))
-            .count() as u8;
-        self.side.measured += u64::from(measured);
+        let cups = measured(set).len() as u8;
+        self.side.measured += u64::from(cups);
         self.time.record(ns);
         let mut worst = None::<f64>;
         if let Some(t) = truth {
@@ -153,7 +149,7 @@ impl Tally {
                 worst = Some(worst.map_or(d, |w| w.max(d)));
             });
         }
-        (measured, worst)
+        (cups, worst)
     }
 
     fn finish(mut self) -> Side {
@@ -289,13 +285,6 @@ pub fn compare(path: &Path, a: &str, b: &str, max_frames: Option<u64>, rows: usi
 
 /// The largest distance from a measured cup of `a` to the nearest measured cup of `b`, px.
 fn farthest(a: &CentreSet, b: &CentreSet) -> Option<f64> {
-    let measured = |s: &CentreSet| -> Vec<(f64, f64)> {
-        s.cups()
-            .iter()
-            .filter(|c| CupState::from_u8(c.state) == Some(CupState::Measured))
-            .map(|c| (f64::from(c.x_px), f64::from(c.y_px)))
-            .collect()
-    };
     let (ma, mb) = (measured(a), measured(b));
     if ma.is_empty() || mb.is_empty() {
         return None;

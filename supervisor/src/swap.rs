@@ -49,6 +49,15 @@ pub enum Verdict {
     Disagree(Figures, &'static str),
 }
 
+/// The measured cups of a set (px); filled and rejected ones are no measurement.
+pub fn measured(s: &CentreSet) -> Vec<(f64, f64)> {
+    s.cups()
+        .iter()
+        .filter(|k| CupState::from_u8(k.state) == Some(CupState::Measured))
+        .map(|k| (f64::from(k.x_px), f64::from(k.y_px)))
+        .collect()
+}
+
 /// The new instance's sets against the active one's, frame by frame (ROI frames only).
 #[derive(Debug)]
 pub struct Agreement {
@@ -100,13 +109,6 @@ impl Agreement {
     }
 
     fn compare(&mut self, a: &CentreSet, c: &CentreSet) {
-        let measured = |s: &CentreSet| -> Vec<(f64, f64)> {
-            s.cups()
-                .iter()
-                .filter(|k| CupState::from_u8(k.state) == Some(CupState::Measured))
-                .map(|k| (f64::from(k.x_px), f64::from(k.y_px)))
-                .collect()
-        };
         let (ma, mc) = (measured(a), measured(c));
         // Each cup with the other's nearest (the grid cells of a frame are numbered from
         // its measured cups, so one cup more at an edge renumbers them).

@@ -3,6 +3,11 @@
 //! the replay of a recording.
 //! The process around them (`main.rs`) only sleeps, receives and publishes.
 
+#[cfg(feature = "gige")]
+pub mod gige;
+#[cfg(feature = "gige")]
+pub mod gige_sim;
+pub mod grab;
 pub mod replay;
 pub mod schedule;
 pub mod source;

@@ -11,6 +11,9 @@
 //! thread awake after a slot ends takes the camera and the frame, so one core held off by
 //! the machine does not delay it. The ports are iceoryx2's thread-safe variant for that.
 
+#[cfg(feature = "gige")]
+mod aravis_source;
+
 use anyhow::{anyhow, bail, Context, Result};
 use camera_proc::replay::Replay;
 use camera_proc::schedule::Schedule;
@@ -46,7 +49,8 @@ struct Cli {
     /// Configuration (TOML), merged over the embedded default.
     #[arg(long)]
     config: Option<PathBuf>,
-    /// Frame source (overrides camera.source): sim, or replay (with --recording).
+    /// Frame source (overrides camera.source): sim, replay (with --recording), or aravis
+    /// (a GigE Vision camera; built with the `gige` feature).
     #[arg(long)]
     source: Option<String>,
     /// The recording the replay source plays (`servo record`; docs/recording.md).
@@ -58,6 +62,14 @@ struct Cli {
     /// Stop after this many frames (0 = until SIGTERM).
     #[arg(long, default_value_t = 0)]
     frames: u64,
+    /// The `aravis` source's camera: its id, serial number or IP address (overrides
+    /// camera.gige.device).
+    #[arg(long, value_name = "ADDRESS")]
+    device: Option<String>,
+    /// The `aravis` source: at the end, write what the stream delivered as JSON
+    /// ({"received", "incomplete", "id_gaps", "fps", "interval_us": {"p50", "p99", "max"}}).
+    #[arg(long, value_name = "FILE")]
+    stats_json: Option<PathBuf>,
 }
 
 /// A frame is rendered only from stage truth that reaches within this of its exposure's
@@ -364,8 +376,19 @@ fn run(cli: &Cli) -> Result<()> {
     if source_name == "replay" {
         return run_replay(cli, &config);
     }
+    // "gige-sim": the simulated GigE camera that servo hosts (gige-sim), at
+    // camera.gige.sim_address, taken as any GigE Vision camera.
+    if source_name == "aravis" || source_name == "gige-sim" {
+        #[cfg(feature = "gige")]
+        return aravis_source::run_aravis(cli, &config, source_name == "gige-sim");
+        #[cfg(not(feature = "gige"))]
+        bail!(
+            "source \"aravis\" needs camera-proc built with the gige feature \
+             (cargo build --release --workspace --features camera-proc/gige; Debian: libaravis-dev libusb-1.0-0-dev pkg-config)"
+        );
+    }
     if source_name != "sim" {
-        bail!("source {source_name:?} is not in this build (sim, replay)");
+        bail!("source {source_name:?} is not a source (sim, replay, aravis, gige-sim)");
     }
     // One frame clock per configured core (one unpinned clock when none is).
     let cores: Vec<Option<usize>> = if config.cores.camera.is_empty() {

@@ -111,7 +111,9 @@ pub enum CameraMode {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CameraConfig {
-    /// Frame source: "sim" (renders the simulated substrate at the stage's true position).
+    /// Frame source: "sim" (renders the simulated substrate at the stage's true position),
+    /// "aravis" (a GigE Vision camera, `[camera.gige]`; camera-proc built with the `gige`
+    /// feature) or "replay" (a recording; `servo replay`).
     pub source: String,
     /// Mode at start.
     pub mode: CameraMode,
@@ -131,6 +133,57 @@ pub struct CameraConfig {
     /// stage's truth for an exposure's end is out before the frame is rendered, and the
     /// simulator's own work stays out of the frame's way to the centres.
     pub phase_us: f64,
+    /// The GigE Vision camera of the `aravis` source, and the simulated one (`gige-sim`).
+    pub gige: GigeConfig,
+}
+
+/// Where a GigE Vision camera's timestamps come from, to place each exposure on the host's
+/// monotonic clock.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum GigeClock {
+    /// The camera counts the host's CLOCK_REALTIME (aravis's fake cameras, on this host).
+    HostRealtime,
+    /// The camera's own clock: its offset to the host is the smallest of (arrival −
+    /// timestamp) over the last second, less `latency_us`.
+    Camera,
+}
+
+/// Which moment of an exposure a camera's timestamp marks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum GigeStamp {
+    ExposureStart,
+    ExposureEnd,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GigeConfig {
+    /// The camera: its id (`vendor-model-serial`), serial number or IP address.
+    pub device: String,
+    /// GVSP packet size, bytes (IP and UDP headers included); 0 lets aravis negotiate it.
+    pub packet_size: u32,
+    /// The stream socket's receive buffer, KiB: at least 64 (aravis's automatic sizing fits
+    /// one 5940-byte ROI frame, and frames fail).
+    pub socket_buffer_kib: u32,
+    /// Buffers in the stream's pool (each the size of a full frame).
+    pub buffers: u32,
+    /// Let aravis use a packet socket (root only). Off: as root it binds the wrong interface
+    /// when opened by name, and by IP it batches frames every ~5 ms.
+    pub packet_socket: bool,
+    /// Where the camera's timestamps come from.
+    pub clock: GigeClock,
+    /// Which moment of the exposure the camera's timestamp marks.
+    pub stamp: GigeStamp,
+    /// With `clock = "camera"`: the shortest time from the timestamp to the frame's arrival
+    /// (readout and transfer), µs.
+    pub latency_us: f64,
+    /// No frame for this long while acquiring: the camera is reopened, ms.
+    pub frame_timeout_ms: u32,
+    /// The address `gige-sim` hosts its camera on (one camera per address: GVCP's port
+    /// 3956).
+    pub sim_address: String,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -346,8 +399,38 @@ impl Config {
 
     fn check(&self) -> Result<()> {
         let c = &self.camera;
-        if c.source != "sim" {
-            bail!("camera.source: \"{}\" is not a source of this build (sim)", c.source);
+        // "aravis" and "gige-sim" need camera-proc's gige feature, which camera-proc
+        // checks (the configuration does not know how camera-proc was built).
+        if !["sim", "aravis", "gige-sim"].contains(&c.source.as_str()) {
+            bail!(
+                "camera.source: \"{}\" is not a source (sim, aravis, gige-sim)",
+                c.source
+            );
+        }
+        let g = &c.gige;
+        if g.socket_buffer_kib < 64 {
+            bail!(
+                "camera.gige.socket_buffer_kib: {} is below 64 (a buffer sized to one frame loses frames)",
+                g.socket_buffer_kib
+            );
+        }
+        if g.buffers < 2 {
+            bail!("camera.gige.buffers: {} (at least 2)", g.buffers);
+        }
+        if g.packet_size != 0 && !(576..=65_000).contains(&g.packet_size) {
+            bail!(
+                "camera.gige.packet_size: {} outside 576..=65000 (0: negotiated)",
+                g.packet_size
+            );
+        }
+        if !(g.latency_us.is_finite() && g.latency_us >= 0.0) {
+            bail!("camera.gige.latency_us: {} (a time ≥ 0)", g.latency_us);
+        }
+        if g.frame_timeout_ms < 50 {
+            bail!("camera.gige.frame_timeout_ms: {} (at least 50)", g.frame_timeout_ms);
+        }
+        if g.sim_address.parse::<std::net::Ipv4Addr>().is_err() {
+            bail!("camera.gige.sim_address: {:?} is not an IPv4 address", g.sim_address);
         }
         if !(c.roi_fps > 0.0 && c.roi_fps <= 20_000.0) {
             bail!("camera.roi_fps: {} outside (0, 20000]", c.roi_fps);
@@ -461,6 +544,31 @@ mod tests {
         assert_eq!(c.camera.roi_fps, 1000.0);
         let again = Config::from_toml(&c.to_toml(), "printed").expect("round trip");
         assert_eq!(again, c);
+    }
+
+    #[test]
+    fn the_gige_camera_is_configured_and_checked() {
+        let c = Config::merged(
+            "[camera]\nsource = \"aravis\"\n[camera.gige]\ndevice = \"10.0.0.7\"\nclock = \"camera\"\nstamp = \"exposure-start\"\n",
+            "gige.toml",
+        )
+        .expect("merge");
+        assert_eq!(c.camera.gige.device, "10.0.0.7");
+        assert_eq!(
+            (c.camera.gige.clock, c.camera.gige.stamp),
+            (GigeClock::Camera, GigeStamp::ExposureStart)
+        );
+        assert_eq!(c.camera.gige.socket_buffer_kib, 1024, "the default's");
+        for (text, key) in [
+            ("[camera.gige]\nsocket_buffer_kib = 8\n", "socket_buffer_kib"),
+            ("[camera.gige]\npacket_size = 100\n", "packet_size"),
+            ("[camera.gige]\nclock = \"ptp\"\n", "clock"),
+            ("[camera.gige]\nsim_address = \"localhost\"\n", "sim_address"),
+            ("[camera]\nsource = \"usb\"\n", "camera.source"),
+        ] {
+            let e = format!("{:#}", Config::merged(text, "bad.toml").expect_err(text));
+            assert!(e.contains(key), "{text}: {e}");
+        }
     }
 
     #[test]

@@ -71,6 +71,8 @@ pub fn spec(suffix: &str) -> Spec {
         // At 2 kHz of truth camera-proc reads two or three per frame.
         service::SIM_TRUTH => s(2, 8, 64, 0),
         service::FRAME_TRUTH => s(2, 8, 256, 0),
+        // A frame's truth goes out before its packets; camera-proc matches it by block id.
+        service::GIGE_TRUTH => s(2, 4, 64, 0),
         // 64 ms of commands: a drive (sim-proc) held off the CPU applies each at its time
         // when it runs again (with 4, a hold over 4 ms lost commands and braked the stage).
         service::MOTOR_COMMAND => s(2, 8, 64, 0),

@@ -34,6 +34,10 @@ pub mod service {
     /// camera-proc's `sim` source → report, monitor: [`super::ViewTruth`], the truth of each
     /// rendered frame. Simulation only: no production process reads it.
     pub const FRAME_TRUTH: &str = "sim/frame-truth";
+    /// gige-sim → camera-proc's `aravis` source: [`super::ViewTruth`] of each frame the
+    /// simulated GigE camera sent, `seq` = its GVSP block id; camera-proc republishes it on
+    /// [`FRAME_TRUTH`] with its own frame number. Simulation only.
+    pub const GIGE_TRUTH: &str = "sim/gige-truth";
     /// control-proc → drive (sim-proc): [`super::MotorCommand`].
     pub const MOTOR_COMMAND: &str = "motor/command";
     /// control-proc → print-proc, monitor, supervisor: [`super::ControlState`].
@@ -934,6 +938,8 @@ pub mod process_kind {
     pub const CONTROL: u8 = 3;
     pub const PRINT: u8 = 4;
     pub const SUPERVISOR: u8 = 5;
+    /// The simulated GigE Vision camera (`servo run --camera gige-sim`).
+    pub const GIGE_SIM: u8 = 6;
 
     /// The binary's name of a kind.
     pub fn name(kind: u8) -> &'static str {
@@ -944,6 +950,7 @@ pub mod process_kind {
             CONTROL => "control-proc",
             PRINT => "print-proc",
             SUPERVISOR => "servo",
+            GIGE_SIM => "gige-sim",
             _ => "unknown",
         }
     }

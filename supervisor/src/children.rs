@@ -38,6 +38,13 @@ pub fn find_binary(dir: &Path, binary: &str) -> Result<PathBuf> {
     let p = dir.join(binary);
     if p.is_file() {
         Ok(p)
+    } else if binary == "gige-sim" {
+        bail!(
+            "gige-sim not found in {}: the simulated GigE camera needs the gige feature \
+             (Debian: libaravis-dev libusb-1.0-0-dev pkg-config; then \
+             cargo build --release --workspace --features camera-proc/gige)",
+            dir.display()
+        )
     } else {
         bail!(
             "{binary} not found in {} (build the workspace: cargo build --release --workspace; or set {BIN_DIR_ENV})",

@@ -67,6 +67,12 @@ enum Cmd {
         /// for jobs, not for runs of hours.
         #[arg(long)]
         trace: bool,
+        /// The camera (overrides camera.source): "sim" renders the world in camera-proc;
+        /// "gige-sim" hosts a simulated GigE Vision camera (gige-sim) that camera-proc
+        /// takes through aravis over loopback; "aravis" is a real one (camera.gige.device).
+        /// Both GigE choices need the build's gige feature.
+        #[arg(long, value_name = "SOURCE")]
+        camera: Option<String>,
     },
     /// List the processes of a running instance (from its status.json, pids checked now).
     /// Exits 1 when the instance is not running (with --json after printing
@@ -370,6 +376,7 @@ fn main() -> ExitCode {
                     speed,
                     algorithm: algo,
                 }),
+                camera: None,
             };
             run_and_report(&opts, summary_json.as_deref())
         }
@@ -414,6 +421,7 @@ fn main() -> ExitCode {
             chaos_kills,
             chaos_interval_ms,
             trace,
+            camera,
         } => {
             if !(chaos_interval_ms.is_finite() && chaos_interval_ms > 0.0) {
                 eprintln!("servo: --chaos-interval-ms {chaos_interval_ms}: must be > 0");
@@ -431,6 +439,7 @@ fn main() -> ExitCode {
                 }),
                 trace,
                 replay: None,
+                camera,
             };
             run_and_report(&opts, summary_json.as_deref())
         }
@@ -534,6 +543,7 @@ fn main() -> ExitCode {
                     chaos: None,
                     trace: false,
                     replay: None,
+                    camera: None,
                 };
                 match bench::pipeline(&opts, json.as_deref()) {
                     Ok(code) => ExitCode::from(code),

@@ -75,6 +75,8 @@ pub struct RunOptions {
     /// `servo replay`: camera-proc plays a recording instead of rendering the world; no
     /// sim-proc, no job; the run ends with the recording.
     pub replay: Option<ReplayOptions>,
+    /// `--camera`: overrides camera.source ("sim", "gige-sim", "aravis").
+    pub camera: Option<String>,
 }
 
 /// What `servo replay` plays.
@@ -262,6 +264,12 @@ pub fn run(opts: &RunOptions) -> Result<RunResult, Failure> {
         Some(r) => replay_config(r, opts.config.as_deref()).map_err(fail(2))?,
         None => Config::load(opts.config.as_deref()).map_err(fail(2))?,
     };
+    if let Some(c) = &opts.camera {
+        if !["sim", "gige-sim", "aravis"].contains(&c.as_str()) {
+            return Err(fail(2)(anyhow!("--camera {c:?}: sim, gige-sim or aravis")));
+        }
+        config.camera.source = c.clone();
+    }
     if let Some(d) = opts.duration_s {
         if !(d.is_finite() && d >= 0.0) {
             return Err(fail(2)(anyhow!("--duration {d}: must be a number of seconds ≥ 0")));
@@ -567,6 +575,20 @@ fn child_specs(
             Some(process_kind::SIM),
             0,
             running.clone(),
+        )?);
+    }
+    // The simulated GigE Vision camera: the world seen through aravis on loopback. It
+    // waits (WAITING) until camera-proc, last, opens it.
+    let gige_sim = replay.is_none() && config.camera.source == "gige-sim";
+    if gige_sim {
+        specs.push(spec(
+            "gige-sim".into(),
+            "gige-sim",
+            &[],
+            vec![],
+            Some(process_kind::GIGE_SIM),
+            0,
+            vec![process_state::RUNNING, process_state::WAITING],
         )?);
     }
     let n = config.vision.instances;

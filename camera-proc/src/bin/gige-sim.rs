@@ -245,7 +245,6 @@ fn sensor(
     // The running grid: (period, next exposure's end).
     let mut grid: Option<(u64, u64)> = None;
     let mut streaming_to = None;
-    let debug = std::env::var_os("GIGE_SIM_DEBUG").is_some();
     let take_truth = |render: *mut Render| {
         truth_in.drain(|s| {
             // SAFETY: between fills only this thread touches the render state.
@@ -277,15 +276,6 @@ fn sensor(
                 None => {}
             }
             streaming_to = target;
-        }
-        if debug && target.is_none() {
-            eprintln!(
-                "gige-sim: acquisition {} privilege {} destination {:#x}:{}",
-                camera.get(gige_sim::REG_ACQUISITION),
-                camera.get(gige_sim::REG_CONTROL_CHANNEL_PRIVILEGE),
-                camera.get(gige_sim::REG_SC0_DESTINATION),
-                camera.get(gige_sim::REG_SC0_PORT)
-            );
         }
         let Some(target) = target else {
             grid = None;
@@ -336,13 +326,6 @@ fn sensor(
             if let Some(e) = r.error.take() {
                 eprintln!("gige-sim: {e}");
                 health.error(now_ns(), &e);
-            }
-            if debug {
-                eprintln!(
-                    "gige-sim: filled: truth {} in {} µs",
-                    r.truth.is_some(),
-                    (now_ns() - t_fill) / 1000
-                );
             }
             if let Some(mut truth) = r.truth.take() {
                 let (x, y, w, h) = buffer.image_region();

@@ -58,7 +58,7 @@ struct Shared {
 }
 
 fn lock(shared: &Mutex<Shared>) -> MutexGuard<'_, Shared> {
-    // A panic on the stream thread poisons it; the counts are still whole.
+    // A panic in the buffer handler (caught there) poisons it; the counts are still whole.
     shared.lock().unwrap_or_else(|p| p.into_inner())
 }
 
@@ -71,7 +71,9 @@ impl Shared {
         let id = buf.frame_id();
         let status = buf.status();
         if status != aravis::BufferStatus::Success {
-            self.stats.on_incomplete(Some(id));
+            // Not published, but its number is used: the frames' numbers keep the gap.
+            let missing = self.stats.on_incomplete(Some(id));
+            self.index += 1 + missing;
             self.health.health.lost = self.stats.id_gaps + self.stats.incomplete;
             self.health.error(now, &format!("frame {id} came {status:?}"));
             return Ok(());
@@ -91,7 +93,12 @@ impl Shared {
         let stamp = buf.timestamp() as i64;
         let at = match self.clock {
             GigeClock::HostRealtime => stamp + self.mono_minus_real,
-            GigeClock::Camera => stamp + self.min_offset.offset(now as i64 - stamp) - self.latency_ns,
+            // Arrival: aravis's host time of the frame's leader (CLOCK_REALTIME, µs), not
+            // the end of its transfer, which grows with the window.
+            GigeClock::Camera => {
+                let arrival = buf.system_timestamp() as i64 + self.mono_minus_real;
+                stamp + self.min_offset.offset(arrival - stamp) - self.latency_ns
+            }
         };
         let half = (self.exposure_ns / 2) as i64;
         let t_mid = match self.stamp {
@@ -305,16 +312,29 @@ fn run_with(cli: &Cli, config: &Config) -> Result<()> {
             break;
         }
         if let Some((window, period_ns)) = switched {
-            mode = mode_of(config, window, period_ns);
-            let r = g.set_mode(&mode);
-            let mut s = lock(&shared);
-            match r {
+            let asked = mode_of(config, window, period_ns);
+            let r = g.set_mode(&asked);
+            // A mode the camera refused leaves it as it was, acquiring.
+            let restored = match &r {
                 Ok(()) => {
+                    mode = asked;
+                    Ok(())
+                }
+                Err(_) => g
+                    .set_mode(&mode)
+                    .and_then(|()| if g.is_acquiring() { Ok(()) } else { g.start() }),
+            };
+            let mut s = lock(&shared);
+            // The camera's clock is read again from this window's frames.
+            s.min_offset = MinOffset::new(1000);
+            s.last_frame_ns = now_ns();
+            match (r, restored) {
+                (Ok(()), _) => {
                     s.health.health.mode = window.mode as u8;
-                    s.last_frame_ns = now_ns();
                     s.health.publish(now_ns());
                 }
-                Err(e) => s.health.error(now_ns(), &format!("{e:#}")),
+                (Err(e), Ok(())) => s.health.error(now_ns(), &format!("{e:#} (the camera stays as it was)")),
+                (Err(e), Err(e2)) => s.health.error(now_ns(), &format!("{e:#}; and setting it back: {e2:#}")),
             }
             continue;
         }
@@ -334,6 +354,7 @@ fn run_with(cli: &Cli, config: &Config) -> Result<()> {
             {
                 let mut s = lock(&shared);
                 s.stats.on_reopen();
+                s.min_offset = MinOffset::new(1000);
                 // Numbers go on past the last, and past the time the camera was away.
                 let base = (s.last_seq + 1).max(now_ns() / roi_period);
                 s.seq_base = base;

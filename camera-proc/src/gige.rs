@@ -9,7 +9,7 @@ use aravis::glib::prelude::Cast;
 use aravis::prelude::*;
 use aravis::{Buffer, Camera, GvStream, GvStreamOption, GvStreamSocketBuffer, PixelFormat, Stream};
 use servo_runtime::config::GigeConfig;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 
 /// The name aravis opens a camera by. aravis 0.8 finds a camera by its id
@@ -52,8 +52,11 @@ pub struct Mode {
 
 /// An open camera, streaming or not.
 pub struct Grabber {
-    camera: Camera,
+    // The stream before the camera: it goes first.
     stream: Stream,
+    camera: Camera,
+    /// The buffer handler's calls begun and ended (see `Drop`).
+    calls: Arc<(AtomicU64, AtomicU64)>,
     /// The device's own words for itself (vendor, model, serial).
     pub description: String,
     pub sensor: (u32, u32),
@@ -125,8 +128,9 @@ impl Grabber {
             gv.set_socket_buffer_size((config.socket_buffer_kib.max(64) * 1024) as i32);
         }
         let mut g = Self {
-            camera,
             stream,
+            camera,
+            calls: Arc::new((AtomicU64::new(0), AtomicU64::new(0))),
             description,
             sensor: (sw as u32, sh as u32),
             control_lost,
@@ -140,11 +144,15 @@ impl Grabber {
         for _ in 0..config.buffers.max(2) {
             g.stream.push_buffer(Buffer::new_allocate(size));
         }
+        let calls = g.calls.clone();
         g.stream.connect_new_buffer(move |s| {
+            calls.0.fetch_add(1, Ordering::AcqRel);
             while let Some(b) = s.try_pop_buffer() {
-                on_buffer(&b);
+                // A panic must not unwind into GLib (it would abort the process).
+                let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| on_buffer(&b)));
                 s.push_buffer(b);
             }
+            calls.1.fetch_add(1, Ordering::AcqRel);
         });
         g.stream.set_emit_signals(true);
         Ok(g)
@@ -194,6 +202,10 @@ impl Grabber {
         Ok(())
     }
 
+    pub fn is_acquiring(&self) -> bool {
+        self.acquiring
+    }
+
     pub fn start(&mut self) -> Result<()> {
         ctx(self.camera.start_acquisition(), "starting acquisition")?;
         self.acquiring = true;
@@ -217,12 +229,27 @@ impl Grabber {
 }
 
 impl Drop for Grabber {
+    /// The stream (its thread, its buffers and the handler) goes with its last reference.
+    /// GLib holds one on the stream while it runs the handler, so were ours dropped
+    /// meanwhile, the stream would be finalized on its own thread, which its finalizer
+    /// joins. So: no more frames (acquisition stopped, whatever we thought its state), no
+    /// more signals, and then the handler's calls quiet for 50 ms before ours goes.
     fn drop(&mut self) {
+        let _ = self.camera.stop_acquisition();
         self.stream.set_emit_signals(false);
-        if self.acquiring {
-            let _ = self.camera.stop_acquisition();
+        let (begun, ended) = (&self.calls.0, &self.calls.1);
+        let mut quiet_since = std::time::Instant::now();
+        let mut seen = begun.load(Ordering::Acquire);
+        let t0 = std::time::Instant::now();
+        while t0.elapsed() < std::time::Duration::from_secs(2) {
+            std::thread::sleep(std::time::Duration::from_millis(5));
+            let now = begun.load(Ordering::Acquire);
+            if now != seen || ended.load(Ordering::Acquire) != now {
+                seen = now;
+                quiet_since = std::time::Instant::now();
+            } else if quiet_since.elapsed() >= std::time::Duration::from_millis(50) {
+                break;
+            }
         }
-        // The stream (its thread, its buffers and the callback) goes with its last
-        // reference, here.
     }
 }

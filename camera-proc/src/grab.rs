@@ -120,15 +120,19 @@ impl GrabStats {
     }
 
     /// A buffer that came incomplete (missing packets, timeout, wrong size): its id, if it
-    /// has one, still counts as come, so that it is not also counted as a gap.
-    pub fn on_incomplete(&mut self, id: Option<u64>) {
+    /// has one, still counts as come, so that it is not also counted as a gap. Returns the
+    /// ids missing before it.
+    pub fn on_incomplete(&mut self, id: Option<u64>) -> u64 {
         self.incomplete += 1;
+        let mut missing = 0;
         if let Some(id) = id.filter(|&i| i != 0) {
-            if let Some(Step::Next { missing }) = self.last_id.map(|prev| step(prev, id)) {
-                self.id_gaps += missing;
+            if let Some(Step::Next { missing: m }) = self.last_id.map(|prev| step(prev, id)) {
+                missing = m;
             }
+            self.id_gaps += missing;
             self.last_id = Some(id);
         }
+        missing
     }
 
     /// The camera was reopened: its ids start over.
@@ -286,7 +290,7 @@ mod tests {
         s.on_frame(65535, 1_000_000);
         assert_eq!(s.on_frame(2, 2_000_000), 1, "1 missing across the wrap");
         // An incomplete buffer's id has come: not also a gap.
-        s.on_incomplete(Some(3));
+        assert_eq!(s.on_incomplete(Some(3)), 0);
         assert_eq!(s.on_frame(4, 4_000_000), 0);
         s.on_reopen();
         assert_eq!(s.on_frame(1, 5_000_000), 0, "a reopened camera starts over");

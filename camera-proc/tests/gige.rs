@@ -418,20 +418,26 @@ fn the_camera_is_reopened_when_it_comes_back() {
 
     // The camera goes (its host ends), and comes back at the same address.
     assert_eq!(terminate(&mut procs.0[1]), Some(0), "gige-sim's exit");
-    std::thread::sleep(Duration::from_millis(800));
-    let gone = collect(&frames, 0, |_| false);
-    assert!(
-        gone.is_empty() || gone.len() < 10,
-        "{} frames from a camera that is gone",
-        gone.len()
-    );
+    // What it sent before it went reaches us within a few ms.
+    std::thread::sleep(Duration::from_millis(100));
+    let mut gone = Vec::new();
+    while let Some(f) = frames.recv().expect("recv") {
+        gone.push(f.user_header().seq);
+    }
+    std::thread::sleep(Duration::from_millis(700));
+    let mut late = 0;
+    while let Some(f) = frames.recv().expect("recv") {
+        gone.push(f.user_header().seq);
+        late += 1;
+    }
+    assert_eq!(late, 0, "frames from a camera that is gone");
     procs.0[1] = Command::new(GIGE_SIM)
         .args(["--instance", &instance, "--address", ADDRESS])
         .spawn()
         .expect("gige-sim again");
     let after = collect(&frames, 30, |g| g.len() >= 100);
     assert!(after.len() >= 100, "{} frames after the camera came back", after.len());
-    let last_before = before.iter().chain(&gone).map(|f| f.0.seq).max().expect("frames");
+    let last_before = before.iter().map(|f| f.0.seq).chain(gone).max().expect("frames");
     assert!(
         after.iter().all(|f| f.0.seq > last_before),
         "frame numbers go on past the last"

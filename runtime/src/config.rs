@@ -144,8 +144,8 @@ pub struct CameraConfig {
 pub enum GigeClock {
     /// The camera counts the host's CLOCK_REALTIME (aravis's fake cameras, on this host).
     HostRealtime,
-    /// The camera's own clock: its offset to the host is the smallest of (arrival −
-    /// timestamp) over the last second, less `latency_us`.
+    /// The camera's own clock: its offset to the host is the smallest (leader's arrival −
+    /// timestamp) of the last two windows of 1000 frames, less `latency_us`.
     Camera,
 }
 
@@ -176,8 +176,8 @@ pub struct GigeConfig {
     pub clock: GigeClock,
     /// Which moment of the exposure the camera's timestamp marks.
     pub stamp: GigeStamp,
-    /// With `clock = "camera"`: the shortest time from the timestamp to the frame's arrival
-    /// (readout and transfer), µs.
+    /// With `clock = "camera"`: the shortest time from the timestamp to the arrival of the
+    /// frame's first packet, µs.
     pub latency_us: f64,
     /// No frame for this long while acquiring: the camera is reopened, ms.
     pub frame_timeout_ms: u32,

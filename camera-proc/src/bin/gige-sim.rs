@@ -8,6 +8,7 @@
 //! through aravis as from any GigE Vision camera.
 
 use anyhow::{Context, Result};
+use aravis::glib::translate::ToGlibPtr;
 use aravis_sys::{ArvBuffer, ArvPixelFormat};
 use camera_proc::gige_sim::{self, GvspFrame, HostedCamera};
 use camera_proc::grab::monotonic_minus_realtime_ns;
@@ -319,8 +320,25 @@ fn sensor(
                 r.truth = None;
                 r.hash = None;
             }
-            // The fake camera stamps the buffer and fills it through `fill_pattern`.
-            camera.fake.fill_buffer(&buffer);
+            // The fake camera stamps the buffer and fills it through `fill_pattern` (the
+            // safe wrapper reads the packet size aravis leaves unwritten when it refuses
+            // the buffer; the status says whether it did).
+            let mut packet_size = 0u32;
+            // SAFETY: live fake camera and buffer; `packet_size` is initialised.
+            unsafe {
+                aravis_sys::arv_fake_camera_fill_buffer(
+                    camera.fake.to_glib_none().0,
+                    buffer.to_glib_none().0,
+                    &mut packet_size,
+                )
+            };
+            if buffer.status() != aravis::BufferStatus::Success {
+                lost += 1;
+                health.error(
+                    now_ns(),
+                    &format!("the fake camera refused the frame ({:?})", buffer.status()),
+                );
+            }
             // SAFETY: the fill is over.
             let r = unsafe { &mut *render };
             if let Some(e) = r.error.take() {

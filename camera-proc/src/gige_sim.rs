@@ -125,48 +125,34 @@ pub fn genicam_xml(sensor: [u32; 2]) -> String {
   </Category>
 "#,
     );
-    x += &integer(
-        "SensorWidth",
-        "SensorWidthRegister",
-        &format!("<Min>{sw}</Min>"),
-        &format!("<Max>{sw}</Max>"),
-        1,
-    );
-    x += &int_reg("SensorWidthRegister", REG_SENSOR_WIDTH, "RO");
-    x += &integer(
-        "SensorHeight",
-        "SensorHeightRegister",
-        &format!("<Min>{sh}</Min>"),
-        &format!("<Max>{sh}</Max>"),
-        1,
-    );
-    x += &int_reg("SensorHeightRegister", REG_SENSOR_HEIGHT, "RO");
-    x += &integer("Width", "WidthRegister", "<Min>1</Min>", "<pMax>SensorWidth</pMax>", 1);
-    x += &int_reg("WidthRegister", REG_WIDTH, "RW");
-    x += &integer(
-        "Height",
-        "HeightRegister",
-        "<Min>1</Min>",
-        "<pMax>SensorHeight</pMax>",
-        1,
-    );
-    x += &int_reg("HeightRegister", REG_HEIGHT, "RW");
-    x += &integer(
-        "OffsetX",
-        "OffsetXRegister",
-        "<Min>0</Min>",
-        "<pMax>SensorWidth</pMax>",
-        1,
-    );
-    x += &int_reg("OffsetXRegister", REG_X_OFFSET, "RW");
-    x += &integer(
-        "OffsetY",
-        "OffsetYRegister",
-        "<Min>0</Min>",
-        "<pMax>SensorHeight</pMax>",
-        1,
-    );
-    x += &int_reg("OffsetYRegister", REG_Y_OFFSET, "RW");
+    // The image format: (feature, its register, its bounds, access).
+    let (sw_min, sw_max) = (format!("<Min>{sw}</Min>"), format!("<Max>{sw}</Max>"));
+    let (sh_min, sh_max) = (format!("<Min>{sh}</Min>"), format!("<Max>{sh}</Max>"));
+    let image: [(&str, u32, &str, &str, &str); 6] = [
+        ("SensorWidth", REG_SENSOR_WIDTH, &sw_min, &sw_max, "RO"),
+        ("SensorHeight", REG_SENSOR_HEIGHT, &sh_min, &sh_max, "RO"),
+        ("Width", REG_WIDTH, "<Min>1</Min>", "<pMax>SensorWidth</pMax>", "RW"),
+        ("Height", REG_HEIGHT, "<Min>1</Min>", "<pMax>SensorHeight</pMax>", "RW"),
+        (
+            "OffsetX",
+            REG_X_OFFSET,
+            "<Min>0</Min>",
+            "<pMax>SensorWidth</pMax>",
+            "RW",
+        ),
+        (
+            "OffsetY",
+            REG_Y_OFFSET,
+            "<Min>0</Min>",
+            "<pMax>SensorHeight</pMax>",
+            "RW",
+        ),
+    ];
+    for (name, addr, min, max, access) in image {
+        let reg = format!("{name}Register");
+        x += &integer(name, &reg, min, max, 1);
+        x += &int_reg(&reg, addr, access);
+    }
     x.push_str(&format!(
         r#"  <Enumeration Name="PixelFormat" NameSpace="Standard">
     <EnumEntry Name="Mono8" NameSpace="Standard">

@@ -18,6 +18,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use camera_proc::replay::Replay;
 use camera_proc::schedule::Schedule;
 use camera_proc::source::{Exposure, FrameSource, SimSource, Window};
+use camera_proc::truth;
 use clap::Parser;
 use iceoryx2::node::Node;
 use servo_runtime::clock::next_on_grid_ns;
@@ -71,16 +72,6 @@ struct Cli {
     #[arg(long, value_name = "FILE")]
     stats_json: Option<PathBuf>,
 }
-
-/// A frame is rendered only from stage truth that reaches within this of its exposure's
-/// end (two of sim-proc's 500 µs ticks): beyond, the renderer would extrapolate a stage the
-/// world may not have. With sim-proc held off the CPU for 3.6 ms in a turn, a frame
-/// extrapolated from the last sample showed the stage 33 µm from where it was, control
-/// corrected its estimate to it, and the next frame's cups were counted a row off.
-const TRUTH_FRESH_NS: u64 = 1_000_000;
-/// How long a frame waits for that truth (the world running late): then it is not taken,
-/// a lost frame, as when sim-proc is gone.
-const TRUTH_WAIT_NS: u64 = 20_000_000;
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
@@ -211,8 +202,8 @@ impl Camera {
         self.take_truth()?;
         // The truth of the exposure first: a world running late is waited for (the frame
         // goes out late, as a frame does whose transfer was held up), never extrapolated.
-        let fresh = |c: &Self| c.source.truth.reaches(slot.t_end_ns, TRUTH_FRESH_NS);
-        while !fresh(self) && now_ns() < now + TRUTH_WAIT_NS {
+        let fresh = |c: &Self| c.source.truth.reaches(slot.t_end_ns, truth::FRESH_NS);
+        while !fresh(self) && now_ns() < now + truth::WAIT_NS {
             if self.node.wait(Duration::from_micros(100)).is_err() {
                 return Ok(Flow::Stop);
             }

@@ -4,6 +4,17 @@
 
 use shm_schema::StageTruth;
 
+/// A frame is rendered only from stage truth that reaches within this of its exposure's
+/// end (two of sim-proc's 500 µs ticks): beyond, the renderer would extrapolate a stage the
+/// world may not have. With sim-proc held off the CPU for 3.6 ms in a turn, a frame
+/// extrapolated from the last sample showed the stage 33 µm from where it was, control
+/// corrected its estimate to it, and the next frame's cups were counted a row off.
+/// (camera-proc's `sim` source and gige-sim's sensor.)
+pub const FRESH_NS: u64 = 1_000_000;
+/// How long a frame waits for that truth (the world running late): then it is not taken,
+/// a lost frame, as when sim-proc is gone.
+pub const WAIT_NS: u64 = 20_000_000;
+
 /// Samples kept: at the default 2 kHz truth rate, 32 ms.
 pub const CAPACITY: usize = 64;
 

@@ -13,6 +13,7 @@ use aravis_sys::{ArvBuffer, ArvPixelFormat};
 use camera_proc::gige_sim::{self, GvspFrame, HostedCamera};
 use camera_proc::grab::monotonic_minus_realtime_ns;
 use camera_proc::source::{Exposure, FrameSource, SimSource, Window};
+use camera_proc::truth;
 use clap::Parser;
 use servo_runtime::clock::next_on_grid_ns;
 use servo_runtime::config::Config;
@@ -56,11 +57,6 @@ struct Cli {
     #[arg(long, value_name = "FILE")]
     hash_log: Option<PathBuf>,
 }
-
-/// A frame is rendered only from stage truth reaching within this of its exposure's end
-/// (as camera-proc's `sim` source), and waits this long for it.
-const TRUTH_FRESH_NS: u64 = 1_000_000;
-const TRUTH_WAIT_NS: u64 = 20_000_000;
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
@@ -293,9 +289,9 @@ fn sensor(
         // The world's truth for the exposure first (waited for, never extrapolated).
         let fresh = |render: *mut Render| {
             // SAFETY: as above.
-            unsafe { &*render }.source.truth.reaches(next_end, TRUTH_FRESH_NS)
+            unsafe { &*render }.source.truth.reaches(next_end, truth::FRESH_NS)
         };
-        while !fresh(render) && now_ns() < next_end + TRUTH_WAIT_NS {
+        while !fresh(render) && now_ns() < next_end + truth::WAIT_NS {
             if node.wait(Duration::from_micros(100)).is_err() {
                 return Ok(());
             }

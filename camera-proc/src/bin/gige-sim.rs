@@ -127,10 +127,20 @@ impl Render {
     }
 }
 
-/// The fake camera's fill pattern: renders the frame (see [`Render::fill`]).
+/// The fill pattern's data: the render state and the one thread that may touch it. The
+/// fake camera's own thread never fills a buffer with our description (it never streams),
+/// unless a client writes its streaming register (0x124) by hand: then it calls the
+/// pattern too, and is left to send its buffer as it is.
+struct Pattern {
+    sensor: std::thread::ThreadId,
+    render: std::cell::UnsafeCell<Render>,
+}
+
+/// The fake camera's fill pattern: renders the frame (see [`Render::fill`]) when the
+/// sensor clock fills it.
 ///
 /// # Safety
-/// `data` is the sensor clock's [`Render`], used by nothing else during the call.
+/// `data` is the sensor clock's [`Pattern`], alive while the pattern is registered.
 unsafe extern "C" fn fill_pattern(
     buffer: *mut ArvBuffer,
     data: *mut c_void,
@@ -138,9 +148,15 @@ unsafe extern "C" fn fill_pattern(
     _gain: u32,
     _format: ArvPixelFormat,
 ) {
-    // SAFETY: registered with the sensor clock's `Render`, which outlives the registration
-    // and is not touched while the fake camera fills a buffer.
-    let render = unsafe { &mut *(data as *mut Render) };
+    // SAFETY: registered with the sensor clock's `Pattern`, which outlives the
+    // registration; only its `sensor` is read before the thread is checked.
+    let pattern = unsafe { &*(data as *const Pattern) };
+    if std::thread::current().id() != pattern.sensor {
+        return;
+    }
+    // SAFETY: on the sensor clock's thread, inside its `fill_buffer`: nothing else holds
+    // the render state now.
+    let render = unsafe { &mut *pattern.render.get() };
     // No unwinding into C.
     let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
         // SAFETY: the fake camera passes the buffer it is filling.
@@ -181,19 +197,23 @@ fn run(cli: &Cli) -> Result<()> {
         cli.serial, VGA_WIDTH, VGA_HEIGHT
     );
     let scene = config.sim.world_scene();
-    let mut render = Box::new(Render {
-        source: SimSource::new(scene, config.sim.rotation_rad(), config.sim.seed ^ 0x6e5e_0000),
-        t_end_ns: 0,
-        truth: None,
-        hash: None,
-        want_hash: cli.hash_log.is_some(),
-        error: None,
-        capacity: VGA_WIDTH * VGA_HEIGHT,
+    let pattern = Box::new(Pattern {
+        sensor: std::thread::current().id(),
+        render: std::cell::UnsafeCell::new(Render {
+            source: SimSource::new(scene, config.sim.rotation_rad(), config.sim.seed ^ 0x6e5e_0000),
+            t_end_ns: 0,
+            truth: None,
+            hash: None,
+            want_hash: cli.hash_log.is_some(),
+            error: None,
+            capacity: VGA_WIDTH * VGA_HEIGHT,
+        }),
     });
-    let render_ptr: *mut Render = &mut *render;
-    // SAFETY: `render` lives until the pattern is unregistered below, and is touched only
-    // by this thread, between fills.
-    unsafe { camera.set_fill_pattern(Some(fill_pattern), render_ptr.cast()) };
+    let render_ptr: *mut Render = pattern.render.get();
+    let pattern_ptr: *const Pattern = &*pattern;
+    // SAFETY: `pattern` lives until the pattern is unregistered below; its render state is
+    // touched only by this thread (the sensor clock), between fills and inside them.
+    unsafe { camera.set_fill_pattern(Some(fill_pattern), pattern_ptr.cast_mut().cast()) };
     let result = sensor(
         cli,
         &config,
@@ -206,7 +226,7 @@ fn run(cli: &Cli) -> Result<()> {
     );
     // SAFETY: unregistering; nothing fills a buffer any more.
     unsafe { camera.set_fill_pattern(None, std::ptr::null_mut()) };
-    drop(render);
+    drop(pattern);
     health.health.state = process_state::STOPPING;
     health.publish(now_ns());
     result

@@ -11,7 +11,7 @@
 //! From `gige-sim` (the simulated camera) each frame's truth comes on `sim/gige-truth`
 //! under its block id; it is republished on `sim/frame-truth` with the frame's number.
 
-use super::{commanded, stop, window_of, Cli};
+use super::{stop, take_commands, window_of, Cli};
 use anyhow::{Context, Result};
 use camera_proc::gige::{Grabber, Mode};
 use camera_proc::grab::{monotonic_minus_realtime_ns, GrabStats, MinOffset};
@@ -25,6 +25,9 @@ use shm_schema::{process_kind, process_state, service, CameraCommand, FrameHeade
 use std::collections::VecDeque;
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
+
+/// Frames in each of the two windows the camera clock's offset is the fastest of.
+const CLOCK_WINDOW: u32 = 1000;
 
 /// Truths waiting for their frames (a frame's truth is sent before its packets).
 const PENDING_TRUTHS: usize = 256;
@@ -261,7 +264,7 @@ fn run_with(cli: &Cli, config: &Config) -> Result<()> {
         latency_ns: (gige.latency_us * 1e3).round() as i64,
         exposure_ns: (config.camera.exposure_us * 1e3).round() as u64,
         mono_minus_real: monotonic_minus_realtime_ns(),
-        min_offset: MinOffset::new(1000),
+        min_offset: MinOffset::new(CLOCK_WINDOW),
         published: 0,
         frame_limit: cli.frames,
         last_frame_ns: now_ns(),
@@ -275,7 +278,6 @@ fn run_with(cli: &Cli, config: &Config) -> Result<()> {
     );
     // The first time the camera must answer within 10 s; once it has, it is waited for.
     let mut grabber = open(config, &node, &shared, &mode, Some(10_000_000_000))?;
-    let mut last_command_seq = 0u64;
     let timeout_ns = u64::from(gige.frame_timeout_ms.max(50)) * 1_000_000;
     let mut offset_read_ns = now_ns();
     while let Some(g) = grabber.as_mut() {
@@ -283,7 +285,7 @@ fn run_with(cli: &Cli, config: &Config) -> Result<()> {
             break;
         }
         let now = now_ns();
-        let mut switched = None;
+        let switched;
         let (done, silent) = {
             let mut s = lock(&shared);
             s.health.tick(now);
@@ -292,17 +294,7 @@ fn run_with(cli: &Cli, config: &Config) -> Result<()> {
                 offset_read_ns = now;
             }
             cmd_in.drain_events();
-            while let Some(c) = cmd_in.recv()? {
-                if c.seq <= last_command_seq {
-                    continue; // the history sample of a command already applied
-                }
-                last_command_seq = c.seq;
-                s.health.health.last_command_seq = c.seq;
-                match commanded(config, &c) {
-                    Ok(x) => switched = Some(x),
-                    Err(e) => s.health.error(now, &format!("{e:#}")),
-                }
-            }
+            switched = take_commands(config, &cmd_in, &mut s.health, now)?;
             (
                 s.frame_limit > 0 && s.published >= s.frame_limit,
                 now.saturating_sub(s.last_frame_ns) > timeout_ns,
@@ -326,7 +318,7 @@ fn run_with(cli: &Cli, config: &Config) -> Result<()> {
             };
             let mut s = lock(&shared);
             // The camera's clock is read again from this window's frames.
-            s.min_offset = MinOffset::new(1000);
+            s.min_offset = MinOffset::new(CLOCK_WINDOW);
             s.last_frame_ns = now_ns();
             match (r, restored) {
                 (Ok(()), _) => {
@@ -354,7 +346,7 @@ fn run_with(cli: &Cli, config: &Config) -> Result<()> {
             {
                 let mut s = lock(&shared);
                 s.stats.on_reopen();
-                s.min_offset = MinOffset::new(1000);
+                s.min_offset = MinOffset::new(CLOCK_WINDOW);
                 // Numbers go on past the last, and past the time the camera was away.
                 let base = (s.last_seq + 1).max(now_ns() / roi_period);
                 s.seq_base = base;

@@ -33,8 +33,6 @@ pub const REG_Y_OFFSET: u32 = 0x134;
 pub const REG_FRAME_PERIOD_US: u32 = 0x138;
 /// `AcquisitionStart` (1) and `AcquisitionStop` (0): ours, not the fake camera's 0x124.
 pub const REG_ACQUISITION: u32 = 0x1000;
-/// Frames sent since the camera was hosted (read-only; for tools).
-pub const REG_FRAMES_SENT: u32 = 0x1004;
 /// GigE Vision bootstrap registers.
 pub const REG_CONTROL_CHANNEL_PRIVILEGE: u32 = 0x0a00;
 pub const REG_SC0_PORT: u32 = 0x0d00;
@@ -339,7 +337,6 @@ impl HostedCamera {
         cam.set(REG_ACQUISITION, 0);
         cam.set(REG_FRAME_PERIOD_US, 10_000);
         cam.set(REG_EXPOSURE_US, 200);
-        cam.set(REG_FRAMES_SENT, 0);
         cam.set(REG_SC0_PACKET_SIZE, 1500);
         // The GVCP socket bound: the camera answers at the address.
         std::thread::sleep(std::time::Duration::from_millis(20));

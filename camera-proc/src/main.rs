@@ -132,6 +132,29 @@ fn commanded(config: &Config, c: &CameraCommand) -> Result<(Window, u64)> {
     Ok((w, period))
 }
 
+/// The commands that have come on `camera/cmd`, each acknowledged in the heartbeat
+/// (`last_command_seq`); the last valid one's window and period (an invalid one is
+/// reported).
+fn take_commands<S: iceoryx2::service::Service>(
+    config: &Config,
+    cmd_in: &Inlet<CameraCommand, S>,
+    health: &mut Reporter<S>,
+    now: u64,
+) -> Result<Option<(Window, u64)>> {
+    let mut switched = None;
+    while let Some(c) = cmd_in.recv()? {
+        if c.seq <= health.health.last_command_seq {
+            continue; // the history sample of a command already applied
+        }
+        health.health.last_command_seq = c.seq;
+        match commanded(config, &c) {
+            Ok(x) => switched = Some(x),
+            Err(e) => health.error(now, &format!("{e:#}")),
+        }
+    }
+    Ok(switched)
+}
+
 /// A schedule whose first exposure ends at the first grid point after `now_ns`
 /// (`camera.phase_us` past a multiple of the period).
 fn schedule_from(config: &Config, now_ns: u64, period_ns: u64, exposure_ns: u64, late_after_ns: u64) -> Schedule {
@@ -181,14 +204,8 @@ enum Flow {
 impl Camera {
     /// The stage truth samples that have come.
     fn take_truth(&mut self) -> Result<()> {
-        let source = &mut self.source;
-        self.truth_in.drain(|s| {
-            // A restarted sim-proc starts its own clock of samples over.
-            if source.truth.newest().is_some_and(|n| s.seq < n.seq) {
-                source.truth.clear();
-            }
-            source.truth.push(s)
-        })?;
+        let truth = &mut self.source.truth;
+        self.truth_in.drain(|s| truth.take(s))?;
         Ok(())
     }
 
@@ -213,18 +230,7 @@ impl Camera {
         // The heartbeat (about every 100 ms) before the frame, not between its send and the
         // sleep: the percentiles it computes would hold up the vision-proc it woke.
         self.health.tick(now);
-        let mut switched = None;
-        while let Some(c) = self.cmd_in.recv()? {
-            if c.seq <= self.health.health.last_command_seq {
-                continue; // the history sample of a command already applied
-            }
-            self.health.health.last_command_seq = c.seq;
-            match commanded(&self.config, &c) {
-                Ok(x) => switched = Some(x),
-                Err(e) => self.health.error(now, &format!("{e:#}")),
-            }
-        }
-        if let Some((w, period_ns)) = switched {
+        if let Some((w, period_ns)) = take_commands(&self.config, &self.cmd_in, &mut self.health, now)? {
             self.window = w;
             self.lost_before += self.schedule.lost;
             self.late_before += self.schedule.late;

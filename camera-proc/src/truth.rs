@@ -40,6 +40,16 @@ impl TruthHistory {
         }
     }
 
+    /// Takes a sample from `sim/truth`: one numbered below the newest comes from a
+    /// restarted sim-proc, which numbers its samples from the start again, and the history
+    /// starts over with it; otherwise as [`Self::push`].
+    pub fn take(&mut self, s: StageTruth) {
+        if self.newest().is_some_and(|n| s.seq < n.seq) {
+            self.clear();
+        }
+        self.push(s);
+    }
+
     /// Adds a sample; samples older than the newest are ignored (a restarted sim-proc
     /// starts over, see [`Self::clear`]).
     pub fn push(&mut self, s: StageTruth) {

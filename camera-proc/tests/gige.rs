@@ -72,6 +72,12 @@ fn wait_for_camera(procs: &mut Procs) {
     }
 }
 
+/// No service of the instance is left once its processes and the test's ports are gone.
+fn assert_left_nothing(instance: &str) {
+    let left = ipc::services_of(instance);
+    assert!(left.is_empty(), "{left:?}");
+}
+
 fn sibling(name: &str) -> PathBuf {
     let p = PathBuf::from(CAMERA).with_file_name(name);
     assert!(
@@ -199,11 +205,7 @@ fn the_stock_fake_camera_streams_and_switches_windows() {
     assert!(s["fps"].as_f64().expect("fps") > 0.0);
     assert!(s["interval_us"]["p50"].as_f64().expect("p50") > 0.0);
     drop((frames, cmd, node));
-    assert!(
-        ipc::services_of(&instance).is_empty(),
-        "{:?}",
-        ipc::services_of(&instance)
-    );
+    assert_left_nothing(&instance);
     let _ = std::fs::remove_file(stats);
     let _ = std::fs::remove_file(cfg);
 }
@@ -344,11 +346,7 @@ fn our_simulated_camera_delivers_the_rendered_pixels() {
     assert_eq!(s["id_gaps"], 0, "{s}");
     assert!(s["received"].as_u64().expect("received") as usize >= all.len(), "{s}");
     drop((frames, truths, cmd, node));
-    assert!(
-        ipc::services_of(&instance).is_empty(),
-        "{:?}",
-        ipc::services_of(&instance)
-    );
+    assert_left_nothing(&instance);
     let _ = std::fs::remove_file(log);
     let _ = std::fs::remove_file(stats);
 }
@@ -393,11 +391,7 @@ fn a_camera_check_grabs_n_frames_and_writes_the_stats() {
     assert!(p50 > 0.0 && p50 <= p99 && p99 <= max, "{s}");
     assert_eq!(terminate(&mut procs.0[1]), Some(0), "gige-sim's exit");
     assert_eq!(terminate(&mut procs.0[0]), Some(0), "sim-proc's exit");
-    assert!(
-        ipc::services_of(&instance).is_empty(),
-        "{:?}",
-        ipc::services_of(&instance)
-    );
+    assert_left_nothing(&instance);
     let _ = std::fs::remove_file(log);
     let _ = std::fs::remove_file(stats);
 }
@@ -451,11 +445,7 @@ fn the_camera_is_reopened_when_it_comes_back() {
     assert_eq!(terminate(&mut procs.0[1]), Some(0), "gige-sim's exit");
     assert_eq!(terminate(&mut procs.0[0]), Some(0), "sim-proc's exit");
     drop((frames, node));
-    assert!(
-        ipc::services_of(&instance).is_empty(),
-        "{:?}",
-        ipc::services_of(&instance)
-    );
+    assert_left_nothing(&instance);
     let _ = std::fs::remove_file(log);
     let _ = std::fs::remove_file(cfg);
 }

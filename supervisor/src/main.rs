@@ -346,16 +346,7 @@ fn main() -> ExitCode {
                 duration_s: duration,
                 max_bytes: (max_mb * 1e6) as u64,
             };
-            match supervisor::record::record(&opts) {
-                Ok(r) => {
-                    print!("{}", r.text());
-                    ExitCode::SUCCESS
-                }
-                Err(e) => {
-                    eprintln!("servo: {e:#}");
-                    ExitCode::from(1)
-                }
-            }
+            printed(supervisor::record::record(&opts).map(|r| r.text()))
         }
         Cmd::Replay {
             file,
@@ -367,16 +358,12 @@ fn main() -> ExitCode {
             let opts = RunOptions {
                 instance: cli.instance,
                 config,
-                duration_s: None,
-                bench_raw: false,
-                chaos: None,
-                trace: false,
                 replay: Some(run::ReplayOptions {
                     recording: file,
                     speed,
                     algorithm: algo,
                 }),
-                camera: None,
+                ..RunOptions::default()
             };
             run_and_report(&opts, summary_json.as_deref())
         }
@@ -540,10 +527,7 @@ fn main() -> ExitCode {
                     config,
                     duration_s: Some(duration),
                     bench_raw: true,
-                    chaos: None,
-                    trace: false,
-                    replay: None,
-                    camera: None,
+                    ..RunOptions::default()
                 };
                 match bench::pipeline(&opts, json.as_deref()) {
                     Ok(code) => ExitCode::from(code),
@@ -563,16 +547,7 @@ fn main() -> ExitCode {
                     json,
                     monitor_fps,
                 };
-                match supervisor::bench_monitor::bench_monitor(&o) {
-                    Ok(r) => {
-                        print!("{}", r.text());
-                        ExitCode::SUCCESS
-                    }
-                    Err(e) => {
-                        eprintln!("servo: {e:#}");
-                        ExitCode::from(1)
-                    }
-                }
+                printed(supervisor::bench_monitor::bench_monitor(&o).map(|r| r.text()))
             }
             BenchCmd::RawPub { rate_hz } => child_result(bench::raw_pub(&cli.instance, rate_hz)),
             BenchCmd::RawSub { out, late_after_us } => child_result(bench::raw_sub(&cli.instance, &out, late_after_us)),
@@ -650,6 +625,20 @@ fn swap_vision(
 }
 
 /// The raw pair follow the children's contract: 0 on SIGTERM, 2 with a message on error.
+/// A command's report on stdout, or its error (exit 1).
+fn printed(r: anyhow::Result<String>) -> ExitCode {
+    match r {
+        Ok(text) => {
+            print!("{text}");
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("servo: {e:#}");
+            ExitCode::from(1)
+        }
+    }
+}
+
 fn child_result(r: anyhow::Result<()>) -> ExitCode {
     match r {
         Ok(()) => ExitCode::SUCCESS,

@@ -68,20 +68,8 @@ fn a_print_job_through_the_simulated_gige_camera() {
     assert!(procs.iter().any(|p| p["name"] == "gige-sim"), "{text}");
     // 4 rows × 20 cups, each printed or skipped with a reason, none twice; the drops within
     // 10 µm of their cups.
-    let printed = s["cups"]["printed"].as_f64().expect("printed");
-    let skipped: f64 = s["cups"]["skipped"]
-        .as_object()
-        .expect("skipped by reason")
-        .values()
-        .map(|v| v.as_f64().expect("a count"))
-        .sum();
-    assert_eq!(printed + skipped, 80.0, "{text}");
-    assert!(printed > 40.0, "{text}");
-    assert_eq!(s["cups"]["double_fired"].as_f64(), Some(0.0), "{text}");
-    assert!(
-        s["placement_um"]["max"].as_f64().expect("placement max") < 10.0,
-        "{text}"
-    );
+    every_cup_accounted_for(&s, 80.0, &text);
+    assert!(f64_at(&s, &["placement_um", "max"]) < 10.0, "{text}");
     let _ = std::fs::remove_dir_all(&out_dir);
     assert!(pids_of_instance(&name).is_empty());
     servo_runtime::ipc::cleanup_dead_nodes();

@@ -9,14 +9,6 @@ use util::*;
 
 const WATCHDOG: Duration = Duration::from_secs(120);
 
-fn f64_at(v: &serde_json::Value, path: &[&str]) -> f64 {
-    let mut x = v;
-    for p in path {
-        x = &x[*p];
-    }
-    x.as_f64().unwrap_or_else(|| panic!("{path:?} is not a number in {v}"))
-}
-
 #[test]
 fn a_monitor_and_a_recorder_watch_a_print_run_and_the_recording_replays_through_vision() {
     require_children();

@@ -12,15 +12,6 @@ const WATCHDOG: Duration = Duration::from_secs(120);
 /// The camera → vision chain alone (the drive on its open-loop raster, no job).
 const CHAIN_ONLY: &str = "[run]\nprint = false\n";
 
-fn f64_at(v: &serde_json::Value, path: &[&str]) -> f64 {
-    let mut x = v;
-    for k in path {
-        x = &x[*k];
-    }
-    x.as_f64()
-        .unwrap_or_else(|| panic!("{path:?} is not a number in {v:#}"))
-}
-
 #[test]
 fn config_prints_toml_that_parses() {
     let out = servo_output(&["config"]);
@@ -327,30 +318,6 @@ fn print_run(name: &str, cfg: &TempFile, summary: &TempFile) -> Guard {
             summary.str(),
         ],
     )
-}
-
-/// Every one of the job's `total` cups printed or skipped with a reason, more than half
-/// printed, none fired twice; returns the cups printed.
-fn every_cup_accounted_for(s: &serde_json::Value, total: f64, text: &str) -> f64 {
-    let printed = every_cup_reported(s, total, text);
-    assert!(printed > 0.5 * total, "{text}");
-    printed
-}
-
-/// Every one of the job's `total` cups printed or skipped with a reason (a job stopped on
-/// a fault skips the rest), none fired twice; returns the cups printed.
-fn every_cup_reported(s: &serde_json::Value, total: f64, text: &str) -> f64 {
-    let printed = f64_at(s, &["cups", "printed"]);
-    let skipped: f64 = s["cups"]["skipped"]
-        .as_object()
-        .expect("skipped by reason")
-        .values()
-        .map(|v| v.as_f64().expect("a count"))
-        .sum();
-    assert_eq!(f64_at(s, &["cups", "total"]), total, "{text}");
-    assert_eq!(printed + skipped, total, "{text}");
-    assert_eq!(f64_at(s, &["cups", "double_fired"]), 0.0, "{text}");
-    printed
 }
 
 /// A print job of rows 0 to `last_row` (20 cups each) that starts at the homed position

@@ -265,11 +265,7 @@ fn sensor(
     let take_truth = |render: *mut Render| {
         truth_in.drain(|s| {
             // SAFETY: between fills only this thread touches the render state.
-            let r = unsafe { &mut *render };
-            if r.source.truth.newest().is_some_and(|n| s.seq < n.seq) {
-                r.source.truth.clear(); // a restarted sim-proc starts its clock over
-            }
-            r.source.truth.push(s);
+            unsafe { &mut *render }.source.truth.take(s);
         })
     };
     loop {
@@ -386,7 +382,6 @@ fn sensor(
                 }
                 block_id = gige_sim::next_block_id(block_id);
                 sent += 1;
-                camera.set(gige_sim::REG_FRAMES_SENT, sent as u32);
                 health.latency.record_between(next_end, now_ns());
                 health.set_state(now_ns(), process_state::RUNNING);
             }

@@ -242,3 +242,37 @@ pub fn pid_in_status(status: &serde_json::Value, name: &str) -> Option<u32> {
             .flatten()
     })
 }
+
+/// The number at `path` in `v` (the test fails naming it when it is not one).
+pub fn f64_at(v: &serde_json::Value, path: &[&str]) -> f64 {
+    let mut x = v;
+    for k in path {
+        x = &x[*k];
+    }
+    x.as_f64()
+        .unwrap_or_else(|| panic!("{path:?} is not a number in {v:#}"))
+}
+
+/// Every one of the job's `total` cups printed or skipped with a reason, more than half
+/// printed, none fired twice; returns the cups printed.
+pub fn every_cup_accounted_for(s: &serde_json::Value, total: f64, text: &str) -> f64 {
+    let printed = every_cup_reported(s, total, text);
+    assert!(printed > 0.5 * total, "{text}");
+    printed
+}
+
+/// Every one of the job's `total` cups printed or skipped with a reason (a job stopped on
+/// a fault skips the rest), none fired twice; returns the cups printed.
+pub fn every_cup_reported(s: &serde_json::Value, total: f64, text: &str) -> f64 {
+    let printed = f64_at(s, &["cups", "printed"]);
+    let skipped: f64 = s["cups"]["skipped"]
+        .as_object()
+        .expect("skipped by reason")
+        .values()
+        .map(|v| v.as_f64().expect("a count"))
+        .sum();
+    assert_eq!(f64_at(s, &["cups", "total"]), total, "{text}");
+    assert_eq!(printed + skipped, total, "{text}");
+    assert_eq!(f64_at(s, &["cups", "double_fired"]), 0.0, "{text}");
+    printed
+}
